@@ -1,0 +1,44 @@
+"""invrender: physically based inverse rendering on Mitsuba 3 / Dr.Jit.
+
+Python API (the CLI is a thin layer over these):
+
+* :func:`load_dataset` — read an IDR/DTU, NeRF-synthetic or LLFF capture into a :class:`ViewSet`;
+* :func:`synth` — render a synthetic capture with ground truth and optional effects;
+* :func:`doctor` — check the Mitsuba/Dr.Jit installation.
+
+Importing the package does not import Mitsuba or Dr.Jit; the first call that needs them
+chooses the variant (:mod:`invrender.variant`).
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+def synth(scene, out, **kwargs):
+    """Render a synthetic capture; see :func:`invrender.synthetic.capture.synth`."""
+    from .synthetic.capture import synth as _synth
+
+    return _synth(scene, out, **kwargs)
+
+
+__all__ = ["load_dataset", "synth", "doctor", "ViewSet", "load_scene_spec", "EFFECTS", "__version__"]
+
+
+def __getattr__(name: str):
+    if name in ("load_dataset", "ViewSet"):
+        from . import data
+
+        return getattr(data, name)
+    if name == "load_scene_spec":
+        from .synthetic.spec import load_scene_spec
+
+        return load_scene_spec
+    if name == "EFFECTS":
+        from .synthetic.effects import EFFECTS
+
+        return EFFECTS
+    if name == "doctor":
+        from .doctor import doctor
+
+        return doctor
+    raise AttributeError(f"module 'invrender' has no attribute {name!r}")

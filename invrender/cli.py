@@ -1,0 +1,132 @@
+"""``invrender`` command line: parse, call the library, print. No logic lives here."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+from typing import List, Optional
+
+import typer
+
+from .errors import InvRenderError
+
+app = typer.Typer(add_completion=False, no_args_is_help=True, pretty_exceptions_enable=False,
+                  help="Physically based inverse rendering on Mitsuba 3 / Dr.Jit.")
+_STATE: dict = {"variant": None}
+
+
+@app.callback()
+def _main(variant: Optional[str] = typer.Option(
+        None, "--variant", help="Mitsuba variant (default: cuda_ad_rgb with a CUDA device, else llvm_ad_rgb)")):
+    _STATE["variant"] = variant
+
+
+def _use_variant():
+    from .variant import set_variant
+
+    return set_variant(_STATE["variant"])
+
+
+@app.command()
+def doctor(as_json: bool = typer.Option(False, "--json", help="print the report as JSON")):
+    """Print Mitsuba/Dr.Jit versions, variant, libLLVM, threads; render a 32x32 self-check."""
+    from .doctor import doctor as run_doctor
+
+    r = run_doctor(_STATE["variant"])
+    if as_json:
+        print(json.dumps(r.to_dict(), indent=1))
+    else:
+        print(f"python    {r.python}")
+        print(f"mitsuba   {r.mitsuba}")
+        print(f"drjit     {r.drjit}")
+        print(f"variant   {r.variant}")
+        print(f"libLLVM   {r.llvm_path or 'none'} (version {r.llvm_version}, from {r.llvm_source})")
+        print(f"cuda      {'yes' if r.cuda else 'no'}")
+        print(f"threads   {r.threads}")
+        status = "ok" if r.render_ok else "FAILED"
+        print(f"render    32x32 white furnace: mean {r.render_mean:.4f} (expected {r.render_expected}) "
+              f"in {r.render_seconds:.2f} s: {status}")
+    if not r.render_ok:
+        raise typer.Exit(1)
+
+
+@app.command()
+def synth(
+    scene: Path = typer.Argument(..., help="scene description, e.g. scenes/knot.toml"),
+    out: Path = typer.Option(..., "--out", help="output directory (IDR/DTU layout + gt/)"),
+    views: Optional[int] = typer.Option(None, "--views", help="number of views (default: the scene's)"),
+    res: Optional[int] = typer.Option(None, "--res", help="image width = height in pixels"),
+    spp: Optional[int] = typer.Option(None, "--spp", help="samples per pixel"),
+    effect: List[str] = typer.Option([], "--effect", help="NAME or NAME=STRENGTH; repeatable (list: invrender effects)"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="random seed (default: the scene's)"),
+    overwrite: bool = typer.Option(False, "--overwrite", help="replace a non-empty --out"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+):
+    """Render a multi-view synthetic capture with ground truth and optional effects."""
+    from .synthetic.capture import synth as run_synth
+
+    _use_variant()
+    r = run_synth(scene, out, views=views, res=res, spp=spp, effects=effect, seed=seed,
+                  overwrite=overwrite, quiet=quiet)
+    effects = ", ".join(f"{k}={v:g}" for k, v in r.effects.items()) or "none"
+    print(f"wrote {r.n_views} views at {r.resolution}x{r.resolution} to {r.out_dir} "
+          f"(effects: {effects}) in {r.seconds:.1f} s")
+
+
+@app.command("effects")
+def list_effects():
+    """List the synthetic effects, their default strengths and what a strength means."""
+    from .synthetic.effects import EFFECTS
+
+    for e in EFFECTS.values():
+        print(f"{e.name:16s} {e.kind:6s} default {e.default_strength:<5g} {e.meaning}")
+
+
+@app.command()
+def inspect(
+    dataset: Path = typer.Argument(..., help="dataset directory (IDR/DTU, NeRF-synthetic or LLFF)"),
+    images: str = typer.Option("auto", "--images", help="auto | ldr | hdr"),
+    as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
+):
+    """Load and validate a dataset and print a summary; exit 0 only when it is usable."""
+    from .data import format_summary, load_dataset, summarize
+
+    vs = load_dataset(dataset, images=images)
+    summary = summarize(vs)
+    print(json.dumps(summary, indent=1, default=str) if as_json else format_summary(summary))
+    if not summary["usable"]:
+        raise typer.Exit(1)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point: user errors become one line on stderr and exit code 2."""
+    try:
+        app(args=argv, standalone_mode=False)
+    except InvRenderError as e:
+        print(f"invrender: error: {e}", file=sys.stderr)
+        return 2
+    except typer.Exit as e:
+        return int(e.exit_code or 0)
+    except KeyboardInterrupt:
+        print("invrender: interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # click usage errors and the like
+        import click
+
+        if isinstance(e, click.exceptions.ClickException):
+            e.show()
+            return e.exit_code
+        if isinstance(e, click.exceptions.Abort):
+            return 1
+        raise
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
+
+
+def entry() -> None:
+    """Console-script wrapper around :func:`main`."""
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Environment light: equirectangular maps and (later) spherical-Gaussian lobes. No Mitsuba here."""

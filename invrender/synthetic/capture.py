@@ -1,0 +1,414 @@
+"""Render a multi-view synthetic capture with ground truth (``invrender synth``).
+
+Output (IDR/DTU layout, so real IDR-preprocessed data loads the same way)::
+
+    DIR/image/NNNN.png        8-bit sRGB photos (with the camera effects)
+    DIR/mask/NNNN.png         object masks (pixel coverage >= 0.5, from the true camera)
+    DIR/image_hdr/NNNN.exr    the same photos, linear float
+    DIR/cameras.npz           world_mat_i = K [R|t] (4x4, OpenCV), scale_mat_i (unit sphere ->
+                              bounding sphere, with a 10% margin), of the *written* cameras
+    DIR/gt/mesh.ply           the rendered mesh, world coordinates
+    DIR/gt/envmap.exr         the environment map as rendered (Mitsuba envmap convention)
+    DIR/gt/{albedo,roughness,metallic,normal,depth}/NNNN.exr   per-view truth (true camera);
+                              normal in world space, depth = camera z in world units
+    DIR/gt/effect/NNNN.exr    photo minus the clean render from the written camera (linear RGB)
+    DIR/gt/scene.json         every parameter: scene spec, effects and their per-view values,
+                              true and written cameras, versions
+
+The directory is assembled under a temporary name beside ``DIR`` and renamed at the end, so
+an interrupted run leaves no half-written capture.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import shutil
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..data.image_io import write_exr, write_mask, write_png
+from ..data.viewset import compose_projection
+from ..errors import InvRenderError
+from ..light.envmap import SGMixture, equirect_directions, pixel_solid_angles, sg_mixture_map, sun_sky_map
+from .effects import (EFFECTS, apply_camera_effects, parse_effects, perturb_poses, sample_camera_effects)
+from .objects import ObjectMesh, build_object_mesh, material_at, spherical_uv_mesh
+from .spec import SceneSpec, load_scene_spec
+
+MI_TO_CV = np.diag([-1.0, -1.0, 1.0, 1.0])
+"""Mitsuba camera axes (+x left, +y up, +z forward) -> OpenCV (+x right, +y down, +z forward)."""
+
+BOUNDING_MARGIN = 1.1
+"""scale_mat radius = margin x the object's bounding radius (keeps the surface off the sphere)."""
+
+
+@dataclass
+class SynthResult:
+    """What :func:`synth` wrote."""
+
+    out_dir: Path
+    n_views: int
+    resolution: int
+    effects: dict[str, float]
+    seconds: float
+    timings: dict[str, float] = field(default_factory=dict)
+
+
+# ---------------------------------------------------------------- geometry of the scene
+def _rot_y(deg: float) -> np.ndarray:
+    a = math.radians(deg)
+    return np.array([[math.cos(a), 0, math.sin(a)], [0, 1, 0], [-math.sin(a), 0, math.cos(a)]])
+
+
+def object_to_world(spec: SceneSpec) -> np.ndarray:
+    """4x4 object frame -> world."""
+    M = np.eye(4)
+    M[:3, :3] = spec.object.scale * _rot_y(spec.object.rotation_y_deg)
+    M[:3, 3] = spec.object.center
+    return M
+
+
+def camera_rig(spec: SceneSpec, n_views: int, res: int, bound_center: np.ndarray, bound_radius: float):
+    """Cameras on a spiral over an elevation band, all looking at the bounding-sphere centre.
+
+    Returns (K ``[3, 3]``, c2w ``[n, 4, 4]`` OpenCV axes, distance)."""
+    cam = spec.camera
+    half = math.radians(cam.fov_deg) / 2
+    distance = cam.distance_factor * bound_radius / math.sin(half)
+    s0, s1 = math.sin(math.radians(cam.elevation_min_deg)), math.sin(math.radians(cam.elevation_max_deg))
+    golden = math.pi * (3 - math.sqrt(5))
+    c2w = np.zeros((n_views, 4, 4))
+    for i in range(n_views):
+        sin_e = s0 + (s1 - s0) * (i + 0.5) / n_views
+        cos_e = math.sqrt(max(0.0, 1 - sin_e**2))
+        az = i * golden
+        origin = bound_center + distance * np.array([cos_e * math.sin(az), sin_e, cos_e * math.cos(az)])
+        forward = bound_center - origin
+        forward /= np.linalg.norm(forward)
+        right = np.cross(forward, [0.0, 1.0, 0.0])
+        right /= np.linalg.norm(right)
+        down = np.cross(forward, right)
+        c2w[i, :3, 0], c2w[i, :3, 1], c2w[i, :3, 2], c2w[i, :3, 3] = right, down, forward, origin
+        c2w[i, 3, 3] = 1
+    f = (res / 2) / math.tan(half)
+    K = np.array([[f, 0, res / 2 - 0.5], [0, f, res / 2 - 0.5], [0, 0, 1.0]])
+    return K, c2w, distance
+
+
+def environment_map(spec: SceneSpec) -> np.ndarray:
+    """The procedural HDR environment ``[H, W, 3]`` (linear, Mitsuba envmap convention)."""
+    light = spec.light
+    width = light.width
+    height = width // 2
+    if light.type == "sg_mixture":
+        rng = np.random.default_rng(light.seed)
+        axis = rng.normal(size=(light.lobes, 3))
+        axis[:, 1] = np.abs(axis[:, 1]) + 0.3  # mostly from above
+        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+        sharpness = rng.uniform(4.0, 40.0, light.lobes)
+        hue = rng.uniform(0.6, 1.0, (light.lobes, 3))
+        amplitude = hue * rng.uniform(1.0, 4.0, (light.lobes, 1))
+        env = sg_mixture_map(SGMixture(axis, sharpness, amplitude), np.asarray(light.ambient), height, width)
+    elif light.type == "sun_sky":
+        e, a = math.radians(light.sun_elevation_deg), math.radians(light.sun_azimuth_deg)
+        sun = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
+        env = sun_sky_map(sun, light.sun_radiance, light.sun_sharpness, np.array([0.25, 0.45, 0.9]),
+                          np.array([0.9, 0.9, 0.95]), np.array([0.12, 0.1, 0.08]), height, width)
+    else:
+        raise InvRenderError(f"unknown light type {light.type!r}; choose sg_mixture or sun_sky")
+    return (env * light.intensity).astype(np.float32)
+
+
+# ---------------------------------------------------------------- Mitsuba scene assembly
+class _Renderer:
+    """Builds Mitsuba scenes for one capture and renders views by updating the sensor pose."""
+
+    def __init__(self, spec: SceneSpec, mesh_world: ObjectMesh, uv: np.ndarray | None, mesh_obj_pts: np.ndarray,
+                 env: np.ndarray, res: int, spp: int):
+        from ..variant import set_variant
+
+        self.mi = set_variant()
+        self.spec, self.res, self.spp = spec, res, spp
+        self.mesh_world, self.uv, self.env = mesh_world, uv, env
+        self.albedo, self.roughness, self.metallic = material_at(mesh_obj_pts, spec.material)
+        self._scenes: dict[str, object] = {}
+
+    def _mesh(self, bsdf: dict, interior: dict | None = None, with_uv: bool = False):
+        mi = self.mi
+        props = mi.Properties()
+        props["bsdf"] = mi.load_dict(bsdf)
+        if interior is not None:
+            props["interior"] = mi.load_dict(interior)
+        m = self.mesh_world
+        mesh = mi.Mesh("object", len(m.vertices), len(m.faces), props=props, has_vertex_normals=True,
+                       has_vertex_texcoords=with_uv)
+        params = mi.traverse(mesh)
+        params["vertex_positions"] = mi.Float(m.vertices.astype(np.float32).ravel())
+        params["faces"] = mi.UInt32(m.faces.astype(np.uint32).ravel())
+        params["vertex_normals"] = mi.Float(m.normals.astype(np.float32).ravel())
+        if with_uv:
+            params["vertex_texcoords"] = mi.Float(self.uv.astype(np.float32).ravel())
+        params.update()
+        mesh.add_attribute("vertex_albedo", 3, mi.Float(self.albedo.astype(np.float32).ravel()))
+        mesh.add_attribute("vertex_roughness", 1, mi.Float(self.roughness.astype(np.float32)))
+        mesh.add_attribute("vertex_metallic", 1, mi.Float(self.metallic.astype(np.float32)))
+        rm = np.stack([self.roughness, self.metallic, np.zeros_like(self.metallic)], -1)
+        mesh.add_attribute("vertex_rm", 3, mi.Float(rm.astype(np.float32).ravel()))
+        return mesh
+
+    def principled(self, anisotropic: float = 0.0) -> dict:
+        mat = self.spec.material
+        return {
+            "type": "principled",
+            "base_color": {"type": "mesh_attribute", "name": "vertex_albedo"},
+            "roughness": {"type": "mesh_attribute", "name": "vertex_roughness"},
+            "metallic": {"type": "mesh_attribute", "name": "vertex_metallic"},
+            "specular": float(mat.specular),
+            "anisotropic": float(anisotropic),
+            "spec_tint": 0.0, "sheen": 0.0, "clearcoat": 0.0, "spec_trans": 0.0,
+        }
+
+    def scene(self, key: str, effects: dict[str, float], focus_distance: float, distance: float,
+              near_light: dict | None):
+        """A scene for *key*, cached: ``base`` (clean physics), ``effect`` (with the scene
+        effects), ``neutral`` (the effect scene with every effect set to zero strength but the
+        same plugins, so it consumes random numbers like ``effect`` and the difference of the
+        two is the effect, not Monte Carlo noise), ``aov_rm`` (roughness/metallic as albedo)."""
+        if key in self._scenes:
+            return self._scenes[key]
+        mi = self.mi
+        sensor: dict = {
+            "type": "perspective", "fov": self.spec.camera.fov_deg, "fov_axis": "x",
+            "near_clip": 0.01 * distance, "far_clip": 10.0 * distance,
+            "film": {"type": "hdrfilm", "width": self.res, "height": self.res, "rfilter": {"type": "box"},
+                     "pixel_format": "rgba"},
+            "sampler": {"type": "independent", "sample_count": self.spp},
+        }
+        integrator: dict = {"type": "path", "max_depth": 2, "hide_emitters": True}
+        bsdf, interior, with_uv = self.principled(), None, False
+        emitters: dict = {"env": {"type": "envmap", "bitmap": mi.Bitmap(self.env), "scale": 1.0}}
+        if key in ("effect", "neutral"):
+            on = key == "effect"
+            if "interreflection" in effects and on:
+                integrator["max_depth"] = 2 + max(1, int(round(effects["interreflection"])))
+            if "defocus" in effects:
+                sensor["type"] = "thinlens"
+                sensor["aperture_radius"] = (0.05 * effects["defocus"] if on else 1e-7) * distance
+                sensor["focus_distance"] = focus_distance
+            if "anisotropy" in effects:
+                bsdf, with_uv = self.principled(min(1.0, effects["anisotropy"]) if on else 0.0), True
+            if "subsurface" in effects and on:
+                mfp = 0.1 * effects["subsurface"] * self.spec.object.scale
+                bsdf = {"type": "roughdielectric", "alpha": 0.15, "int_ior": 1.45, "ext_ior": 1.0}
+                interior = {"type": "homogeneous", "sigma_t": 1.0 / mfp,
+                            "albedo": {"type": "rgb", "value": np.clip(self.albedo.mean(0) ** 0.25, 0, 0.99).tolist()}}
+                integrator = {"type": "volpath", "max_depth": 64, "rr_depth": 16, "hide_emitters": True}
+            if near_light is not None:
+                intensity = near_light["intensity"] if on else [0.0, 0.0, 0.0]
+                emitters["near_light"] = {"type": "point", "position": near_light["position"],
+                                          "intensity": {"type": "rgb", "value": intensity}}
+        elif key == "aov_rm":
+            bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_rm"}}
+        scene_dict = {"type": "scene", "integrator": integrator, "sensor": sensor,
+                      "object": self._mesh(bsdf, interior, with_uv), **emitters}
+        scene = mi.load_dict(scene_dict)
+        self._scenes[key] = (scene, mi.traverse(scene))
+        return self._scenes[key]
+
+    def render(self, scene_and_params, c2w_cv: np.ndarray, seed: int, spp: int | None = None,
+               integrator=None) -> np.ndarray:
+        mi = self.mi
+        scene, params = scene_and_params
+        params["sensor.to_world"] = mi.ScalarTransform4f(c2w_cv @ MI_TO_CV)
+        params.update()
+        img = mi.render(scene, seed=seed, spp=spp or self.spp, integrator=integrator)
+        return np.array(img, dtype=np.float32)
+
+
+def _git_hash() -> str | None:
+    try:
+        here = Path(__file__).resolve().parent
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        return out.stdout.strip() or None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+def _progress(iterable, total: int, desc: str, quiet: bool):
+    if quiet:
+        return iterable
+    from tqdm import tqdm
+
+    return tqdm(iterable, total=total, desc=desc, unit="view", leave=False)
+
+
+# ---------------------------------------------------------------- main entry point
+def synth(
+    scene: str | Path | SceneSpec,
+    out: str | Path,
+    views: int | None = None,
+    res: int | None = None,
+    spp: int | None = None,
+    effects: list[str] | dict[str, float] | None = None,
+    seed: int | None = None,
+    overwrite: bool = False,
+    quiet: bool = False,
+) -> SynthResult:
+    """Render a synthetic multi-view capture of *scene* (a TOML path or a SceneSpec) into *out*.
+
+    ``effects`` is a list like ``["exposure", "noise=0.5"]`` or a dict name -> strength (see
+    :data:`invrender.synth.effects.EFFECTS`). Returns a :class:`SynthResult`.
+    """
+    t_start = time.perf_counter()
+    spec = scene if isinstance(scene, SceneSpec) else load_scene_spec(scene)
+    effects = parse_effects(effects)
+    n_views = int(views or spec.camera.views)
+    res = int(res or spec.camera.resolution)
+    spp = int(spp or spec.render.spp)
+    seed = int(spec.render.seed if seed is None else seed)
+    if n_views < 1 or res < 8 or spp < 1:
+        raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1 (got {n_views}, {res}, {spp})")
+    out = Path(out)
+    if out.exists() and any(out.iterdir()) and not overwrite:
+        raise InvRenderError(f"{out} exists and is not empty; choose another --out or pass --overwrite")
+    timings: dict[str, float] = {}
+    rng = np.random.default_rng(seed)
+
+    # object, world placement, bounding sphere
+    t0 = time.perf_counter()
+    mesh_obj = build_object_mesh(spec.object.type, spec.object.params, spec.object.mesh_resolution)
+    uv = None
+    if "anisotropy" in effects:
+        mesh_obj, uv = spherical_uv_mesh(mesh_obj)
+    M = object_to_world(spec)
+    v_world = mesh_obj.vertices @ M[:3, :3].T + M[:3, 3]
+    n_world = mesh_obj.normals @ _rot_y(spec.object.rotation_y_deg).T
+    mesh_world = ObjectMesh(v_world, mesh_obj.faces, n_world)
+    lo, hi = v_world.min(0), v_world.max(0)
+    center = (lo + hi) / 2
+    radius = float(np.linalg.norm(v_world - center, axis=-1).max()) * BOUNDING_MARGIN
+    scale_mat = np.eye(4)
+    scale_mat[:3, :3] *= radius
+    scale_mat[:3, 3] = center
+    timings["mesh"] = time.perf_counter() - t0
+
+    K, c2w_true, distance = camera_rig(spec, n_views, res, center, radius)
+    c2w_written, pose_info = c2w_true, None
+    if "pose_error" in effects:
+        c2w_written, pose_info = perturb_poses(c2w_true, effects["pose_error"], distance, rng)
+    camera_params = sample_camera_effects(effects, n_views, rng)
+    env = environment_map(spec)
+    near_light = None
+    if "near_light" in effects:
+        d = rng.normal(size=3)
+        d[1] = abs(d[1]) + 0.5
+        d /= np.linalg.norm(d)
+        d_light = 1.6 * radius
+        mean_env = float((env.mean(-1) * pixel_solid_angles(*env.shape[:2])).sum() / (4 * np.pi))
+        irradiance = effects["near_light"] * 0.5 * np.pi * mean_env
+        near_light = {"position": (center + d_light * d).tolist(),
+                      "intensity": [irradiance * d_light**2] * 3}
+
+    tmp_dir = out.parent / f".{out.name}.partial-{os.getpid()}"
+    if tmp_dir.exists():
+        shutil.rmtree(tmp_dir)
+    try:
+        for sub in ["image", "mask", "image_hdr", "gt/albedo", "gt/roughness", "gt/metallic", "gt/normal",
+                    "gt/depth", "gt/effect"]:
+            (tmp_dir / sub).mkdir(parents=True, exist_ok=True)
+
+        t0 = time.perf_counter()
+        renderer = _Renderer(spec, mesh_world, uv, mesh_obj.vertices, env, res, spp)
+        mi = renderer.mi
+        scene_effects = [e for e in effects if EFFECTS[e].kind == "scene" and e != "pose_error"]
+        base = renderer.scene("base", {}, distance, distance, None)
+        effect_scene = renderer.scene("effect", effects, distance, distance, near_light) if scene_effects else None
+        neutral_scene = renderer.scene("neutral", effects, distance, distance, near_light) if scene_effects else None
+        rm_scene = renderer.scene("aov_rm", {}, distance, distance, None)
+        aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal,pos:position",
+                            "inner": {"type": "path", "max_depth": 1, "hide_emitters": True}})
+        aov_rm = mi.load_dict({"type": "aov", "aovs": "rm:albedo",
+                               "inner": {"type": "path", "max_depth": 1, "hide_emitters": True}})
+        timings["scene_load"] = time.perf_counter() - t0
+
+        t0 = time.perf_counter()
+        coverage_total = 0.0
+        for i in _progress(range(n_views), n_views, f"synth {spec.name}", quiet):
+            name = f"{i:04d}"
+            view_seed = seed * 100003 + i
+            rgba = renderer.render(base, c2w_true[i], view_seed)  # [H, W, 4]
+            clean = rgba[..., :3]
+            alpha = rgba[..., 3]
+            mask = alpha >= 0.5
+            coverage_total += float(mask.mean())
+            physical = renderer.render(effect_scene, c2w_true[i], view_seed)[..., :3] if effect_scene else clean
+            photo = apply_camera_effects(physical, i, camera_params)
+            if effect_scene is not None or pose_info is not None:
+                # E[with] - E[without], both at effect_spp with the same seed
+                hi = spec.render.effect_spp
+                with_hi = renderer.render(effect_scene or base, c2w_true[i], view_seed, spp=hi)[..., :3]
+                without_hi = renderer.render(neutral_scene or base, c2w_written[i], view_seed, spp=hi)[..., :3]
+                effect_map = apply_camera_effects(with_hi, i, camera_params) - without_hi
+            else:
+                effect_map = photo - clean
+            write_png(tmp_dir / "image" / f"{name}.png", photo)
+            write_exr(tmp_dir / "image_hdr" / f"{name}.exr", photo)
+            write_mask(tmp_dir / "mask" / f"{name}.png", mask)
+            write_exr(tmp_dir / "gt" / "effect" / f"{name}.exr", effect_map)
+
+            a = renderer.render(base, c2w_true[i], view_seed, spp=spec.render.aov_spp, integrator=aov)
+            cov = a[..., 3:4]
+            inv = np.where(cov > 0, 1.0 / np.maximum(cov, 1e-6), 0.0)
+            albedo, normal, pos = a[..., 4:7] * inv, a[..., 7:10] * inv, a[..., 10:13] * inv
+            normal /= np.maximum(np.linalg.norm(normal, axis=-1, keepdims=True), 1e-8)
+            depth = np.where(cov[..., 0] > 0, (pos - c2w_true[i, :3, 3]) @ c2w_true[i, :3, 2], 0.0)
+            r = renderer.render(rm_scene, c2w_true[i], view_seed, spp=spec.render.aov_spp, integrator=aov_rm)
+            rm = r[..., 4:7] * np.where(r[..., 3:4] > 0, 1.0 / np.maximum(r[..., 3:4], 1e-6), 0.0)
+            write_exr(tmp_dir / "gt" / "albedo" / f"{name}.exr", albedo)
+            write_exr(tmp_dir / "gt" / "roughness" / f"{name}.exr", {"Y": rm[..., 0]})
+            write_exr(tmp_dir / "gt" / "metallic" / f"{name}.exr", {"Y": rm[..., 1]})
+            write_exr(tmp_dir / "gt" / "normal" / f"{name}.exr", normal)
+            write_exr(tmp_dir / "gt" / "depth" / f"{name}.exr", {"Z": depth.astype(np.float32)})
+        timings["render"] = time.perf_counter() - t0
+
+        cams = {}
+        for i in range(n_views):
+            cams[f"world_mat_{i}"] = compose_projection(K, c2w_written[i])
+            cams[f"scale_mat_{i}"] = scale_mat
+        np.savez(tmp_dir / "cameras.npz", **cams)
+        import trimesh
+
+        trimesh.Trimesh(v_world, mesh_obj.faces, vertex_normals=n_world, process=False).export(tmp_dir / "gt" / "mesh.ply")
+        write_exr(tmp_dir / "gt" / "envmap.exr", env)
+        meta = {
+            "scene": spec.to_dict(),
+            "views": n_views, "resolution": res, "spp": spp, "seed": seed,
+            "effects": {name: {"strength": s, "kind": EFFECTS[name].kind, "meaning": EFFECTS[name].meaning}
+                        for name, s in effects.items()},
+            "effect_params": {**camera_params,
+                              **({"pose_error": pose_info} if pose_info else {}),
+                              **({"near_light": near_light} if near_light else {})},
+            "bounding_sphere": {"center": center.tolist(), "radius": radius, "margin": BOUNDING_MARGIN},
+            "object_to_world": M.tolist(),
+            "intrinsics": K.tolist(),
+            "c2w_true": c2w_true.tolist(),
+            "c2w_written": np.asarray(c2w_written).tolist(),
+            "camera_convention": "OpenCV: x right, y down, z forward; K pixel centres at integer coordinates",
+            "envmap_convention": "Mitsuba envmap, +y up: u = atan2(x, -z) / 2pi, v = acos(y) / pi",
+            "mask_coverage_mean": coverage_total / n_views,
+            "versions": {"mitsuba": mi.__version__, "variant": mi.variant(), "git": _git_hash()},
+        }
+        (tmp_dir / "gt" / "scene.json").write_text(json.dumps(meta, indent=1))
+        if out.exists():
+            shutil.rmtree(out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(tmp_dir, out)
+    finally:
+        if tmp_dir.exists():
+            shutil.rmtree(tmp_dir, ignore_errors=True)
+    return SynthResult(out, n_views, res, effects, time.perf_counter() - t_start, timings)

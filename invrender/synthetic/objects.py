@@ -1,0 +1,257 @@
+"""Procedural objects for synthetic captures: analytic SDFs meshed by marching cubes, and
+spatially varying material fields. Pure numpy/scipy/scikit-image/trimesh.
+
+Objects are defined in an *object frame* where they fit inside the unit sphere (``+y`` up);
+the scene places them in the world with a uniform scale and a translation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from typing import Callable
+
+import numpy as np
+
+from ..errors import SceneSpecError
+
+SDF = Callable[[np.ndarray], np.ndarray]  # points [N, 3] -> signed distance [N]
+
+
+# ---------------------------------------------------------------- SDF primitives and CSG
+def sd_sphere(p: np.ndarray, center, radius: float) -> np.ndarray:
+    return np.linalg.norm(p - np.asarray(center), axis=-1) - radius
+
+
+def sd_round_box(p: np.ndarray, center, half_size, rounding: float) -> np.ndarray:
+    q = np.abs(p - np.asarray(center)) - (np.asarray(half_size) - rounding)
+    outside = np.linalg.norm(np.maximum(q, 0.0), axis=-1)
+    inside = np.minimum(np.max(q, axis=-1), 0.0)
+    return outside + inside - rounding
+
+
+def sd_capped_cylinder_y(p: np.ndarray, center, radius: float, half_height: float) -> np.ndarray:
+    q = p - np.asarray(center)
+    d = np.stack([np.linalg.norm(q[:, [0, 2]], axis=-1) - radius, np.abs(q[:, 1]) - half_height], -1)
+    return np.minimum(np.max(d, axis=-1), 0.0) + np.linalg.norm(np.maximum(d, 0.0), axis=-1)
+
+
+def sd_torus_y(p: np.ndarray, center, major: float, minor: float) -> np.ndarray:
+    q = p - np.asarray(center)
+    r = np.linalg.norm(q[:, [0, 2]], axis=-1) - major
+    return np.sqrt(r**2 + q[:, 1] ** 2) - minor
+
+
+def smooth_union(a: np.ndarray, b: np.ndarray, k: float) -> np.ndarray:
+    """Polynomial smooth minimum (Quilez); k = blend radius."""
+    if k <= 0:
+        return np.minimum(a, b)
+    h = np.clip(0.5 + 0.5 * (b - a) / k, 0.0, 1.0)
+    return b * (1 - h) + a * h - k * h * (1 - h)
+
+
+def subtract(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.maximum(a, -b)
+
+
+# ---------------------------------------------------------------- the built-in objects
+def torus_knot_sdf(p_turns: int = 2, q_turns: int = 3, tube_radius: float = 0.13, samples: int = 6000) -> SDF:
+    """(p, q) torus knot tube. Distance to the curve from a dense KD-tree of curve samples
+    (spacing ~3e-3: error on the SDF below 1e-5 near the surface)."""
+    from scipy.spatial import cKDTree
+
+    t = np.linspace(0.0, 2.0 * np.pi, samples, endpoint=False)
+    r = np.cos(q_turns * t) + 2.0
+    curve = np.stack([r * np.cos(p_turns * t), -np.sin(q_turns * t), r * np.sin(p_turns * t)], -1)
+    curve *= (1.0 - tube_radius) / 3.0  # fit the tube inside the unit sphere
+    tree = cKDTree(curve)
+
+    def sdf(x: np.ndarray) -> np.ndarray:
+        d, _ = tree.query(x, k=1, distance_upper_bound=0.5, workers=-1)
+        return np.where(np.isfinite(d), d, 0.5) - tube_radius
+
+    return sdf
+
+
+def bowl_sphere_sdf(shell_radius: float = 0.9, thickness: float = 0.07, rim_height: float = 0.25,
+                    ball_radius: float = 0.42) -> SDF:
+    """An open hemispherical bowl holding a ball: a concavity that shows interreflection."""
+
+    def sdf(x: np.ndarray) -> np.ndarray:
+        shell = np.abs(np.linalg.norm(x, axis=-1) - shell_radius) - thickness / 2
+        bowl = np.maximum(shell, x[:, 1] - rim_height)  # cut the top open
+        inner = shell_radius - thickness / 2
+        ball = sd_sphere(x, [0.0, -(inner - ball_radius) + 0.02, 0.0], ball_radius)
+        return smooth_union(bowl, ball, 0.03)
+
+    return sdf
+
+
+def csg_statue_sdf() -> SDF:
+    """A small CSG statue: rounded pedestal, column with a ring, a head with a carved notch."""
+
+    def sdf(x_obj: np.ndarray) -> np.ndarray:
+        x = x_obj / 0.88  # designed ~1.1 tall; scaled to fit the unit sphere
+        base = sd_round_box(x, [0.0, -0.72, 0.0], [0.52, 0.14, 0.52], 0.05)
+        column = sd_capped_cylinder_y(x, [0.0, -0.2, 0.0], 0.2, 0.42)
+        ring = sd_torus_y(x, [0.0, -0.05, 0.0], 0.22, 0.06)
+        head = sd_sphere(x, [0.0, 0.45, 0.0], 0.36)
+        notch = sd_round_box(x, [0.0, 0.52, 0.36], [0.4, 0.08, 0.16], 0.03)
+        body = smooth_union(smooth_union(base, column, 0.08), ring, 0.04)
+        return 0.88 * smooth_union(body, subtract(head, notch), 0.1)
+
+    return sdf
+
+
+OBJECTS: dict[str, Callable[..., SDF]] = {
+    "torus_knot": torus_knot_sdf,
+    "bowl_sphere": bowl_sphere_sdf,
+    "csg_statue": csg_statue_sdf,
+}
+
+
+def make_sdf(kind: str, params: dict) -> SDF:
+    if kind not in OBJECTS:
+        raise SceneSpecError(f"unknown object type {kind!r}; choose one of {', '.join(OBJECTS)}")
+    try:
+        return OBJECTS[kind](**params)
+    except TypeError as e:
+        raise SceneSpecError(f"bad parameters for object {kind!r}: {e}") from None
+
+
+# ---------------------------------------------------------------- meshing
+@dataclass
+class ObjectMesh:
+    """A triangle mesh in the object frame."""
+
+    vertices: np.ndarray  # [V, 3] float64
+    faces: np.ndarray  # [F, 3] int64
+    normals: np.ndarray  # [V, 3] unit, outward (SDF gradient)
+
+
+def sdf_gradient(sdf: SDF, p: np.ndarray, eps: float = 1e-4) -> np.ndarray:
+    """Central-difference gradient of *sdf* at points ``[N, 3]``."""
+    g = np.zeros_like(p)
+    for i in range(3):
+        e = np.zeros(3)
+        e[i] = eps
+        g[:, i] = (sdf(p + e) - sdf(p - e)) / (2 * eps)
+    return g
+
+
+def sample_sdf_grid(sdf: SDF, resolution: int, bound: float, chunk: int = 1 << 20) -> np.ndarray:
+    """SDF values on a ``resolution^3`` grid over ``[-bound, bound]^3``, ``[R, R, R]`` float32.
+
+    Coarse to fine: a grid 4x coarser is evaluated first; fine samples far from the surface
+    (coarse |f| larger than the distance to the nearest coarse sample plus a fine cell) only
+    need the right sign, which the coarse value gives since an SDF is 1-Lipschitz. Only the
+    narrow band around the surface is evaluated at full resolution."""
+    axis = np.linspace(-bound, bound, resolution)
+    h = axis[1] - axis[0]
+    rc = max(8, resolution // 4)
+    axis_c = np.linspace(-bound, bound, rc)
+    hc = axis_c[1] - axis_c[0]
+    grid_c = np.stack(np.meshgrid(axis_c, axis_c, axis_c, indexing="ij"), -1).reshape(-1, 3)
+    coarse = sdf(grid_c).reshape(rc, rc, rc)
+    nearest = np.clip(np.rint((axis + bound) / hc).astype(np.int64), 0, rc - 1)
+    values = coarse[np.ix_(nearest, nearest, nearest)].astype(np.float32)
+    band = np.abs(values) <= (np.sqrt(3) * hc / 2 + 2 * h)
+    idx = np.flatnonzero(band)
+    for s in range(0, len(idx), chunk):
+        ii = np.unravel_index(idx[s : s + chunk], band.shape)
+        pts = np.stack([axis[ii[0]], axis[ii[1]], axis[ii[2]]], -1)
+        values[ii] = sdf(pts)
+    return values
+
+
+def mesh_sdf(sdf: SDF, resolution: int, bound: float = 1.05) -> ObjectMesh:
+    """Marching cubes of the zero level set of *sdf* on a ``resolution^3`` grid over
+    ``[-bound, bound]^3``, vertex normals from the SDF gradient."""
+    from skimage.measure import marching_cubes
+
+    values = sample_sdf_grid(sdf, resolution, bound)
+    axis = np.linspace(-bound, bound, resolution)
+    if values.min() >= 0 or values.max() <= 0:
+        raise SceneSpecError("the object's SDF has no zero crossing inside the unit cube")
+    spacing = (axis[1] - axis[0],) * 3
+    verts, faces, _, _ = marching_cubes(values, level=0.0, spacing=spacing, allow_degenerate=False)
+    verts = verts - bound
+    faces = faces.astype(np.int64)  # skimage's winding: counter-clockwise seen from outside (f > 0)
+    n = sdf_gradient(sdf, verts)
+    n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+    return ObjectMesh(verts.astype(np.float64), faces, n)
+
+
+@lru_cache(maxsize=8)
+def _cached_mesh(kind: str, params_key: tuple, resolution: int) -> ObjectMesh:
+    return mesh_sdf(make_sdf(kind, dict(params_key)), resolution)
+
+
+def build_object_mesh(kind: str, params: dict, resolution: int) -> ObjectMesh:
+    """Mesh of a built-in object (cached per process: tests synthesise the same object often)."""
+    key = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in params.items()))
+    return _cached_mesh(kind, key, resolution)
+
+
+def spherical_uv_mesh(mesh: ObjectMesh) -> tuple[ObjectMesh, np.ndarray]:
+    """UVs from azimuth around +y and polar angle, with vertices split along the seam so no
+    triangle wraps around; returns (mesh with duplicated seam vertices, uv ``[V', 2]``).
+    Gives a tangent (dp/du) along the azimuth: circular "brushing" around the vertical axis."""
+    v = mesh.vertices
+    u = (np.arctan2(v[:, 0], -v[:, 2]) / (2 * np.pi)) % 1.0
+    r = np.maximum(np.linalg.norm(v, axis=-1), 1e-9)
+    w = np.arccos(np.clip(v[:, 1] / r, -1, 1)) / np.pi
+    faces = mesh.faces.copy()
+    fu = u[faces]
+    wraps = (fu.max(axis=1) - fu.min(axis=1)) > 0.5
+    verts, normals, uv = [v], [mesh.normals], [np.stack([u, w], -1)]
+    if np.any(wraps):
+        sub = faces[wraps]
+        low = u[sub] < 0.5
+        idx = np.unique(sub[low])
+        remap = np.full(len(v), -1, np.int64)
+        remap[idx] = len(v) + np.arange(len(idx))
+        verts.append(v[idx])
+        normals.append(mesh.normals[idx])
+        uv.append(np.stack([u[idx] + 1.0, w[idx]], -1))
+        sub = np.where(low, remap[sub], sub)
+        faces[wraps] = sub
+    out = ObjectMesh(np.concatenate(verts), faces, np.concatenate(normals))
+    return out, np.concatenate(uv).astype(np.float64)
+
+
+# ---------------------------------------------------------------- material fields
+def pattern_field(p: np.ndarray, pattern: dict) -> np.ndarray:
+    """Scalar field in [0, 1] at object-frame points ``[N, 3]`` from a pattern spec:
+    ``{"type": "stripes", "axis": [0,1,0], "frequency": 3}``, ``{"type": "checker", "frequency": 2,
+    "softness": 0.15}``, ``{"type": "waves", "frequency": 2, "seed": 1}`` or ``{"type": "constant"}``."""
+    kind = pattern.get("type", "constant")
+    f = float(pattern.get("frequency", 2.0))
+    if kind == "constant":
+        return np.zeros(len(p))
+    if kind == "stripes":
+        a = np.asarray(pattern.get("axis", [0.0, 1.0, 0.0]), np.float64)
+        a = a / np.linalg.norm(a)
+        return 0.5 + 0.5 * np.sin(2 * np.pi * f * (p @ a))
+    if kind == "checker":
+        s = float(pattern.get("softness", 0.15))
+        c = np.prod(np.sin(np.pi * f * p + 0.3), axis=-1)
+        return 0.5 + 0.5 * np.tanh(c / s)
+    if kind == "waves":
+        rng = np.random.default_rng(int(pattern.get("seed", 0)))
+        dirs = rng.normal(size=(4, 3))
+        dirs /= np.linalg.norm(dirs, axis=-1, keepdims=True)
+        phases = rng.uniform(0, 2 * np.pi, 4)
+        val = np.mean(np.sin(2 * np.pi * f * (p @ dirs.T) + phases), axis=-1)
+        return np.clip(0.5 + 0.9 * val, 0.0, 1.0)
+    raise SceneSpecError(f"unknown pattern type {kind!r}; choose constant, stripes, checker or waves")
+
+
+def material_at(p_obj: np.ndarray, material) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(albedo ``[N, 3]``, roughness ``[N]``, metallic ``[N]``) of a MaterialSpec at object points."""
+    t_a = pattern_field(p_obj, material.albedo_pattern)[:, None]
+    albedo = (1 - t_a) * np.asarray(material.albedo_a) + t_a * np.asarray(material.albedo_b)
+    t_r = pattern_field(p_obj, material.roughness_pattern)
+    roughness = (1 - t_r) * material.roughness_a + t_r * material.roughness_b
+    metallic = np.full(len(p_obj), float(material.metallic))
+    return albedo, roughness, metallic

@@ -1,0 +1,164 @@
+"""Scene descriptions for synthetic captures (``scenes/*.toml``) as dataclasses.
+
+A TOML file has the tables ``[object]``, ``[material]``, ``[light]``, ``[camera]`` and
+``[render]``; every key is a field below (unknown keys are errors, missing ones take the
+defaults shown). ``load_scene_spec`` reads and validates one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from ..errors import SceneSpecError
+
+
+@dataclass
+class ObjectSpec:
+    type: str = "torus_knot"
+    """Built-in object: ``torus_knot``, ``bowl_sphere`` or ``csg_statue``."""
+    params: dict = field(default_factory=dict)
+    """Keyword arguments of the object's SDF constructor (see ``synth/objects.py``)."""
+    mesh_resolution: int = 160
+    """Marching-cubes grid size over the object's unit cube."""
+    scale: float = 1.7
+    """World units per object-frame unit (the object frame fits in the unit sphere)."""
+    center: list[float] = field(default_factory=lambda: [0.3, -0.2, 0.5])
+    """World position of the object-frame origin (off-centre on purpose: loaders must normalise)."""
+    rotation_y_deg: float = 0.0
+    """Rotation of the object about the world +y axis, degrees."""
+
+
+@dataclass
+class MaterialSpec:
+    albedo_a: list[float] = field(default_factory=lambda: [0.75, 0.25, 0.12])
+    """Linear RGB base colour at pattern value 0."""
+    albedo_b: list[float] = field(default_factory=lambda: [0.15, 0.35, 0.7])
+    """Linear RGB base colour at pattern value 1."""
+    albedo_pattern: dict = field(default_factory=lambda: {"type": "stripes", "frequency": 2.0})
+    """Pattern mixing the two albedos (``constant``, ``stripes``, ``checker``, ``waves``)."""
+    roughness_a: float = 0.25
+    """GGX roughness (Disney's, alpha = roughness^2) at pattern value 0."""
+    roughness_b: float = 0.6
+    """GGX roughness at pattern value 1."""
+    roughness_pattern: dict = field(default_factory=lambda: {"type": "checker", "frequency": 1.5})
+    """Pattern mixing the two roughness values."""
+    metallic: float = 0.0
+    """Metallic weight of the principled BSDF (constant over the object)."""
+    specular: float = 0.5
+    """Principled ``specular`` (0.5 = dielectric F0 of 0.04)."""
+
+
+@dataclass
+class LightSpec:
+    type: str = "sg_mixture"
+    """``sg_mixture`` (a few spherical Gaussians + ambient) or ``sun_sky``."""
+    width: int = 512
+    """Equirect map width (height is width / 2)."""
+    intensity: float = 1.0
+    """Global multiplier of the map."""
+    seed: int = 0
+    """Seed of the random lobes (``sg_mixture``)."""
+    lobes: int = 6
+    """Number of SG lobes (``sg_mixture``)."""
+    ambient: list[float] = field(default_factory=lambda: [0.08, 0.09, 0.1])
+    """Constant RGB radiance added everywhere (``sg_mixture``)."""
+    sun_elevation_deg: float = 40.0
+    """Sun elevation above the horizon (``sun_sky``)."""
+    sun_azimuth_deg: float = 30.0
+    """Sun azimuth about +y (``sun_sky``)."""
+    sun_radiance: float = 60.0
+    """Peak radiance of the sun lobe (``sun_sky``)."""
+    sun_sharpness: float = 1500.0
+    """SG sharpness of the sun lobe (``sun_sky``); 1500 is about 1.5 degrees wide."""
+
+
+@dataclass
+class CameraSpec:
+    views: int = 32
+    """Number of views."""
+    resolution: int = 128
+    """Image width and height in pixels."""
+    fov_deg: float = 40.0
+    """Horizontal field of view."""
+    distance_factor: float = 1.05
+    """Camera distance = factor x the distance at which the bounding sphere fills the view."""
+    elevation_min_deg: float = -15.0
+    """Lowest camera elevation (cameras spiral over a band of the view sphere)."""
+    elevation_max_deg: float = 65.0
+    """Highest camera elevation."""
+
+
+@dataclass
+class RenderSpec:
+    spp: int = 64
+    """Samples per pixel of the photos."""
+    effect_spp: int = 256
+    """Samples per pixel of the two renders whose difference is ``gt/effect`` for scene effects
+    (lower Monte Carlo noise than the photos, so the map shows the effect, not the noise)."""
+    aov_spp: int = 16
+    """Samples per pixel of the ground-truth AOVs (albedo, roughness, normal, depth)."""
+    seed: int = 0
+    """Base seed (view i renders with seed + i; effect parameters derive from it too)."""
+
+
+@dataclass
+class SceneSpec:
+    name: str = "scene"
+    """Scene name (defaults to the TOML file's stem)."""
+    description: str = ""
+    """One line describing the scene."""
+    object: ObjectSpec = field(default_factory=ObjectSpec)
+    material: MaterialSpec = field(default_factory=MaterialSpec)
+    light: LightSpec = field(default_factory=LightSpec)
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    render: RenderSpec = field(default_factory=RenderSpec)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+
+def _build(cls, data: dict, where: str):
+    names = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - set(names))
+    if unknown:
+        raise SceneSpecError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(names)}")
+    kwargs = {}
+    for k, v in data.items():
+        default = getattr(cls(), k)
+        if isinstance(default, (int, float)) and not isinstance(default, bool):
+            if not isinstance(v, (int, float)) or isinstance(v, bool):
+                raise SceneSpecError(f"{where}.{k}: expected a number, got {v!r}")
+            v = type(default)(v) if isinstance(default, float) else v
+        kwargs[k] = v
+    return cls(**kwargs)
+
+
+def scene_spec_from_dict(data: dict, name: str = "scene", where: str = "scene") -> SceneSpec:
+    data = dict(data)
+    tables = {"object": ObjectSpec, "material": MaterialSpec, "light": LightSpec,
+              "camera": CameraSpec, "render": RenderSpec}
+    kwargs: dict[str, Any] = {"name": data.pop("name", name), "description": data.pop("description", "")}
+    for key, cls in tables.items():
+        kwargs[key] = _build(cls, data.pop(key, {}), f"{where} [{key}]")
+    if data:
+        raise SceneSpecError(f"{where}: unknown table(s) {sorted(data)}; valid: {sorted(tables)}")
+    spec = SceneSpec(**kwargs)
+    if spec.camera.views < 1 or spec.camera.resolution < 8:
+        raise SceneSpecError(f"{where} [camera]: need views >= 1 and resolution >= 8")
+    return spec
+
+
+def load_scene_spec(path: str | Path) -> SceneSpec:
+    """Read a scene TOML file (see module docstring)."""
+    path = Path(path)
+    if not path.exists():
+        raise SceneSpecError(f"{path}: scene file not found (built-in scenes are in scenes/*.toml)")
+    try:
+        data = tomllib.loads(path.read_text())
+    except tomllib.TOMLDecodeError as e:
+        raise SceneSpecError(f"{path}: invalid TOML ({e})") from None
+    return scene_spec_from_dict(data, name=path.stem, where=str(path))

@@ -1,0 +1,111 @@
+"""Synthetic captures: layout, ground truth and the camera convention, checked geometrically."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.ndimage import binary_dilation
+
+from invrender.data.image_io import read_exr, read_exr_channels
+
+
+def test_layout_and_ground_truth(knot_capture):
+    d = knot_capture
+    for sub in ["image", "mask", "image_hdr", "gt/albedo", "gt/roughness", "gt/metallic", "gt/normal",
+                "gt/depth", "gt/effect"]:
+        files = sorted((d / sub).iterdir())
+        assert [f.stem for f in files] == [f"{i:04d}" for i in range(8)], sub
+    cams = np.load(d / "cameras.npz")
+    assert sorted(cams.files) == sorted([f"world_mat_{i}" for i in range(8)] + [f"scale_mat_{i}" for i in range(8)])
+    meta = json.loads((d / "gt" / "scene.json").read_text())
+    assert meta["views"] == 8 and meta["resolution"] == 32 and meta["effects"] == {}
+    assert (d / "gt" / "envmap.exr").exists() and (d / "gt" / "mesh.ply").exists()
+    # no temporary directory left behind
+    assert not [p for p in d.parent.iterdir() if p.name.startswith(".")]
+
+    # ground-truth maps are consistent with the mask and physically ranged
+    from invrender.data.image_io import read_mask
+
+    mask, _ = read_mask(d / "mask" / "0000.png")
+    albedo = read_exr(d / "gt" / "albedo" / "0000.exr")
+    rough = read_exr_channels(d / "gt" / "roughness" / "0000.exr")["Y"]
+    normal = read_exr(d / "gt" / "normal" / "0000.exr")
+    depth = read_exr_channels(d / "gt" / "depth" / "0000.exr")["Z"]
+    spec = meta["scene"]["material"]
+    lo = np.minimum(spec["albedo_a"], spec["albedo_b"]) - 1e-3
+    hi = np.maximum(spec["albedo_a"], spec["albedo_b"]) + 1e-3
+    assert np.all((albedo[mask] >= lo) & (albedo[mask] <= hi))
+    assert np.all((rough[mask] >= spec["roughness_a"] - 1e-3) & (rough[mask] <= spec["roughness_b"] + 1e-3))
+    assert np.allclose(np.linalg.norm(normal[mask], axis=-1), 1.0, atol=1e-3)
+    # depth lies within the bounding sphere's depth range
+    c2w = np.array(meta["c2w_true"][0])
+    bc, br = np.array(meta["bounding_sphere"]["center"]), meta["bounding_sphere"]["radius"]
+    zc = (bc - c2w[:3, 3]) @ c2w[:3, 2]
+    assert np.all((depth[mask] > zc - br) & (depth[mask] < zc + br))
+    # normals face the camera
+    view_dir = c2w[:3, 2]
+    assert np.mean(normal[mask] @ view_dir < 0.05) > 0.98
+
+
+def test_mesh_projects_inside_masks(knot_capture):
+    """GT mesh vertices (world) projected through the *loaded* cameras land inside the masks.
+
+    Vertices on the silhouette sit on pixels of about half coverage, so "inside" allows one
+    pixel (the mask dilated once); a half-pixel convention error would still show as a drop in
+    the strict count relative to half-pixel shifted projections, which is checked too."""
+    from invrender import load_dataset
+
+    vs = load_dataset(knot_capture)
+    mesh = trimesh.load(knot_capture / "gt" / "mesh.ply", process=False)
+    p_norm = vs.to_normalized(np.asarray(mesh.vertices))
+    assert np.linalg.norm(p_norm, axis=-1).max() < 1.0  # object inside the unit sphere
+    h, w = vs.resolution
+    for v in range(vs.n_views):
+        uv, z = vs.project(p_norm, v)
+        assert np.all(z > 0)
+        col, row = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        assert np.all((col >= 0) & (col < w) & (row >= 0) & (row < h))
+        loose = binary_dilation(vs.masks[v])[row, col].mean()
+        assert loose >= 0.99, f"view {v}: only {loose:.3f} of vertices inside the mask"
+        strict = vs.masks[v][row, col].mean()
+        for du, dv in [(0.5, 0), (-0.5, 0), (0, 0.5), (0, -0.5)]:
+            c2 = np.clip(np.rint(uv[:, 0] + du).astype(int), 0, w - 1)
+            r2 = np.clip(np.rint(uv[:, 1] + dv).astype(int), 0, h - 1)
+            assert strict >= vs.masks[v][r2, c2].mean() - 0.01
+
+
+def test_same_seed_same_capture(tmp_path, knot_capture):
+    from conftest import TINY, tiny_spec
+
+    from invrender import synth
+
+    out = tmp_path / "again"
+    synth(tiny_spec("knot"), out, quiet=True, **TINY)
+    a = read_exr(knot_capture / "image_hdr" / "0003.exr")
+    b = read_exr(out / "image_hdr" / "0003.exr")
+    assert np.array_equal(a, b)
+
+
+def test_refuses_to_overwrite(knot_capture):
+    from conftest import TINY, tiny_spec
+
+    from invrender import synth
+    from invrender.errors import InvRenderError
+
+    with pytest.raises(InvRenderError, match="exists and is not empty"):
+        synth(tiny_spec("knot"), knot_capture, quiet=True, **TINY)
+
+
+@pytest.mark.parametrize("scene", ["bowl", "statue"])
+def test_other_scenes_render(scene, effect_capture):
+    d = effect_capture(scene, None)
+    img = read_exr(d / "image_hdr" / "0000.exr")
+    from invrender.data.image_io import read_mask
+
+    mask, _ = read_mask(d / "mask" / "0000.png")
+    assert 0.05 < mask.mean() < 0.9
+    assert np.isfinite(img).all() and img[mask].mean() > 0.02
+    assert img[~binary_dilation(mask)].max() == 0.0  # black background (emitters hidden)
