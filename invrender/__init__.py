@@ -14,6 +14,12 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
+from .variant import prepare_llvm_quietly as _prepare_llvm_quietly
+
+# Point Dr.Jit at a usable libLLVM now, so that even a later plain `import drjit` by the user
+# does not pick up a crashing libLLVM 14/15 (this imports neither drjit nor mitsuba).
+_prepare_llvm_quietly()
+
 def synth(scene, out, **kwargs):
     """Render a synthetic capture; see :func:`invrender.synthetic.capture.synth`."""
     from .synthetic.capture import synth as _synth

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import sys
+import warnings
 from pathlib import Path
 from typing import List, Optional
 
@@ -92,17 +93,26 @@ def inspect(
     """Load and validate a dataset and print a summary; exit 0 only when it is usable."""
     from .data import format_summary, load_dataset, summarize
 
-    vs = load_dataset(dataset, images=images)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # the summary lists the loader's warnings
+        vs = load_dataset(dataset, images=images)
     summary = summarize(vs)
     print(json.dumps(summary, indent=1, default=str) if as_json else format_summary(summary))
     if not summary["usable"]:
         raise typer.Exit(1)
 
 
+def _show_warning(message, category, filename, lineno, file=None, line=None):
+    print(f"invrender: warning: {message}", file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2."""
+    warnings.showwarning = _show_warning
     try:
-        app(args=argv, standalone_mode=False)
+        rv = app(args=argv, standalone_mode=False)
+        if isinstance(rv, int):  # click returns typer.Exit's code in non-standalone mode
+            return rv
     except InvRenderError as e:
         print(f"invrender: error: {e}", file=sys.stderr)
         return 2

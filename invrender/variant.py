@@ -26,7 +26,7 @@ from pathlib import Path
 from .errors import EnvironmentSetupError
 
 MIN_LLVM_MAJOR = 16
-_LIB_RE = re.compile(r"libLLVM(?:-(\d+)(?:\.\d+)*)?\.so(?:\.(\d+))?")
+_LIB_RE = re.compile(r"libLLVM(?:-(\d+)(?:\.\d+)*)?\.so(?:\.(\d+)(?:\.\d+)*)?")
 
 INSTALL_HINT = (
     "install one of: `pip install 'invrender[llvm]'` (PyPI karellen-llvm-core), "
@@ -155,6 +155,15 @@ def _prepare_llvm() -> LLVMLibrary | None:
             os.environ["DRJIT_LIBLLVM_PATH"] = "/nonexistent/libLLVM-invrender-none.so"
         _STATE["llvm"] = lib
     return _STATE["llvm"]  # type: ignore[return-value]
+
+
+def prepare_llvm_quietly() -> None:
+    """Like the first step of :func:`set_variant` (set ``DRJIT_LIBLLVM_PATH``) but never
+    raises: a bad setting is reported when a variant is actually set."""
+    try:
+        _prepare_llvm()
+    except EnvironmentSetupError:
+        pass
 
 
 def available_backends() -> dict[str, bool]:

@@ -4,7 +4,6 @@ IDR, NeRF-synthetic and LLFF layouts. Used by tests/test_data_*.py."""
 from __future__ import annotations
 
 import json
-import sys
 from dataclasses import dataclass
 from pathlib import Path
 

@@ -12,6 +12,7 @@ import os
 import tempfile
 import warnings
 from contextlib import contextmanager
+from functools import lru_cache
 from pathlib import Path
 from typing import Iterator, Mapping
 
@@ -36,6 +37,17 @@ def srgb_to_linear(x: np.ndarray) -> np.ndarray:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
         return np.asarray(colour.cctf_decoding(np.asarray(x, np.float64), function="sRGB"), np.float32)
+
+
+@lru_cache(maxsize=1)
+def _srgb_lut_u8() -> np.ndarray:
+    """Linear value of each 8-bit sRGB code, ``[256]`` (colour-science's EOTF)."""
+    return srgb_to_linear(np.arange(256) / 255.0)
+
+
+def srgb_u8_to_linear(codes: np.ndarray) -> np.ndarray:
+    """8-bit sRGB codes (integers 0..255, any dtype) -> linear float32, by table lookup."""
+    return _srgb_lut_u8()[np.asarray(codes, np.int64)]
 
 
 def linear_to_srgb(x: np.ndarray) -> np.ndarray:
@@ -195,4 +207,7 @@ def read_image_linear(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray |
         arr = arr[..., :-1]
     if arr.shape[2] == 1:
         arr = np.repeat(arr, 3, axis=2)
+    codes = np.rint(arr * 255.0)
+    if np.array_equal(codes / 255.0, arr.astype(np.float64)):  # 8-bit data: exact table lookup
+        return srgb_u8_to_linear(codes), alpha
     return srgb_to_linear(arr), alpha

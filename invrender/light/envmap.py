@@ -1,8 +1,10 @@
 """Equirectangular environment maps in Mitsuba's ``envmap`` convention, and procedural HDR maps.
 
 Mitsuba's ``envmap`` looks a world direction ``d = (x, y, z)`` (``+y`` up, identity
-``to_world``) up at ``u = atan2(x, -z) / 2pi`` (wrapped to [0, 1)), ``v = acos(y) / pi``;
-pixel ``(row, col)`` of an ``[H, W, 3]`` map has its centre at ``((col + .5)/W, (row + .5)/H)``.
+``to_world``) up at ``u = atan2(x, -z) / 2pi`` (wrapped to [0, 1)), ``v = acos(y) / pi`` and
+interpolates bilinearly with pixel ``(row, col)`` of an ``[H, W, 3]`` map centred at
+``u = (col + .5) / W`` but ``v = row / (H - 1)``: the first and last rows sit *on* the poles
+(measured on Mitsuba 3.9.1, ``tests/test_envmap.py``).
 :func:`equirect_directions` is the inverse map, so a map made by evaluating a function of
 direction at those directions is what Mitsuba shows in that direction
 (``tests/test_envmap.py`` checks it against a render).
@@ -17,7 +19,7 @@ import numpy as np
 
 def equirect_directions(height: int, width: int) -> np.ndarray:
     """Unit world directions at the pixel centres of an equirect map, ``[H, W, 3]``."""
-    v = (np.arange(height) + 0.5) / height
+    v = np.arange(height) / (height - 1)
     u = (np.arange(width) + 0.5) / width
     theta = v[:, None] * np.pi  # from +y
     phi = u[None, :] * 2.0 * np.pi
@@ -38,9 +40,10 @@ def direction_to_uv(d: np.ndarray) -> np.ndarray:
 
 
 def pixel_solid_angles(height: int, width: int) -> np.ndarray:
-    """Solid angle of each equirect pixel, ``[H, W]`` (sums to 4pi)."""
-    theta0 = np.arange(height) / height * np.pi
-    theta1 = (np.arange(height) + 1) / height * np.pi
+    """Solid angle of each equirect pixel, ``[H, W]`` (sums to 4pi); row i spans polar angles
+    (i -+ 1/2) pi / (H - 1), clipped at the poles."""
+    theta0 = np.clip((np.arange(height) - 0.5) / (height - 1), 0, 1) * np.pi
+    theta1 = np.clip((np.arange(height) + 0.5) / (height - 1), 0, 1) * np.pi
     band = (np.cos(theta0) - np.cos(theta1)) * (2.0 * np.pi / width)
     return np.repeat(band[:, None], width, axis=1)
 
