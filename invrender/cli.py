@@ -122,7 +122,10 @@ def main(argv: list[str] | None = None) -> int:
         print("invrender: interrupted", file=sys.stderr)
         return 130
     except Exception as e:  # click usage errors and the like
-        import click
+        try:
+            import click
+        except ImportError:  # typer >= 0.26 vendors click as typer._click
+            from typer import _click as click
 
         if isinstance(e, click.exceptions.ClickException):
             e.show()

@@ -119,6 +119,8 @@ def find_libllvm(
     """Locate a libLLVM usable by Dr.Jit, or ``None``. Arguments exist for testing."""
     environ = os.environ if environ is None else environ
     env_path = environ.get("DRJIT_LIBLLVM_PATH")
+    if env_path == _NO_LLVM:  # our own "none found" marker, inherited from a parent process
+        env_path = None
     if env_path:
         p = Path(env_path)
         if not p.exists():
@@ -138,6 +140,7 @@ def find_libllvm(
 
 
 _STATE: dict[str, object] = {}
+_NO_LLVM = "/nonexistent/libLLVM-invrender-none.so"
 
 
 def _prepare_llvm() -> LLVMLibrary | None:
@@ -152,7 +155,7 @@ def _prepare_llvm() -> LLVMLibrary | None:
             os.environ["DRJIT_LIBLLVM_PATH"] = str(lib.path)
         else:
             # Keep Dr.Jit from loading a crashing libLLVM 14/15 on its own.
-            os.environ["DRJIT_LIBLLVM_PATH"] = "/nonexistent/libLLVM-invrender-none.so"
+            os.environ["DRJIT_LIBLLVM_PATH"] = _NO_LLVM
         _STATE["llvm"] = lib
     return _STATE["llvm"]  # type: ignore[return-value]
 
@@ -184,7 +187,7 @@ def set_variant(variant: str | None = None):
     device and ``llvm_ad_rgb`` otherwise. Raises :class:`EnvironmentSetupError` with an
     install hint when no backend can run.
     """
-    variant = variant or os.environ.get("INVRENDER_VARIANT") or _STATE.get("variant")  # type: ignore[assignment]
+    variant = variant or _STATE.get("variant") or os.environ.get("INVRENDER_VARIANT")  # type: ignore[assignment]
     lib = _prepare_llvm()
     import mitsuba as mi
 
@@ -214,3 +217,18 @@ def set_variant(variant: str | None = None):
 def llvm_library() -> LLVMLibrary | None:
     """The libLLVM chosen for this process (``None`` if none)."""
     return _prepare_llvm()
+
+
+def jit():
+    """The Dr.Jit array namespace of the current variant (``drjit.llvm.ad`` or
+    ``drjit.cuda.ad``); sets the default variant first if none is set. Pure-Dr.Jit modules
+    (geometry, appearance, light) take their array types from here, so they run on whichever
+    backend Mitsuba uses, without knowing any Mitsuba plugin."""
+    if "variant" not in _STATE:
+        set_variant()
+    variant = str(_STATE["variant"])
+    if variant.startswith("cuda"):
+        import drjit.cuda.ad as ns
+    else:
+        import drjit.llvm.ad as ns
+    return ns

@@ -73,3 +73,10 @@ def test_effects_listing(capsys):
     assert main(["effects"]) == 0
     out = capsys.readouterr().out
     assert all(name in out for name in EFFECTS)
+
+
+def test_usage_errors_exit_2_without_traceback(capsys):
+    assert main(["inspect"]) == 2
+    assert main(["no-such-command"]) == 2
+    err = capsys.readouterr().err
+    assert "Missing argument" in err and "No such command" in err and "Traceback" not in err

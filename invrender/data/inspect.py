@@ -6,7 +6,7 @@ import numpy as np
 
 from .viewset import ViewSet
 
-GT_ENTRIES = ("mesh.ply", "envmap.exr", "albedo", "roughness", "normal", "depth", "effect", "scene.json")
+GT_ENTRIES = ("mesh.ply", "envmap.exr", "albedo", "roughness", "metallic", "normal", "depth", "effect", "scene.json")
 
 
 def _range(x) -> tuple[float, float]:

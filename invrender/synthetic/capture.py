@@ -262,18 +262,20 @@ def synth(
     """Render a synthetic multi-view capture of *scene* (a TOML path or a SceneSpec) into *out*.
 
     ``effects`` is a list like ``["exposure", "noise=0.5"]`` or a dict name -> strength (see
-    :data:`invrender.synth.effects.EFFECTS`). Returns a :class:`SynthResult`.
+    :data:`invrender.synthetic.effects.EFFECTS`). Returns a :class:`SynthResult`.
     """
     t_start = time.perf_counter()
     spec = scene if isinstance(scene, SceneSpec) else load_scene_spec(scene)
     effects = parse_effects(effects)
-    n_views = int(views or spec.camera.views)
-    res = int(res or spec.camera.resolution)
-    spp = int(spp or spec.render.spp)
+    n_views = int(spec.camera.views if views is None else views)
+    res = int(spec.camera.resolution if res is None else res)
+    spp = int(spec.render.spp if spp is None else spp)
     seed = int(spec.render.seed if seed is None else seed)
     if n_views < 1 or res < 8 or spp < 1:
         raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1 (got {n_views}, {res}, {spp})")
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise InvRenderError(f"--out {out} is a file; give a directory")
     if out.exists() and any(out.iterdir()) and not overwrite:
         raise InvRenderError(f"{out} exists and is not empty; choose another --out or pass --overwrite")
     timings: dict[str, float] = {}

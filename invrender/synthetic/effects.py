@@ -148,8 +148,8 @@ def small_rotation(axis_angle: np.ndarray) -> np.ndarray:
 
 
 def perturb_poses(c2w: np.ndarray, strength: float, distance: float, rng: np.random.Generator) -> tuple[np.ndarray, dict]:
-    """Written cameras for ``pose_error``: each rotated about its centre by ~strength degrees
-    (random axis, angle ~ |N(0, s)|, at least 0.5 s) and moved by 0.5 s % of *distance*."""
+    """Written cameras for ``pose_error``: each rotated about its centre by
+    ``s x max(0.5, |N(1, 0.3)|)`` degrees about a random axis and moved by 0.5 s % of *distance*."""
     out = c2w.copy()
     rot_deg, trans = [], []
     for i in range(len(c2w)):

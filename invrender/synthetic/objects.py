@@ -139,44 +139,15 @@ def sdf_gradient(sdf: SDF, p: np.ndarray, eps: float = 1e-4) -> np.ndarray:
     return g
 
 
-def sample_sdf_grid(sdf: SDF, resolution: int, bound: float, chunk: int = 1 << 20) -> np.ndarray:
-    """SDF values on a ``resolution^3`` grid over ``[-bound, bound]^3``, ``[R, R, R]`` float32.
-
-    Coarse to fine: a grid 4x coarser is evaluated first; fine samples far from the surface
-    (coarse |f| larger than the distance to the nearest coarse sample plus a fine cell) only
-    need the right sign, which the coarse value gives since an SDF is 1-Lipschitz. Only the
-    narrow band around the surface is evaluated at full resolution."""
-    axis = np.linspace(-bound, bound, resolution)
-    h = axis[1] - axis[0]
-    rc = max(8, resolution // 4)
-    axis_c = np.linspace(-bound, bound, rc)
-    hc = axis_c[1] - axis_c[0]
-    grid_c = np.stack(np.meshgrid(axis_c, axis_c, axis_c, indexing="ij"), -1).reshape(-1, 3)
-    coarse = sdf(grid_c).reshape(rc, rc, rc)
-    nearest = np.clip(np.rint((axis + bound) / hc).astype(np.int64), 0, rc - 1)
-    values = coarse[np.ix_(nearest, nearest, nearest)].astype(np.float32)
-    band = np.abs(values) <= (np.sqrt(3) * hc / 2 + 2 * h)
-    idx = np.flatnonzero(band)
-    for s in range(0, len(idx), chunk):
-        ii = np.unravel_index(idx[s : s + chunk], band.shape)
-        pts = np.stack([axis[ii[0]], axis[ii[1]], axis[ii[2]]], -1)
-        values[ii] = sdf(pts)
-    return values
-
-
 def mesh_sdf(sdf: SDF, resolution: int, bound: float = 1.05) -> ObjectMesh:
     """Marching cubes of the zero level set of *sdf* on a ``resolution^3`` grid over
     ``[-bound, bound]^3``, vertex normals from the SDF gradient."""
-    from skimage.measure import marching_cubes
+    from ..geometry.mesh import extract_mesh
 
-    values = sample_sdf_grid(sdf, resolution, bound)
-    axis = np.linspace(-bound, bound, resolution)
-    if values.min() >= 0 or values.max() <= 0:
-        raise SceneSpecError("the object's SDF has no zero crossing inside the unit cube")
-    spacing = (axis[1] - axis[0],) * 3
-    verts, faces, _, _ = marching_cubes(values, level=0.0, spacing=spacing, allow_degenerate=False)
-    verts = verts - bound
-    faces = faces.astype(np.int64)  # skimage's winding: counter-clockwise seen from outside (f > 0)
+    try:
+        verts, faces = extract_mesh(sdf, resolution, bound)
+    except ValueError as e:
+        raise SceneSpecError(f"cannot mesh the object: {e}") from None
     n = sdf_gradient(sdf, verts)
     n /= np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
     return ObjectMesh(verts.astype(np.float64), faces, n)

@@ -21,9 +21,9 @@ class ObjectSpec:
     type: str = "torus_knot"
     """Built-in object: ``torus_knot``, ``bowl_sphere`` or ``csg_statue``."""
     params: dict = field(default_factory=dict)
-    """Keyword arguments of the object's SDF constructor (see ``synth/objects.py``)."""
+    """Keyword arguments of the object's SDF constructor (see ``invrender/synthetic/objects.py``)."""
     mesh_resolution: int = 160
-    """Marching-cubes grid size over the object's unit cube."""
+    """Marching-cubes grid size over the object frame's [-1.05, 1.05]^3 box."""
     scale: float = 1.7
     """World units per object-frame unit (the object frame fits in the unit sphere)."""
     center: list[float] = field(default_factory=lambda: [0.3, -0.2, 0.5])
@@ -102,7 +102,7 @@ class RenderSpec:
     aov_spp: int = 16
     """Samples per pixel of the ground-truth AOVs (albedo, roughness, normal, depth)."""
     seed: int = 0
-    """Base seed (view i renders with seed + i; effect parameters derive from it too)."""
+    """Base seed (view i renders with seed 100003 x seed + i; effect parameters derive from it too)."""
 
 
 @dataclass

@@ -1,0 +1,5 @@
+"""``python -m invrender`` = the ``invrender`` command."""
+
+from .cli import entry
+
+entry()

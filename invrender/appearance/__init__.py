@@ -1,0 +1,1 @@
+"""Appearance models: IDR's neural renderer (baseline); the SVBRDF comes later. No Mitsuba here."""

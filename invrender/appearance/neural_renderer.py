@@ -1,0 +1,66 @@
+"""IDR's neural renderer M(x, n, v, z): colour from position, normal, view direction and the
+geometry feature. The baseline appearance that lets geometry be fitted before physical
+materials exist. Output is sRGB-encoded colour in [0, 1] (sigmoid), like IDR's LDR targets."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..nn import TangentMLP, init_linear, rows_to_tensor, row
+from ..variant import jit
+
+
+@dataclass
+class NeuralRendererConfig:
+    """The ``[renderer]`` table of a run config."""
+
+    hidden: int = 64
+    """Width of the hidden layers (IDR: 512)."""
+    layers: int = 2
+    """Hidden layers (IDR: 4)."""
+    view_frequencies: int = 4
+    """Positional-encoding frequencies of the view direction (IDR: 4)."""
+    seed: int = 1
+    """Seed of the weight initialisation."""
+
+
+class NeuralRenderer:
+    """MLP over ``[x, PE(v), n, z]`` -> sRGB colour (sigmoid), ReLU hidden layers."""
+
+    def __init__(self, cfg: NeuralRendererConfig, feature_dim: int):
+        self.cfg = cfg
+        self.feature_dim = feature_dim
+        in_dim = 3 + 3 * (1 + 2 * cfg.view_frequencies) + 3 + feature_dim
+        dims = [in_dim] + [cfg.hidden] * cfg.layers + [3]
+        self.mlp = TangentMLP(dims, (), 0.0, "renderer", activation="relu")
+        rng = np.random.default_rng(cfg.seed)
+        for l in range(len(dims) - 1):
+            W, b = init_linear(rng, dims[l + 1], dims[l])
+            self.mlp.weights.append(W)
+            self.mlp.biases.append(b)
+
+    def params(self) -> dict:
+        return self.mlp.params()
+
+    def load_params(self, p: dict) -> None:
+        self.mlp.load_params(p)
+
+    def __call__(self, x, normal, view_dir, feature):
+        """x, normal, view_dir: Array3f [N]; feature: TensorXf [Z, N] -> sRGB Array3f [N]."""
+        import drjit as dr
+
+        ns = jit()
+        n = dr.width(x)
+        rows = [x[0], x[1], x[2], view_dir[0], view_dir[1], view_dir[2]]
+        for k in range(self.cfg.view_frequencies):
+            f = 2.0**k
+            rows += [dr.sin(f * view_dir[i]) for i in range(3)] + [dr.cos(f * view_dir[i]) for i in range(3)]
+        rows += [normal[0], normal[1], normal[2]]
+        inp = rows_to_tensor(rows, n)
+        if self.feature_dim > 0:
+            inp = ns.TensorXf(dr.concat([inp.array, feature.array]), shape=(inp.shape[0] + self.feature_dim, n))
+        out, _ = self.mlp(inp, None, n)
+        rgb = [1.0 / (1.0 + dr.exp(-row(out, c, n))) for c in range(3)]
+        return ns.Array3f(*rgb)

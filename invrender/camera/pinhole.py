@@ -1,0 +1,96 @@
+"""Pinhole cameras of a ViewSet as Dr.Jit data, and differentiable ray generation.
+
+Rays are generated in *normalised* coordinates (object in the unit sphere) from OpenCV
+intrinsics (pixel centres at integer coordinates) and camera-to-world matrices. With pose
+refinement on (IDR's ``--train_cameras``), each view gets a rotation ``omega`` (axis-angle,
+applied in the camera frame: ``R' = R exp([omega]x)``) and a translation ``tau`` of its centre,
+both zero-initialised Dr.Jit parameters that receive gradients through the rays.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from ..variant import jit
+
+
+def _rodrigues(w):
+    """Rotation matrix (Matrix3f) of axis-angle vectors w (Array3f), stable near 0."""
+    import drjit as dr
+
+    ns = jit()
+    theta2 = dr.squared_norm(w)
+    theta = dr.sqrt(theta2 + 1e-20)
+    small = theta2 < 1e-8
+    a = dr.select(small, 1.0 - theta2 / 6.0, dr.sin(theta) / theta)
+    b = dr.select(small, 0.5 - theta2 / 24.0, (1.0 - dr.cos(theta)) / (theta2 + 1e-20))
+    x, y, z = w[0], w[1], w[2]
+    K = ns.Matrix3f(0.0, -z, y, z, 0.0, -x, -y, x, 0.0)
+    I = ns.Matrix3f(1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0)
+    return I + a * K + b * (K @ K)
+
+
+class CameraRig:
+    """Intrinsics and poses of n views, with optional per-view pose corrections."""
+
+    def __init__(self, K: np.ndarray, c2w: np.ndarray, refine: bool = False):
+        ns = jit()
+        self.n_views = len(K)
+        Kinv = np.linalg.inv(K).astype(np.float32)  # [n, 3, 3]
+        self.Kinv = ns.Float(Kinv.reshape(-1))
+        self.R = ns.Float(c2w[:, :3, :3].astype(np.float32).reshape(-1))
+        self.center = ns.Float(c2w[:, :3, 3].astype(np.float32).reshape(-1))
+        self.refine = refine
+        self.omega = ns.Float(np.zeros(3 * self.n_views, np.float32))
+        self.tau = ns.Float(np.zeros(3 * self.n_views, np.float32))
+
+    def params(self) -> dict:
+        return {"camera.omega": self.omega, "camera.tau": self.tau} if self.refine else {}
+
+    def load_params(self, p: dict) -> None:
+        if self.refine:
+            self.omega, self.tau = p["camera.omega"], p["camera.tau"]
+
+    def _mat(self, flat, view, n):
+        import drjit as dr
+
+        ns = jit()
+        e = [dr.gather(ns.Float, flat, view * 9 + k) for k in range(9)]
+        return ns.Matrix3f(*e)
+
+    def _vec(self, flat, view):
+        import drjit as dr
+
+        ns = jit()
+        return ns.Array3f(*[dr.gather(ns.Float, flat, view * 3 + k) for k in range(3)])
+
+    def rays(self, view, col, row):
+        """Rays through pixel coordinates (col, row) (Float, OpenCV convention) of *view*
+        (UInt32 per lane) -> (origin Array3f, unit direction Array3f), normalised coordinates."""
+        import drjit as dr
+
+        ns = jit()
+        n = dr.width(col)
+        Kinv = self._mat(self.Kinv, view, n)
+        R = self._mat(self.R, view, n)
+        c = self._vec(self.center, view)
+        d_cam = Kinv @ ns.Array3f(col, row, 1.0)
+        if self.refine:
+            R = R @ _rodrigues(self._vec(self.omega, view))
+            c = c + self._vec(self.tau, view)
+        d = dr.normalize(R @ d_cam)
+        return c, d
+
+    def corrected_c2w(self) -> np.ndarray:
+        """Camera-to-world matrices with the fitted corrections applied, ``[n, 4, 4]``."""
+        from scipy.spatial.transform import Rotation
+
+        R = np.array(self.R).reshape(-1, 3, 3).astype(np.float64)
+        c = np.array(self.center).reshape(-1, 3).astype(np.float64)
+        out = np.tile(np.eye(4), (self.n_views, 1, 1))
+        om = np.array(self.omega).reshape(-1, 3)
+        ta = np.array(self.tau).reshape(-1, 3)
+        for i in range(self.n_views):
+            out[i, :3, :3] = R[i] @ Rotation.from_rotvec(om[i]).as_matrix()
+            out[i, :3, 3] = c[i] + ta[i]
+        return out

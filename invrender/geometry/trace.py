@@ -1,0 +1,223 @@
+"""Sphere tracing of an SDF inside the unit bounding sphere (pure Dr.Jit, no gradients).
+
+IDR's safeguards, as a wavefront: every iteration evaluates the SDF only on the rays still
+active (``dr.compress``), so the work follows the rays that have not converged.
+
+1. Clip the ray to the unit sphere -> ``[t_near, t_far]``.
+2. Sphere-trace from *both* ends: forward from ``t_near`` and backward from ``t_far``. A step
+   that lands inside the surface (f < 0: the network is not an exact distance) is backed off
+   by halving it. Converged when ``|f| < epsilon``; missed when the two ends cross.
+3. Rays that neither converged nor missed after ``max_steps`` are sampled uniformly between
+   the two ends; the first sign change is refined with ``secant_steps`` secant iterations.
+4. For rays that miss, the point of minimal SDF along the ray (uniform samples in
+   ``[t_near, t_far]``) is returned too: IDR's mask loss uses it.
+
+The hit point is *not* differentiable here; :mod:`invrender.render.integrator` re-attaches
+gradients with IDR's implicit differentiation.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from ..variant import jit
+
+
+@dataclass
+class TraceConfig:
+    """Sphere-tracing settings (the ``[trace]`` table of a run config)."""
+
+    max_steps: int = 48
+    """Sphere-tracing iterations from each end."""
+    epsilon: float = 5e-5
+    """Convergence threshold on |f| (normalised units)."""
+    n_samples: int = 64
+    """Uniform samples for rays that did not converge, and for the min-SDF search on misses."""
+    secant_steps: int = 8
+    """Secant refinement iterations after a sign change."""
+    bound_radius: float = 1.0
+    """Radius of the bounding sphere (normalised units)."""
+
+
+@dataclass
+class TraceResult:
+    """Per ray: whether it hit, where, and (for misses) the minimal-SDF point."""
+
+    hit: object
+    """Bool [N]."""
+    t: object
+    """Float [N]: hit distance (rays that miss: the t of the minimal-SDF point)."""
+    x: object
+    """Array3f [N]: hit point, or minimal-SDF point for rays that miss inside the sphere."""
+    in_sphere: object
+    """Bool [N]: the ray meets the bounding sphere."""
+    steps: int
+    """Wavefront iterations run."""
+
+
+def ray_sphere(o, d, radius: float):
+    """Entry/exit distances of unit-direction rays with the sphere |x| = radius (Dr.Jit)."""
+    import drjit as dr
+
+    b = dr.dot(o, d)
+    c = dr.squared_norm(o) - radius * radius
+    disc = b * b - c
+    hit = disc > 0
+    s = dr.safe_sqrt(disc)
+    t0 = dr.maximum(-b - s, 0.0)
+    t1 = -b + s
+    return hit & (t1 > 0), t0, t1
+
+
+def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
+    """Trace rays ``o + t d`` (Array3f, *d* unit length, normalised coordinates) against
+    ``sdf.distance``. Nothing here is recorded for AD."""
+    import drjit as dr
+
+    ns = jit()
+    cfg = cfg or TraceConfig()
+    with dr.suspend_grad():
+        o = ns.Array3f(o)
+        d = ns.Array3f(d)
+        n = dr.width(o)
+        in_sphere, t_near, t_far = ray_sphere(o, d, cfg.bound_radius)
+        t_f = ns.Float(t_near)
+        t_b = ns.Float(t_far)
+        converged = dr.zeros(ns.Bool, n)
+        missed = ~in_sphere
+        dr.eval(t_f, t_b, converged, missed)
+
+        active = dr.compress(~missed)
+        steps = 0
+        for steps in range(1, cfg.max_steps + 1):
+            if dr.width(active) == 0:
+                break
+            oa = dr.gather(ns.Array3f, o, active)
+            da = dr.gather(ns.Array3f, d, active)
+            tf = dr.gather(ns.Float, t_f, active)
+            tb = dr.gather(ns.Float, t_b, active)
+            m = dr.width(active)
+            # evaluate both ends in one batch
+            pts = ns.Array3f(dr.concat([oa[0] + tf * da[0], oa[0] + tb * da[0]]),
+                             dr.concat([oa[1] + tf * da[1], oa[1] + tb * da[1]]),
+                             dr.concat([oa[2] + tf * da[2], oa[2] + tb * da[2]]))
+            f = sdf.distance(pts)
+            ff = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m))
+            fb = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m) + m)
+            conv_now = dr.abs(ff) < cfg.epsilon
+            # overshoot (inside the surface): step back by half the previous step
+            tf_next = dr.select(ff < 0, tf + 0.5 * ff, tf + ff)
+            tb_next = dr.select(fb < 0, tb - 0.5 * fb, tb - fb)
+            tf_next = dr.select(conv_now, tf, tf_next)
+            crossed = ~conv_now & (tf_next >= tb_next)
+            dr.scatter(t_f, tf_next, active)
+            dr.scatter(t_b, tb_next, active)
+            dr.scatter(converged, conv_now, active)
+            dr.scatter(missed, crossed, active)
+            dr.eval(t_f, t_b, converged, missed)
+            active = dr.compress(~converged & ~missed)
+
+        # 3. rays still undecided: uniform samples between the two ends, then secant
+        undecided = dr.compress(~converged & ~missed)
+        if dr.width(undecided) > 0:
+            _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, undecided, cfg)
+
+        hit = converged & in_sphere
+        # 4. minimal-SDF point on rays that miss but cross the sphere
+        t_min = ns.Float(t_f)
+        miss_idx = dr.compress(~hit & in_sphere)
+        if dr.width(miss_idx) > 0:
+            tmin_m = _min_sdf_t(sdf, o, d, t_near, t_far, miss_idx, cfg)
+            dr.scatter(t_min, tmin_m, miss_idx)
+        t_out = dr.select(hit, t_f, t_min)
+        x = o + t_out * d
+        dr.eval(hit, t_out, x)
+        return TraceResult(hit=hit, t=t_out, x=x, in_sphere=in_sphere, steps=steps)
+
+
+def _sample_points(o, d, idx, t0, t1, n_samples: int):
+    """Points at n_samples uniform t in [t0, t1] on rays *idx*; sample-major layout."""
+    import drjit as dr
+
+    ns = jit()
+    m = dr.width(idx)
+    k = dr.arange(ns.UInt32, m * n_samples)
+    ray = k % m
+    s = ns.Float(k // m)
+    gi = dr.gather(ns.UInt32, idx, ray)
+    a = dr.gather(ns.Float, t0, ray)
+    b = dr.gather(ns.Float, t1, ray)
+    t = a + (b - a) * (s / max(1, n_samples - 1))
+    return dr.gather(ns.Array3f, o, gi) + t * dr.gather(ns.Array3f, d, gi), t, m
+
+
+def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceConfig):
+    import drjit as dr
+
+    ns = jit()
+    tf = dr.gather(ns.Float, t_f, idx)
+    tb = dr.gather(ns.Float, t_b, idx)
+    pts, t, m = _sample_points(o, d, idx, tf, tb, cfg.n_samples)
+    f = sdf.distance(pts)
+    dr.eval(f, t)
+    # first sample with f < 0, scanning front to back (a Python loop over samples: cheap kernels)
+    first = dr.full(ns.UInt32, cfg.n_samples, m)
+    found = dr.zeros(ns.Bool, m)
+    lanes = dr.arange(ns.UInt32, m)
+    for s in range(cfg.n_samples):
+        fs = dr.gather(ns.Float, f, lanes + s * m)
+        newly = ~found & (fs < 0)
+        first = dr.select(newly, s, first)
+        found |= newly
+    dr.eval(first, found)
+    sel = dr.compress(found)
+    if dr.width(sel) > 0:
+        fi = dr.gather(ns.UInt32, first, sel)
+        prev = dr.maximum(fi, 1) - 1
+        t_lo = dr.gather(ns.Float, t, sel + prev * m)
+        t_hi = dr.gather(ns.Float, t, sel + fi * m)
+        f_lo = dr.gather(ns.Float, f, sel + prev * m)
+        f_hi = dr.gather(ns.Float, f, sel + fi * m)
+        rays = dr.gather(ns.UInt32, idx, sel)
+        oo = dr.gather(ns.Array3f, o, rays)
+        dd = dr.gather(ns.Array3f, d, rays)
+        for _ in range(cfg.secant_steps):
+            denom = f_lo - f_hi
+            t_mid = dr.select(dr.abs(denom) > 1e-12, t_lo + f_lo * (t_hi - t_lo) / denom, 0.5 * (t_lo + t_hi))
+            f_mid = sdf.distance(oo + t_mid * dd)
+            pos = f_mid > 0
+            t_lo = dr.select(pos, t_mid, t_lo)
+            f_lo = dr.select(pos, f_mid, f_lo)
+            t_hi = dr.select(pos, t_hi, t_mid)
+            f_hi = dr.select(pos, f_hi, f_mid)
+            dr.eval(t_lo, t_hi, f_lo, f_hi)
+        denom = f_lo - f_hi
+        t_fin = dr.select(dr.abs(denom) > 1e-12, t_lo + f_lo * (t_hi - t_lo) / denom, 0.5 * (t_lo + t_hi))
+        dr.scatter(t_f, t_fin, rays)
+        dr.scatter(converged, True, rays)
+    rest = dr.compress(~found)
+    if dr.width(rest) > 0:
+        dr.scatter(missed, True, dr.gather(ns.UInt32, idx, rest))
+    dr.eval(t_f, converged, missed)
+
+
+def _min_sdf_t(sdf, o, d, t_near, t_far, idx, cfg: TraceConfig):
+    """t of the minimal SDF sample on rays *idx* (uniform samples over [t_near, t_far])."""
+    import drjit as dr
+
+    ns = jit()
+    pts, t, m = _sample_points(o, d, idx, dr.gather(ns.Float, t_near, idx), dr.gather(ns.Float, t_far, idx),
+                               cfg.n_samples)
+    f = sdf.distance(pts)
+    dr.eval(f, t)
+    lanes = dr.arange(ns.UInt32, m)
+    best_f = dr.full(ns.Float, 1e10, m)
+    best_t = dr.gather(ns.Float, t, lanes)
+    for s in range(cfg.n_samples):
+        fs = dr.gather(ns.Float, f, lanes + s * m)
+        ts = dr.gather(ns.Float, t, lanes + s * m)
+        better = fs < best_f
+        best_f = dr.select(better, fs, best_f)
+        best_t = dr.select(better, ts, best_t)
+    dr.eval(best_t)
+    return best_t

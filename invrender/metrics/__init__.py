@@ -1,0 +1,55 @@
+"""Metrics: geometry (Chamfer, normals, IoU) and images (PSNR, SSIM). numpy/scipy/skimage only."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def chamfer_l1(points_a: np.ndarray, points_b: np.ndarray) -> dict:
+    """Symmetric Chamfer-L1 between point sets ``[Na, 3]`` and ``[Nb, 3]``: the mean of the two
+    mean nearest-neighbour distances (accuracy a->b, completeness b->a), as DTU/IDR report."""
+    from scipy.spatial import cKDTree
+
+    d_ab, _ = cKDTree(points_b).query(points_a, workers=-1)
+    d_ba, _ = cKDTree(points_a).query(points_b, workers=-1)
+    return {"chamfer_l1": float(0.5 * (d_ab.mean() + d_ba.mean())),
+            "accuracy": float(d_ab.mean()), "completeness": float(d_ba.mean())}
+
+
+def sample_surface(vertices: np.ndarray, faces: np.ndarray, count: int, seed: int = 0) -> np.ndarray:
+    """*count* points uniformly on a triangle mesh (area-weighted, seeded)."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(vertices, faces, process=False)
+    pts, _ = trimesh.sample.sample_surface(mesh, count, seed=seed)
+    return np.asarray(pts)
+
+
+def psnr(pred: np.ndarray, target: np.ndarray, mask: np.ndarray | None = None) -> float:
+    """PSNR in dB of images in [0, 1] (optionally only over mask pixels)."""
+    diff = (np.asarray(pred, np.float64) - np.asarray(target, np.float64)) ** 2
+    if mask is not None:
+        diff = diff[mask]
+    mse = float(diff.mean()) if diff.size else float("nan")
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+def ssim(pred: np.ndarray, target: np.ndarray) -> float:
+    """SSIM of two RGB images in [0, 1] (scikit-image, Gaussian window as Wang et al.)."""
+    from skimage.metrics import structural_similarity
+
+    return float(structural_similarity(pred, target, channel_axis=-1, data_range=1.0,
+                                       gaussian_weights=True, sigma=1.5, use_sample_covariance=False))
+
+
+def normal_angle_deg(n_pred: np.ndarray, n_true: np.ndarray) -> np.ndarray:
+    """Angle in degrees between unit normals ``[..., 3]``."""
+    a = n_pred / np.maximum(np.linalg.norm(n_pred, axis=-1, keepdims=True), 1e-12)
+    b = n_true / np.maximum(np.linalg.norm(n_true, axis=-1, keepdims=True), 1e-12)
+    return np.degrees(np.arccos(np.clip((a * b).sum(-1), -1.0, 1.0)))
+
+
+def iou(a: np.ndarray, b: np.ndarray) -> float:
+    """Intersection over union of two boolean masks."""
+    union = np.logical_or(a, b).sum()
+    return float(np.logical_and(a, b).sum() / union) if union else 1.0

@@ -1,0 +1,150 @@
+"""Small neural-network building blocks in Dr.Jit tensor mode, shared by geometry and appearance.
+
+Batches are tensors with the point index last (``[C, N]``), so a linear layer is one tensor
+matmul whose compiled kernel does not depend on the layer width. :class:`TangentMLP` can
+also carry the Jacobian of its input with respect to a 3-D point (``[C, 3, N]``), which is how
+the SDF's spatial gradient stays differentiable with respect to the weights (Dr.Jit has no
+higher-order AD).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .variant import jit
+
+def rows_to_tensor(rows, n: int):
+    """List of K Float arrays of size n -> TensorXf [K, n]."""
+    ns = jit()
+    import drjit as dr
+
+    return ns.TensorXf(dr.concat(list(rows)), shape=(len(rows), n))
+
+
+def tangent_rows_to_tensor(rows, n: int):
+    """List of K triples of Float arrays -> TensorXf [K, 3, n]."""
+    ns = jit()
+    import drjit as dr
+
+    flat = [c for triple in rows for c in triple]
+    return ns.TensorXf(dr.concat(flat), shape=(len(rows), 3, n))
+
+
+def softplus(z, beta: float):
+    """Softplus(beta) and its derivative sigmoid(beta z), elementwise on tensors."""
+    import drjit as dr
+
+    bz = beta * z
+    value = dr.maximum(z, 0.0) + dr.log(1.0 + dr.exp(-dr.abs(bz))) / beta
+    slope = 1.0 / (1.0 + dr.exp(-bz))
+    return value, slope
+
+
+def relu(z):
+    """ReLU and its derivative (a step), elementwise on tensors."""
+    import drjit as dr
+
+    return dr.maximum(z, 0.0), dr.select(z > 0, 1.0, 0.0)
+
+
+def init_linear(rng: np.random.Generator, fan_out: int, fan_in: int):
+    """He-initialised weights [out, in] and zero bias [out, 1] as Dr.Jit tensors."""
+    ns = jit()
+    W = rng.normal(0.0, math.sqrt(2.0 / fan_in), (fan_out, fan_in)).astype(np.float32)
+    return ns.TensorXf(W), ns.TensorXf(np.zeros((fan_out, 1), np.float32))
+
+
+def slice_flat(flat, start: int, count: int):
+    """Contiguous sub-range of a flat Float (a gather with a lane-sized index)."""
+    import drjit as dr
+
+    ns = jit()
+    return dr.gather(ns.Float, flat, dr.arange(ns.UInt32, count) + start)
+
+
+def row(t, r: int, n: int):
+    return slice_flat(t.array, r * n, n)
+
+
+class TangentMLP:
+    """MLP (softplus hidden layers, linear output) that maps (value, tangent) pairs.
+
+    ``inputs`` are concatenated row-wise: e.g. ``[x (3 rows), encoding (E rows)]``.
+    """
+
+    def __init__(self, dims: list[int], skip: tuple[int, ...], beta: float, prefix: str, activation: str = "softplus"):
+        self.dims, self.skip, self.beta, self.prefix = dims, skip, beta, prefix
+        self.activation = activation
+        self.weights: list = []
+        self.biases: list = []
+
+    def in_dim(self, layer: int, input_dim: int) -> int:
+        return self.dims[layer] + (input_dim if layer in self.skip else 0)
+
+    def params(self) -> dict:
+        out = {}
+        for i, (w, b) in enumerate(zip(self.weights, self.biases)):
+            out[f"{self.prefix}.l{i}.weight"] = w
+            out[f"{self.prefix}.l{i}.bias"] = b
+        return out
+
+    def load_params(self, p: dict) -> None:
+        self.weights = [p[f"{self.prefix}.l{i}.weight"] for i in range(len(self.weights))]
+        self.biases = [p[f"{self.prefix}.l{i}.bias"] for i in range(len(self.biases))]
+
+    def __call__(self, value, tangent, n: int, tangent_rows: int | None = None, value_rows: int | None = None):
+        """value [C0, N], tangent [C0, 3, N] or None -> (value [Cout, N], tangent [Cout', 3, N] or None).
+
+        ``tangent_rows`` / ``value_rows`` limit the output tangent / value to their first rows
+        (e.g. 1: only f and grad f), which skips the rest of the last layer's work."""
+        import drjit as dr
+
+        ns = jit()
+        inp_v, inp_t = value, tangent
+        h_v, h_t = value, tangent
+        last = len(self.weights) - 1
+        for i, (W, b) in enumerate(zip(self.weights, self.biases)):
+            if i in self.skip:
+                h_v = concat_rows(h_v, inp_v, 1.0 / math.sqrt(2.0))
+                if h_t is not None:
+                    h_t = concat_rows(h_t, inp_t, 1.0 / math.sqrt(2.0))
+            W_t = W
+            if i == last and h_t is not None and tangent_rows is not None:
+                W_t = first_rows(W, tangent_rows)
+            if i == last and value_rows is not None:
+                W, b = first_rows(W, value_rows), first_rows(b, value_rows)
+            z_v = W @ h_v + b
+            z_t = None
+            if h_t is not None:
+                c_in = h_t.shape[0]
+                z_t = W_t @ ns.TensorXf(h_t.array, shape=(c_in, 3 * n))
+                z_t = ns.TensorXf(z_t.array, shape=(W_t.shape[0], 3, n))
+            if i < last:
+                a_v, slope = softplus(z_v, self.beta) if self.activation == "softplus" else relu(z_v)
+                h_v = a_v
+                if z_t is not None:
+                    h_t = z_t * ns.TensorXf(slope.array, shape=(slope.shape[0], 1, n))
+            else:
+                h_v, h_t = z_v, z_t
+        return h_v, h_t
+
+
+def first_rows(t, rows: int):
+    """The first *rows* rows of a 2-D tensor."""
+    ns = jit()
+    if rows >= t.shape[0]:
+        return t
+    return ns.TensorXf(slice_flat(t.array, 0, rows * t.shape[1]), shape=(rows, t.shape[1]))
+
+
+def concat_rows(a, b, scale: float):
+    """Row-wise concatenation of two tensors with equal trailing shape, times *scale*."""
+    import drjit as dr
+
+    ns = jit()
+    shape = (a.shape[0] + b.shape[0],) + tuple(a.shape[1:])
+    return ns.TensorXf(dr.concat([a.array, b.array]) * scale, shape=shape)
+
+

@@ -1,0 +1,1 @@
+"""Differentiable rendering: IDR-style neural-SDF rendering, and the Mitsuba-facing plugins."""
