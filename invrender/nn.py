@@ -57,11 +57,16 @@ def init_linear(rng: np.random.Generator, fan_out: int, fan_in: int):
 
 
 def slice_flat(flat, start: int, count: int):
-    """Contiguous sub-range of a flat Float (a gather with a lane-sized index)."""
+    """Contiguous sub-range of a flat Float (a gather with a lane-sized index). The offset
+    enters the kernel as an opaque value: batch sizes change every step, and a literal
+    offset would recompile the kernel each time."""
     import drjit as dr
 
     ns = jit()
-    return dr.gather(ns.Float, flat, dr.arange(ns.UInt32, count) + start)
+    idx = dr.arange(ns.UInt32, count)
+    if start:
+        idx = idx + dr.opaque(ns.UInt32, start)
+    return dr.gather(ns.Float, flat, idx)
 
 
 def row(t, r: int, n: int):

@@ -143,12 +143,31 @@ _STATE: dict[str, object] = {}
 _NO_LLVM = "/nonexistent/libLLVM-invrender-none.so"
 
 
+def loaded_libllvm() -> Path | None:
+    """The libLLVM mapped into this process, if any (Linux: /proc/self/maps)."""
+    try:
+        with open("/proc/self/maps") as fh:
+            for line in fh:
+                if "libLLVM" in line:
+                    return Path(line.split()[-1])
+    except OSError:
+        pass
+    return None
+
+
 def _prepare_llvm() -> LLVMLibrary | None:
     if "drjit" in sys.modules and "llvm" not in _STATE:
-        # drjit already imported by someone else: we can only report what it uses.
+        # drjit was imported before invrender: it chose a libLLVM by itself.
+        loaded = loaded_libllvm()
         env = os.environ.get("DRJIT_LIBLLVM_PATH")
-        _STATE["llvm"] = LLVMLibrary(Path(env), _resolve_major(Path(env)), "env") if env else None
-        return _STATE["llvm"]  # type: ignore[return-value]
+        path = loaded or (Path(env) if env else None)
+        lib = LLVMLibrary(path, _resolve_major(path), "preloaded") if path else None
+        if lib is not None and lib.major is not None and lib.major < MIN_LLVM_MAJOR:
+            raise EnvironmentSetupError(
+                f"drjit was imported before invrender and loaded {lib.path} (LLVM {lib.major}), which "
+                f"crashes Dr.Jit; import invrender before drjit/mitsuba, or set DRJIT_LIBLLVM_PATH")
+        _STATE["llvm"] = lib
+        return lib
     if "llvm" not in _STATE:
         lib = find_libllvm()
         if lib is not None:

@@ -125,7 +125,12 @@ _PRIMES = (1, 2654435761, 805459861)
 
 class HashGridEncoding:
     """Multi-resolution hash grid (Mueller et al. 2022) over [-1, 1]^3, trilinear, with
-    analytic derivatives of the interpolation weights. Table: Float [levels * size * F]."""
+    analytic derivatives of the interpolation weights. Table: Float [levels * size * F].
+
+    All levels and the 8 cell corners are evaluated in one vectorised pass over
+    ``levels x N x 8`` lanes (then ``dr.block_sum`` over the corners), so building the
+    computation costs a few dozen Python-side operations, whatever the number of levels:
+    the sphere tracer calls this dozens of times per step."""
 
     def __init__(self, cfg: SDFConfig, rng: np.random.Generator):
         ns = jit()
@@ -138,6 +143,8 @@ class HashGridEncoding:
         self.out_dim = self.levels * self.F
         init = rng.uniform(-cfg.hash_init_scale, cfg.hash_init_scale, self.levels * self.size * self.F)
         self.table = ns.Float(init.astype(np.float32))
+        self._res = ns.UInt32(self.resolutions)
+        self._dense = ns.Bool(self.dense)
 
     def params(self) -> dict:
         return {"hash.table": self.table}
@@ -146,50 +153,55 @@ class HashGridEncoding:
         self.table = p["hash.table"]
 
     def __call__(self, x, n: int, with_tangent: bool):
+        """-> value TensorXf [F * L, N] (rows ordered feature-major), tangent [F * L, 3, N]."""
         import drjit as dr
 
         ns = jit()
-        UInt32 = ns.UInt32
-        rows, tangents = [], []
-        # grid coordinates in [0, res]: u = (x + 1) / 2 * res
-        for level, res in enumerate(self.resolutions):
-            scale = 0.5 * res
-            p = [dr.clip((x[i] + 1.0) * scale, 0.0, res - 1e-4) for i in range(3)]
-            cell = [dr.floor(pi) for pi in p]
-            frac = [p[i] - cell[i] for i in range(3)]
-            ci = [UInt32(c) for c in cell]
-            base = UInt32(level * self.size)
-            acc = [dr.zeros(ns.Float, n) for _ in range(self.F)]
-            dacc = [[dr.zeros(ns.Float, n) for _ in range(3)] for _ in range(self.F)]
-            for corner in range(8):
-                bits = [(corner >> i) & 1 for i in range(3)]
-                w_axis = [frac[i] if bits[i] else 1.0 - frac[i] for i in range(3)]
-                if self.dense[level]:
-                    r1 = res + 1
-                    idx = (ci[0] + bits[0]) + (ci[1] + bits[1]) * r1 + (ci[2] + bits[2]) * (r1 * r1)
-                else:
-                    idx = (ci[0] + bits[0]) * _PRIMES[0]
-                    idx ^= (ci[1] + bits[1]) * _PRIMES[1]
-                    idx ^= (ci[2] + bits[2]) * _PRIMES[2]
-                    idx = idx & (self.size - 1)
-                idx = (base + idx) * self.F
-                w = w_axis[0] * w_axis[1] * w_axis[2]
-                if with_tangent:
-                    sgn = [1.0 if bits[i] else -1.0 for i in range(3)]
-                    dw = [sgn[0] * w_axis[1] * w_axis[2] * scale,
-                          sgn[1] * w_axis[0] * w_axis[2] * scale,
-                          sgn[2] * w_axis[0] * w_axis[1] * scale]
-                for f in range(self.F):
-                    g = dr.gather(ns.Float, self.table, idx + f)
-                    acc[f] = dr.fma(w, g, acc[f])
-                    if with_tangent:
-                        for i in range(3):
-                            dacc[f][i] = dr.fma(dw[i], g, dacc[f][i])
-            rows.extend(acc)
+        U, L, F = ns.UInt32, self.levels, self.F
+        n_op = dr.opaque(U, n)
+        k = dr.arange(U, L * n * 8)
+        corner = k & 7
+        lp = k >> 3  # level * N + point
+        level = lp // n_op
+        point = lp - level * n_op
+        res_u = dr.gather(U, self._res, level)
+        res = ns.Float(res_u)
+        scale = 0.5 * res
+        cell, w_axis, d_axis, bits = [], [], [], []
+        for i in range(3):
+            p = dr.clip((dr.gather(ns.Float, x[i], point) + 1.0) * scale, 0.0, res - 1e-4)
+            c = dr.floor(p)
+            frac = p - c
+            bit = (corner >> i) & 1
+            on = bit == 1
+            cell.append(U(c) + bit)
+            w_axis.append(dr.select(on, frac, 1.0 - frac))
+            d_axis.append(dr.select(on, scale, -scale))
+            bits.append(bit)
+        w = w_axis[0] * w_axis[1] * w_axis[2]
+        r1 = res_u + 1
+        dense_idx = cell[0] + cell[1] * r1 + cell[2] * (r1 * r1)
+        hash_idx = ((cell[0] * _PRIMES[0]) ^ (cell[1] * _PRIMES[1]) ^ (cell[2] * _PRIMES[2])) & (self.size - 1)
+        idx = dr.select(dr.gather(ns.Bool, self._dense, level), dense_idx, hash_idx)
+        idx = (idx + level * self.size) * F
+        rows_v, rows_t = [], []
+        dw = None
+        if with_tangent:
+            dw = [d_axis[0] * w_axis[1] * w_axis[2], d_axis[1] * w_axis[0] * w_axis[2], d_axis[2] * w_axis[0] * w_axis[1]]
+        for f in range(F):
+            g = dr.gather(ns.Float, self.table, idx + f)
+            rows_v.append(dr.block_sum(w * g, 8))  # [L * N], level-major
             if with_tangent:
-                tangents.extend(tuple(d) for d in dacc)
-        value = rows_to_tensor(rows, n)
-        tangent = tangent_rows_to_tensor(tangents, n) if with_tangent else None
+                # three [L * N] arrays -> the [L, 3, N] layout of the tangent tensor
+                stacked = dr.concat([dr.block_sum(dw[i] * g, 8) for i in range(3)])  # [(i * L + l) * N + p]
+                j = dr.arange(U, L * 3 * n)  # target ((l * 3 + i) * N + p)
+                lp3 = j // n_op
+                pp = j - lp3 * n_op
+                ll = lp3 // 3
+                ii = lp3 - ll * 3
+                rows_t.append(dr.gather(ns.Float, stacked, (ii * L + ll) * n_op + pp))
+        value = ns.TensorXf(dr.concat(rows_v), shape=(F * L, n))
+        tangent = ns.TensorXf(dr.concat(rows_t), shape=(F * L, 3, n)) if with_tangent else None
         return value, tangent
 
 

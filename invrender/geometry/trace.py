@@ -103,7 +103,7 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
                              dr.concat([oa[2] + tf * da[2], oa[2] + tb * da[2]]))
             f = sdf.distance(pts)
             ff = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m))
-            fb = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m) + m)
+            fb = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m) + dr.opaque(ns.UInt32, m))
             conv_now = dr.abs(ff) < cfg.epsilon
             # overshoot (inside the surface): step back by half the previous step
             tf_next = dr.select(ff < 0, tf + 0.5 * ff, tf + ff)
@@ -141,9 +141,10 @@ def _sample_points(o, d, idx, t0, t1, n_samples: int):
 
     ns = jit()
     m = dr.width(idx)
+    m_op = dr.opaque(ns.UInt32, m)  # ray count changes every call: keep it out of the kernel
     k = dr.arange(ns.UInt32, m * n_samples)
-    ray = k % m
-    s = ns.Float(k // m)
+    ray = k % m_op
+    s = ns.Float(k // m_op)
     gi = dr.gather(ns.UInt32, idx, ray)
     a = dr.gather(ns.Float, t0, ray)
     b = dr.gather(ns.Float, t1, ray)
@@ -164,8 +165,9 @@ def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceCo
     first = dr.full(ns.UInt32, cfg.n_samples, m)
     found = dr.zeros(ns.Bool, m)
     lanes = dr.arange(ns.UInt32, m)
+    m_op = dr.opaque(ns.UInt32, m)
     for s in range(cfg.n_samples):
-        fs = dr.gather(ns.Float, f, lanes + s * m)
+        fs = dr.gather(ns.Float, f, lanes + s * m_op)
         newly = ~found & (fs < 0)
         first = dr.select(newly, s, first)
         found |= newly
@@ -174,10 +176,10 @@ def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceCo
     if dr.width(sel) > 0:
         fi = dr.gather(ns.UInt32, first, sel)
         prev = dr.maximum(fi, 1) - 1
-        t_lo = dr.gather(ns.Float, t, sel + prev * m)
-        t_hi = dr.gather(ns.Float, t, sel + fi * m)
-        f_lo = dr.gather(ns.Float, f, sel + prev * m)
-        f_hi = dr.gather(ns.Float, f, sel + fi * m)
+        t_lo = dr.gather(ns.Float, t, sel + prev * m_op)
+        t_hi = dr.gather(ns.Float, t, sel + fi * m_op)
+        f_lo = dr.gather(ns.Float, f, sel + prev * m_op)
+        f_hi = dr.gather(ns.Float, f, sel + fi * m_op)
         rays = dr.gather(ns.UInt32, idx, sel)
         oo = dr.gather(ns.Array3f, o, rays)
         dd = dr.gather(ns.Array3f, d, rays)
@@ -211,11 +213,12 @@ def _min_sdf_t(sdf, o, d, t_near, t_far, idx, cfg: TraceConfig):
     f = sdf.distance(pts)
     dr.eval(f, t)
     lanes = dr.arange(ns.UInt32, m)
+    m_op = dr.opaque(ns.UInt32, m)
     best_f = dr.full(ns.Float, 1e10, m)
     best_t = dr.gather(ns.Float, t, lanes)
     for s in range(cfg.n_samples):
-        fs = dr.gather(ns.Float, f, lanes + s * m)
-        ts = dr.gather(ns.Float, t, lanes + s * m)
+        fs = dr.gather(ns.Float, f, lanes + s * m_op)
+        ts = dr.gather(ns.Float, t, lanes + s * m_op)
         better = fs < best_f
         best_f = dr.select(better, fs, best_f)
         best_t = dr.select(better, ts, best_t)

@@ -1,0 +1,437 @@
+"""Geometry fitting (``invrender fit``): IDR's losses on random ray batches, coarse to fine.
+
+A run directory holds::
+
+    config.json        the resolved run configuration (every module's config) + dataset path
+    meta.json          git hash, versions, start time, held-out views
+    checkpoints/ckpt-NNNNNNN.npz   parameters, Adam moments and step (every N steps, at the end, on Ctrl-C)
+    mesh.ply           extracted surface in the dataset's world coordinates (scale_mat applied)
+    previews/iter-NNNNNNN.png      a held-out view: photo | render | normals
+    metrics.json       losses over time and the final evaluation
+    log.jsonl          one line per logged step
+
+Batches are drawn by a generator seeded with (seed, step), so a run is reproducible and
+``--resume`` continues exactly where the checkpoint left off.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import signal
+import subprocess
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..appearance.neural_renderer import NeuralRenderer, NeuralRendererConfig
+from ..camera.pinhole import CameraRig
+from ..errors import InvRenderError
+from ..geometry.sdf import SDFConfig, SDFNetwork
+from ..geometry.trace import TraceConfig
+from ..render.idr import render_rays, scatter_hits
+from ..variant import jit
+from .adam import Adam
+from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar, srgb_encode
+
+
+@dataclass
+class DataConfig:
+    """The ``[data]`` table: which views, at which resolution."""
+
+    images: str = "auto"
+    """``auto`` (linear EXR when present), ``ldr`` or ``hdr``."""
+    downscale: int = 1
+    """Integer downscale of images, masks and intrinsics (box filter)."""
+    res: int = 0
+    """Target image width instead of ``downscale`` (0: unused)."""
+    holdout_every: int = 8
+    """Every k-th view (positions 0, k, 2k, ...) is held out from fitting (0: none)."""
+
+
+@dataclass
+class FitConfig:
+    """The ``[fit]`` table: optimisation schedule and loss weights."""
+
+    iters: int = 3000
+    """Optimisation steps."""
+    minutes: float = 0.0
+    """Stop after this wall time (0: no limit), compile time included."""
+    batch_rays: int = 2048
+    """Rays per step, drawn uniformly over all pixels of the training views."""
+    lr: float = 5e-3
+    """Adam learning rate of the networks (IDR's MLP: 1e-4)."""
+    lr_final_factor: float = 0.1
+    """Learning rate decays exponentially to lr x this factor at the last step."""
+    warmup: int = 100
+    """Linear learning-rate warm-up steps."""
+    camera_lr: float = 1e-3
+    """Learning rate of the pose corrections (``train_cameras``)."""
+    train_cameras: bool = False
+    """Refine per-view rotation and translation (IDR's --train_cameras)."""
+    rgb_weight: float = 1.0
+    """Weight of the L1 colour loss (on sRGB values)."""
+    mask_weight: float = 100.0
+    """Weight of IDR's mask loss."""
+    mask_alpha: float = 50.0
+    """Initial alpha of sigmoid(-alpha f) in the mask loss."""
+    mask_alpha_doublings: int = 5
+    """alpha doubles this many times, evenly over the first 80% of the steps (IDR: 5)."""
+    eikonal_weight: float = 0.1
+    """Weight of the eikonal loss."""
+    eikonal_points: int = 2048
+    """Eikonal samples per step: half uniform in [-1, 1]^3, half near the current surface hits."""
+    coarse_to_fine: tuple[float, ...] = (0.1, 0.3)
+    """Step fractions at which the image resolution goes 1/4 -> 1/2 -> 1 (empty: full only)."""
+    log_every: int = 25
+    """Read the losses every k steps (reading forces a sync)."""
+    checkpoint_every: int = 500
+    """Checkpoint every k steps (and at the end, and on Ctrl-C)."""
+    preview_every: int = 500
+    """Write a preview of a held-out view every k steps (0: only at the end)."""
+    mesh_resolution: int = 256
+    """Marching-cubes grid for mesh.ply."""
+    seed: int = 0
+    """Seed of the batches (networks have their own seeds)."""
+
+
+@dataclass
+class RunConfig:
+    """Everything a fit is made of; written to ``config.json`` of the run directory."""
+
+    data: DataConfig = field(default_factory=DataConfig)
+    sdf: SDFConfig = field(default_factory=SDFConfig)
+    renderer: NeuralRendererConfig = field(default_factory=NeuralRendererConfig)
+    trace: TraceConfig = field(default_factory=TraceConfig)
+    fit: FitConfig = field(default_factory=FitConfig)
+
+    def to_dict(self) -> dict:
+        return dataclasses.asdict(self)
+
+    @staticmethod
+    def from_dict(d: dict) -> "RunConfig":
+        def build(cls, data):
+            names = {f.name for f in dataclasses.fields(cls)}
+            bad = set(data) - names
+            if bad:
+                raise InvRenderError(f"unknown config key(s) {sorted(bad)} for {cls.__name__}; valid: {sorted(names)}")
+            kw = {}
+            for f in dataclasses.fields(cls):
+                if f.name in data:
+                    v = data[f.name]
+                    kw[f.name] = tuple(v) if isinstance(v, list) else v
+            return cls(**kw)
+
+        return RunConfig(build(DataConfig, d.get("data", {})), build(SDFConfig, d.get("sdf", {})),
+                         build(NeuralRendererConfig, d.get("renderer", {})), build(TraceConfig, d.get("trace", {})),
+                         build(FitConfig, d.get("fit", {})))
+
+
+def holdout_split(n_views: int, every: int) -> tuple[list[int], list[int]]:
+    """(train positions, held-out positions): positions 0, k, 2k, ... are held out."""
+    held = [i for i in range(n_views) if every > 0 and i % every == 0]
+    if len(held) == n_views:
+        held = held[:1] if n_views > 1 else []
+    train = [i for i in range(n_views) if i not in held]
+    return train, held
+
+
+def _git_hash() -> str | None:
+    try:
+        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
+                             capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
+                               cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5)
+        h = out.stdout.strip()
+        return (h + ("-dirty" if dirty.stdout.strip() else "")) if h else None
+    except (OSError, subprocess.SubprocessError):
+        return None
+
+
+class _Level:
+    """One level of the coarse-to-fine pyramid of the training views, as Dr.Jit arrays."""
+
+    def __init__(self, images: np.ndarray, masks: np.ndarray, factor: int):
+        ns = jit()
+        self.factor = factor
+        self.n, self.h, self.w = images.shape[:3]
+        srgb = _srgb_np(images)
+        self.rgb = ns.Array3f(srgb.reshape(-1, 3).T.astype(np.float32))  # [n * h * w]
+        self.mask = ns.Bool(masks.reshape(-1))
+        self.count = self.n * self.h * self.w
+
+
+def _srgb_np(lin: np.ndarray) -> np.ndarray:
+    from ..data.image_io import linear_to_srgb
+
+    return linear_to_srgb(lin)
+
+
+class Model:
+    """The fitted model: SDF network, neural renderer and cameras, with their parameters."""
+
+    def __init__(self, cfg: RunConfig, K: np.ndarray, c2w: np.ndarray):
+        self.cfg = cfg
+        self.sdf = SDFNetwork(cfg.sdf)
+        self.renderer = NeuralRenderer(cfg.renderer, cfg.sdf.feature_dim)
+        self.rig = CameraRig(K, c2w, refine=cfg.fit.train_cameras)
+
+    def params(self) -> dict:
+        return {**{f"sdf/{k}": v for k, v in self.sdf.params().items()},
+                **{f"renderer/{k}": v for k, v in self.renderer.params().items()},
+                **{f"cam/{k}": v for k, v in self.rig.params().items()}}
+
+    def load_params(self, p: dict) -> None:
+        def part(prefix):
+            return {k[len(prefix):]: v for k, v in p.items() if k.startswith(prefix)}
+
+        self.sdf.load_params(part("sdf/"))
+        self.renderer.load_params(part("renderer/"))
+        self.rig.load_params(part("cam/"))
+
+    def render_view(self, view: int, h: int, w: int, chunk: int = 1 << 14, spp: int = 1) -> dict:
+        """Render a full view (positions index the rig): sRGB colour, normals, hit mask."""
+        import drjit as dr
+
+        ns = jit()
+        rgb = np.zeros((h * w, 3), np.float32)
+        normal = np.zeros((h * w, 3), np.float32)
+        hits = np.zeros(h * w, np.float32)
+        offsets = [(0.0, 0.0)] if spp == 1 else [((i + 0.5) / 2 - 0.5, (j + 0.5) / 2 - 0.5) for i in range(2) for j in range(2)]
+        with dr.suspend_grad():
+            for s in range(0, h * w, chunk):
+                pix = np.arange(s, min(s + chunk, h * w))
+                for dx, dy in offsets:
+                    col = ns.Float((pix % w).astype(np.float32) + dx)
+                    row = ns.Float((pix // w).astype(np.float32) + dy)
+                    view_idx = dr.zeros(ns.UInt32, len(pix)) + view
+                    o, d = self.rig.rays(view_idx, col, row)
+                    out = render_rays(self.sdf, self.renderer, o, d, self.cfg.trace)
+                    n = len(pix)
+                    rgb[pix] += np.array(scatter_hits(out.rgb_hit, out.hit_index, n)).T / len(offsets)
+                    normal[pix] += np.array(scatter_hits(out.normal_hit, out.hit_index, n)).T / len(offsets)
+                    hits[pix] += np.array(out.hit, dtype=np.float32) / len(offsets)
+        return {"rgb_srgb": rgb.reshape(h, w, 3), "normal": normal.reshape(h, w, 3), "hit": hits.reshape(h, w)}
+
+
+def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = False,
+        quiet: bool = False, stop_after_minutes: float | None = None) -> dict:
+    """Fit geometry (+ neural appearance) to *dataset* (a path or a ViewSet) into run dir *out*.
+
+    Returns the final metrics dict (also written to ``metrics.json``)."""
+    import drjit as dr
+
+    from ..data import load_dataset
+    from ..data.image_io import write_png
+    from ..data.resample import block_mean, resample_viewset
+
+    ns = jit()
+    out = Path(out)
+    t_start = time.perf_counter()
+    if resume:
+        if not (out / "config.json").exists():
+            raise InvRenderError(f"--resume: {out}/config.json not found; start the run without --resume")
+        saved = json.loads((out / "config.json").read_text())
+        cfg = RunConfig.from_dict(saved["config"])
+        dataset = dataset if dataset is not None else saved["dataset"]
+    cfg = cfg or RunConfig()
+    if not resume and out.exists() and any(out.iterdir()):
+        raise InvRenderError(f"{out} exists and is not empty; use --resume to continue it or choose another --out")
+    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
+    if not train:
+        raise InvRenderError(f"{vs.root}: no training views left after holding out every {cfg.data.holdout_every}th")
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "checkpoints").mkdir(exist_ok=True)
+    (out / "previews").mkdir(exist_ok=True)
+    if not resume:
+        (out / "config.json").write_text(json.dumps({"dataset": str(vs.root), "config": cfg.to_dict()}, indent=1))
+        import mitsuba as mi
+
+        (out / "meta.json").write_text(json.dumps({
+            "git": _git_hash(), "mitsuba": mi.__version__, "drjit": dr.__version__, "variant": mi.variant(),
+            "dataset": str(vs.root), "format": vs.format, "train_views": [vs.view_ids[i] for i in train],
+            "heldout_views": [vs.view_ids[i] for i in held], "resolution": list(vs.resolution),
+            "started": time.strftime("%Y-%m-%d %H:%M:%S"),
+        }, indent=1))
+
+    # ---------------------------------------------------------------- data pyramid (training views only)
+    fc = cfg.fit
+    imgs, msks = vs.images[train], vs.masks[train]
+    levels = []
+    n_levels = len(fc.coarse_to_fine) + 1
+    for li in range(n_levels):
+        f = 2 ** (n_levels - 1 - li)
+        if f > 1 and (vs.resolution[0] // f < 8 or vs.resolution[1] // f < 8):
+            f = 1
+        levels.append(_Level(block_mean(imgs, f) if f > 1 else imgs,
+                             (block_mean(msks.astype(np.float32), f) >= 0.5) if f > 1 else msks, f))
+
+    model = Model(cfg, vs.K[train], vs.c2w[train])
+    opt = Adam(model.params(), lr=fc.lr, eps=1e-12)
+    for k in opt.params:
+        if k.startswith("cam/"):
+            opt.lr_scale[k] = fc.camera_lr / fc.lr
+    start_it = 0
+    if resume:
+        ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz"))
+        if not ckpts:
+            raise InvRenderError(f"--resume: no checkpoint in {out}/checkpoints")
+        state = dict(np.load(ckpts[-1]))
+        opt.load_numpy(state)
+        start_it = int(state["iteration"])
+    model.load_params(opt.params)
+
+    def save_checkpoint(it: int) -> Path:
+        from ..data.image_io import atomic_path
+
+        path = out / "checkpoints" / f"ckpt-{it:07d}.npz"
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez(fh, iteration=np.array(it), **opt.state_numpy())
+        return path
+
+    log_path = out / "log.jsonl"
+    history = []
+    interrupted = {"flag": False}
+
+    def on_sigint(signum, frame):
+        interrupted["flag"] = True
+
+    old_handler = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
+    limit_min = stop_after_minutes if stop_after_minutes is not None else fc.minutes
+    from tqdm import tqdm
+
+    bar = tqdm(total=fc.iters, initial=start_it, desc="fit", disable=quiet, unit="it", dynamic_ncols=True)
+    it = start_it
+    last_psnr = float("nan")
+    compile_s = None
+    try:
+        while it < fc.iters:
+            if interrupted["flag"]:
+                break
+            if limit_min and (time.perf_counter() - t_start) / 60.0 >= limit_min:
+                break
+            t_it = time.perf_counter()
+            frac = it / max(1, fc.iters)
+            li = sum(1 for b in fc.coarse_to_fine if frac >= b)
+            lv = levels[li]
+            rng = np.random.default_rng([fc.seed, it])
+            pix = rng.integers(0, lv.count, fc.batch_rays)
+            jitter = rng.random((2, fc.batch_rays))
+            v = pix // (lv.h * lv.w)
+            rem = pix % (lv.h * lv.w)
+            col = ((rem % lv.w) + jitter[0]) * lv.factor - 0.5
+            row = ((rem // lv.w) + jitter[1]) * lv.factor - 0.5
+            pix_d = ns.UInt32(pix.astype(np.uint32))
+            target = dr.gather(ns.Array3f, lv.rgb, pix_d)
+            gt_mask = dr.gather(ns.Bool, lv.mask, pix_d)
+            o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float(col.astype(np.float32)),
+                                  ns.Float(row.astype(np.float32)))
+            res = render_rays(model.sdf, model.renderer, o, d, cfg.trace)
+            n = fc.batch_rays
+            # colour: hits inside the mask
+            m_hit = dr.gather(ns.Bool, gt_mask, res.hit_index)
+            t_hit = dr.gather(ns.Array3f, target, res.hit_index)
+            w_hit = dr.select(m_hit, 1.0, 0.0)
+            l_rgb = rgb_l1(res.rgb_hit, t_hit, w_hit, n)
+            # mask: every other ray in the sphere, at its hit / minimal-SDF point
+            sel = dr.compress(~(res.hit & gt_mask) & res.in_sphere)
+            alpha = fc.mask_alpha * 2.0 ** min(fc.mask_alpha_doublings,
+                                               math.floor(frac / 0.8 * (fc.mask_alpha_doublings + 1)))
+            if dr.width(sel) > 0:
+                f_sel = model.sdf.distance(dr.gather(ns.Array3f, res.x_trace, sel))
+                l_mask = mask_loss(f_sel, dr.gather(ns.Bool, gt_mask, sel), opaque(alpha), n)
+            else:
+                l_mask = ns.Float(0.0)
+            # eikonal: uniform + near the surface
+            n_uni = fc.eikonal_points // 2
+            p_uni = rng.uniform(-1.0, 1.0, (3, n_uni)).astype(np.float32)
+            pts = ns.Array3f(p_uni)
+            n_hit = dr.width(res.hit_index)
+            if n_hit > 0:
+                k = min(n_hit, fc.eikonal_points - n_uni)
+                near = dr.gather(ns.Array3f, dr.detach(res.x_hit), ns.UInt32(rng.integers(0, n_hit, k).astype(np.uint32)))
+                near = near + ns.Array3f(rng.normal(0.0, 0.02, (3, k)).astype(np.float32))
+                pts = ns.Array3f(*[dr.concat([pts[i], near[i]]) for i in range(3)])
+            l_eik = eikonal_loss(model.sdf(pts, with_gradient=True).gradient)
+            loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
+            dr.backward(loss)
+            warm = min(1.0, (it + 1) / max(1, fc.warmup))
+            lr = fc.lr * warm * fc.lr_final_factor ** (it / max(1, fc.iters - 1))
+            opt.step(lr)
+            model.load_params(opt.params)
+            it += 1
+            if compile_s is None:
+                compile_s = time.perf_counter() - t_it
+            if it % fc.log_every == 0 or it == fc.iters:
+                w_sum = scalar(dr.sum(w_hit))
+                mse = scalar(dr.sum(dr.squared_norm(dr.detach(res.rgb_hit) - t_hit) * w_hit)) / max(1.0, 3 * w_sum)
+                last_psnr = 10 * math.log10(1.0 / max(mse, 1e-12))
+                rec = {"iter": it, "loss": scalar(loss), "rgb": scalar(l_rgb), "mask": scalar(l_mask),
+                       "eikonal": scalar(l_eik), "psnr_batch": last_psnr, "alpha": alpha, "lr": lr,
+                       "level": lv.factor, "elapsed_s": time.perf_counter() - t_start}
+                history.append(rec)
+                with open(log_path, "a") as fh:
+                    fh.write(json.dumps(rec) + "\n")
+                bar.set_postfix(loss=f"{rec['loss']:.4f}", psnr=f"{last_psnr:.2f}", lvl=lv.factor)
+            bar.update(1)
+            if it % fc.checkpoint_every == 0:
+                save_checkpoint(it)
+            if fc.preview_every and it % fc.preview_every == 0 and held:
+                _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
+    finally:
+        bar.close()
+        if old_handler is not None:
+            signal.signal(signal.SIGINT, old_handler)
+    save_checkpoint(it)
+    fit_seconds = time.perf_counter() - t_start
+    # ---------------------------------------------------------------- outputs
+    mesh_path = export_mesh(model, vs, out / "mesh.ply", fc.mesh_resolution)
+    if held:
+        _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
+    metrics = {"iterations": it, "fit_seconds": fit_seconds, "first_step_seconds": compile_s,
+               "interrupted": interrupted["flag"], "mesh": str(mesh_path), "history": history}
+    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    if interrupted["flag"]:
+        raise KeyboardInterrupt
+    return metrics
+
+
+def _main_thread() -> bool:
+    import threading
+
+    return threading.current_thread() is threading.main_thread()
+
+
+def export_mesh(model: Model, vs, path: Path, resolution: int) -> Path:
+    """Marching cubes of the fitted SDF -> ``mesh.ply`` in the dataset's world coordinates."""
+    import trimesh
+
+    from ..geometry.mesh import extract_mesh, network_numpy_sdf
+
+    try:
+        verts, faces = extract_mesh(network_numpy_sdf(model.sdf), resolution, bound=1.0, lipschitz=2.0)
+    except ValueError as e:
+        raise InvRenderError(f"cannot extract a mesh from the fitted SDF: {e}") from None
+    verts_world = vs.to_world(verts)
+    trimesh.Trimesh(verts_world, faces, process=False).export(path)
+    return path
+
+
+def _write_preview(model: Model, vs, train, view_pos: int, path: Path, write_png) -> None:
+    """photo | render | normals of a held-out view (its own camera, not in the rig)."""
+    h, w = vs.resolution
+    rig_backup = model.rig
+    model.rig = CameraRig(vs.K[[view_pos]], vs.c2w[[view_pos]], refine=False)
+    try:
+        r = model.render_view(0, h, w)
+    finally:
+        model.rig = rig_backup
+    photo = _srgb_np(vs.images[view_pos])
+    normals = (r["normal"] * 0.5 + 0.5) * r["hit"][..., None]
+    write_png(path, encoded=np.concatenate([photo, r["rgb_srgb"], normals], axis=1))
