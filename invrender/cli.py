@@ -106,6 +106,58 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
     print(f"invrender: warning: {message}", file=sys.stderr)
 
 
+@app.command()
+def fit(
+    dataset: Optional[Path] = typer.Argument(None, help="dataset directory (omit with --resume to reuse the run's)"),
+    out: Path = typer.Option(..., "--out", help="run directory"),
+    preset: str = typer.Option("fast", "--preset", help="fast | quality | idr | tiny"),
+    iters: Optional[int] = typer.Option(None, "--iters", help="optimisation steps (default: the preset's)"),
+    minutes: Optional[float] = typer.Option(None, "--minutes", help="stop after this wall time, compile included"),
+    resume: bool = typer.Option(False, "--resume", help="continue the run in --out from its last checkpoint"),
+    downscale: Optional[int] = typer.Option(None, "--downscale", help="integer downscale of images, masks, intrinsics"),
+    res: Optional[int] = typer.Option(None, "--res", help="resample images to this width instead"),
+    train_cameras: bool = typer.Option(False, "--train-cameras", help="refine per-view poses (IDR's --train_cameras)"),
+    seed: Optional[int] = typer.Option(None, "--seed", help="batch seed"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+):
+    """Fit a neural SDF (with IDR's neural renderer) to a dataset; writes mesh.ply and metrics."""
+    from .optim.trainer import apply_overrides, fit as run_fit
+    from .presets import preset as get_preset
+
+    _use_variant()
+    cfg = None if resume else apply_overrides(get_preset(preset), iters=iters, minutes=minutes, downscale=downscale,
+                                               res=res, train_cameras=train_cameras, seed=seed)
+    if not resume and dataset is None:
+        raise InvRenderError("give the DATASET to fit (only --resume can omit it)")
+    m = run_fit(dataset, out, cfg, resume=resume, quiet=quiet,
+                stop_after_minutes=minutes if resume else None, iters_override=iters if resume else None)
+    print(f"fitted {m['iterations']} steps in {m['fit_seconds']:.0f} s; mesh: {m['mesh']}")
+
+
+@app.command("eval")
+def eval_cmd(
+    run: Path = typer.Argument(..., help="run directory of `invrender fit`"),
+    dataset: Path = typer.Argument(..., help="the dataset (with gt/ for geometry metrics)"),
+    spp: int = typer.Option(4, "--spp", help="rays per pixel of the held-out renders (1 or 4)"),
+    as_json: bool = typer.Option(False, "--json", help="print the full result as JSON"),
+):
+    """Chamfer-L1 against gt/mesh.ply, and PSNR/SSIM/IoU/normal error on held-out views."""
+    from .optim.evaluate import evaluate
+
+    _use_variant()
+    r = evaluate(run, dataset, spp=spp)
+    if as_json:
+        print(json.dumps(r, indent=1))
+        return
+    for key, label in [("chamfer_l1_radius", "Chamfer-L1 (bounding radius)"), ("chamfer_l1_world", "Chamfer-L1 (scene units)"),
+                       ("psnr", "held-out PSNR (dB)"), ("psnr_masked", "held-out PSNR in mask (dB)"),
+                       ("ssim", "held-out SSIM"), ("mask_iou", "held-out mask IoU"),
+                       ("normal_error_deg", "normal error (deg)")]:
+        if key in r:
+            print(f"{label:32s} {r[key]:.4f}")
+    print(f"wrote {Path(run) / 'eval.json'}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2."""
     warnings.showwarning = _show_warning

@@ -67,11 +67,14 @@ class SDFConfig:
     """Radius of the sphere the network is initialised to (normalised units)."""
     seed: int = 0
     """Seed of the weight initialisation."""
+    init_steps: int = 150
+    """After the geometric initialisation, Adam steps fitting the network to the sphere's
+    exact SDF (a narrow 2 x 64 network starts far from a sphere otherwise); 0 disables."""
 
     @staticmethod
     def idr() -> "SDFConfig":
         """IDR's reference network: positional encoding, 8 x 256, skip at 4, 256 features."""
-        return SDFConfig(encoding="frequency", hidden=256, layers=8, skip=(4,), feature_dim=256)
+        return SDFConfig(encoding="frequency", hidden=256, layers=8, skip=(4,), feature_dim=256, init_steps=30)
 
 
 @dataclass
@@ -226,6 +229,8 @@ class SDFNetwork:
         dims = [self.input_dim] + [cfg.hidden] * cfg.layers + [1 + cfg.feature_dim]
         self.mlp = TangentMLP(dims, tuple(cfg.skip), cfg.softplus_beta, "sdf")
         self._geometric_init(dims, rng)
+        if cfg.init_steps > 0:
+            self._fit_sphere(cfg.init_steps, rng)
 
     def _geometric_init(self, dims: list[int], rng: np.random.Generator) -> None:
         ns = jit()
@@ -248,6 +253,25 @@ class SDFNetwork:
                     W[:, dims[l] + 3:] = 0.0
             self.mlp.weights.append(ns.TensorXf(W.astype(np.float32)))
             self.mlp.biases.append(ns.TensorXf(b.astype(np.float32).reshape(-1, 1)))
+
+    def _fit_sphere(self, steps: int, rng: np.random.Generator, points: int = 4096) -> None:
+        """Adam on |f(x) - (|x| - r)| + eikonal, uniform points in [-1, 1]^3 (seeded)."""
+        import drjit as dr
+
+        from ..nn import Adam
+
+        ns = jit()
+        opt = Adam(self.params(), lr=1e-3 if self.cfg.encoding == "frequency" else 5e-3, eps=1e-12)
+        for _ in range(steps):
+            self.load_params(opt.params)
+            p = rng.uniform(-1.0, 1.0, (3, points)).astype(np.float32)
+            x = ns.Array3f(p)
+            s = self(x, with_gradient=True)
+            target = ns.Float(np.linalg.norm(p, axis=0) - self.cfg.init_radius)
+            loss = dr.mean(dr.abs(s.distance - target)) + 0.1 * dr.mean(dr.square(dr.norm(s.gradient) - 1.0))
+            dr.backward(loss)
+            opt.step()
+        self.load_params({k: dr.detach(v) for k, v in opt.params.items()})
 
     # -------------------------------------------------------------- parameters
     def params(self) -> dict:
@@ -309,7 +333,7 @@ class SphereSDF:
 
     def __init__(self, center=(0.0, 0.0, 0.0), radius: float = 0.5):
         ns = jit()
-        self.center = ns.Array3f(*center)
+        self.center = ns.Array3f(*[float(c) for c in center])
         self.radius = ns.Float(radius)
 
     def params(self) -> dict:

@@ -37,6 +37,8 @@ class TraceConfig:
     """Secant refinement iterations after a sign change."""
     bound_radius: float = 1.0
     """Radius of the bounding sphere (normalised units)."""
+    secant_delta: float = 1e-3
+    """Step of the final secant refinement of each hit along its ray."""
 
 
 @dataclass
@@ -123,6 +125,21 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
             _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, undecided, cfg)
 
         hit = converged & in_sphere
+        # 3b. one secant step along the ray on every hit: |f| < epsilon bounds the distance to
+        # the surface, not the error in t, which grows as 1/|cos| on grazing rays
+        hit_idx = dr.compress(hit)
+        if dr.width(hit_idx) > 0:
+            oh = dr.gather(ns.Array3f, o, hit_idx)
+            dh = dr.gather(ns.Array3f, d, hit_idx)
+            th = dr.gather(ns.Float, t_f, hit_idx)
+            m = dr.width(hit_idx)
+            step = cfg.secant_delta
+            both = sdf.distance(ns.Array3f(*[dr.concat([oh[i] + th * dh[i], oh[i] + (th - step) * dh[i]]) for i in range(3)]))
+            f1 = dr.gather(ns.Float, both, dr.arange(ns.UInt32, m))
+            f2 = dr.gather(ns.Float, both, dr.arange(ns.UInt32, m) + dr.opaque(ns.UInt32, m))
+            slope = (f1 - f2) / step
+            dt = dr.clip(-f1 / dr.select(slope < -1e-3, slope, -1e-3), -step, step)
+            dr.scatter(t_f, th + dr.select(slope < -1e-3, dt, 0.0), hit_idx)
         # 4. minimal-SDF point on rays that miss but cross the sphere
         t_min = ns.Float(t_f)
         miss_idx = dr.compress(~hit & in_sphere)

@@ -34,7 +34,7 @@ from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig
 from ..render.idr import render_rays, scatter_hits
 from ..variant import jit
-from .adam import Adam
+from ..nn import Adam
 from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar, srgb_encode
 
 
@@ -130,6 +130,27 @@ class RunConfig:
                          build(FitConfig, d.get("fit", {})))
 
 
+def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None, res=None,
+                    train_cameras: bool = False, seed=None) -> RunConfig:
+    """A copy of *cfg* with the command-line overrides applied."""
+    fit_kw = {}
+    if iters is not None:
+        fit_kw["iters"] = int(iters)
+    if minutes is not None:
+        fit_kw["minutes"] = float(minutes)
+    if train_cameras:
+        fit_kw["train_cameras"] = True
+    if seed is not None:
+        fit_kw["seed"] = int(seed)
+    data_kw = {}
+    if downscale is not None:
+        data_kw["downscale"] = int(downscale)
+    if res is not None:
+        data_kw["res"] = int(res)
+    return dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, **fit_kw),
+                               data=dataclasses.replace(cfg.data, **data_kw))
+
+
 def holdout_split(n_views: int, every: int) -> tuple[list[int], list[int]]:
     """(train positions, held-out positions): positions 0, k, 2k, ... are held out."""
     held = [i for i in range(n_views) if every > 0 and i % every == 0]
@@ -218,7 +239,7 @@ class Model:
 
 
 def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = False,
-        quiet: bool = False, stop_after_minutes: float | None = None) -> dict:
+        quiet: bool = False, stop_after_minutes: float | None = None, iters_override: int | None = None) -> dict:
     """Fit geometry (+ neural appearance) to *dataset* (a path or a ViewSet) into run dir *out*.
 
     Returns the final metrics dict (also written to ``metrics.json``)."""
@@ -236,6 +257,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             raise InvRenderError(f"--resume: {out}/config.json not found; start the run without --resume")
         saved = json.loads((out / "config.json").read_text())
         cfg = RunConfig.from_dict(saved["config"])
+        if iters_override is not None:  # extend (or shorten) a resumed run; the schedule follows
+            cfg = apply_overrides(cfg, iters=iters_override)
         dataset = dataset if dataset is not None else saved["dataset"]
     cfg = cfg or RunConfig()
     if not resume and out.exists() and any(out.iterdir()):

@@ -103,7 +103,20 @@ def csg_statue_sdf() -> SDF:
     return sdf
 
 
+def blob_sdf(radius: float = 0.75, bump: float = 0.08, frequency: float = 3.0) -> SDF:
+    """A sphere with smooth bumps (a "sphere-like" object for quick geometry tests). The
+    bump term is divided by the Lipschitz bound so the field stays a distance bound."""
+    lipschitz = 1.0 + bump * frequency * np.sqrt(3.0)
+
+    def sdf(x: np.ndarray) -> np.ndarray:
+        bumps = np.sin(frequency * x[:, 0]) * np.sin(frequency * x[:, 1] + 0.5) * np.sin(frequency * x[:, 2] + 1.0)
+        return (np.linalg.norm(x, axis=-1) - radius - bump * bumps) / lipschitz
+
+    return sdf
+
+
 OBJECTS: dict[str, Callable[..., SDF]] = {
+    "blob": blob_sdf,
     "torus_knot": torus_knot_sdf,
     "bowl_sphere": bowl_sphere_sdf,
     "csg_statue": csg_statue_sdf,

@@ -19,7 +19,7 @@ from ..errors import SceneSpecError
 @dataclass
 class ObjectSpec:
     type: str = "torus_knot"
-    """Built-in object: ``torus_knot``, ``bowl_sphere`` or ``csg_statue``."""
+    """Built-in object: ``torus_knot``, ``bowl_sphere``, ``csg_statue`` or ``blob``."""
     params: dict = field(default_factory=dict)
     """Keyword arguments of the object's SDF constructor (see ``invrender/synthetic/objects.py``)."""
     mesh_resolution: int = 160

@@ -1,0 +1,109 @@
+"""Evaluation of a geometry run (``invrender eval RUN DATASET``).
+
+* Chamfer-L1 between the run's ``mesh.ply`` and the dataset's ``gt/mesh.ply``, in scene
+  units and in units of the bounding-sphere radius (``scale_mat``);
+* on the held-out views (never used in fitting): PSNR (whole image, and inside the mask),
+  SSIM, mask IoU and the mean angle between rendered and ground-truth normals.
+Results go to ``RUN/eval.json``."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InvRenderError
+from .trainer import Model, RunConfig, holdout_split
+
+
+def load_run(run: str | Path, vs) -> tuple[RunConfig, Model]:
+    """Rebuild the model of *run* from its config and latest checkpoint, for the views of *vs*
+    (already resampled as in the run)."""
+    run = Path(run)
+    cfg_path = run / "config.json"
+    if not cfg_path.exists():
+        raise InvRenderError(f"{run}: not a run directory (no config.json); run `invrender fit` first")
+    cfg = RunConfig.from_dict(json.loads(cfg_path.read_text())["config"])
+    ckpts = sorted((run / "checkpoints").glob("ckpt-*.npz"))
+    if not ckpts:
+        raise InvRenderError(f"{run}/checkpoints: no checkpoint")
+    train, _ = holdout_split(vs.n_views, cfg.data.holdout_every)
+    model = Model(cfg, vs.K[train], vs.c2w[train])
+    state = dict(np.load(ckpts[-1]))
+    params = {}
+    ns_params = model.params()
+    from ..variant import jit
+
+    ns = jit()
+    for k, v in ns_params.items():
+        arr = np.asarray(state[f"param/{k}"], np.float32)
+        params[k] = ns.TensorXf(arr.reshape(v.shape)) if isinstance(v, ns.TensorXf) else ns.Float(arr.ravel())
+    model.load_params(params)
+    return cfg, model
+
+
+def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dict:
+    """Evaluate *run* against *dataset* (path or ViewSet); returns and writes ``eval.json``."""
+    import trimesh
+
+    from ..camera.pinhole import CameraRig
+    from ..data import load_dataset
+    from ..data.image_io import linear_to_srgb, read_exr
+    from ..data.resample import resample_viewset
+    from ..metrics import chamfer_l1, iou, normal_angle_deg, psnr, sample_surface, ssim
+
+    run = Path(run)
+    cfg_d = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else None
+    if cfg_d is None:
+        raise InvRenderError(f"{run}: not a run directory (no config.json)")
+    cfg = RunConfig.from_dict(cfg_d["config"])
+    vs_full = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs = resample_viewset(vs_full, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    cfg, model = load_run(run, vs)
+    _, held = holdout_split(vs.n_views, cfg.data.holdout_every)
+    result: dict = {"run": str(run), "dataset": str(vs.root), "heldout_views": [vs.view_ids[i] for i in held]}
+
+    radius = float(np.cbrt(abs(np.linalg.det(vs.scale_mat[:3, :3]))))
+    mesh_path = run / "mesh.ply"
+    gt_mesh = vs.gt_dir / "mesh.ply" if vs.gt_dir is not None else None
+    if mesh_path.exists() and gt_mesh is not None and gt_mesh.exists():
+        a = trimesh.load(mesh_path, process=False)
+        b = trimesh.load(gt_mesh, process=False)
+        pa = sample_surface(np.asarray(a.vertices), np.asarray(a.faces), 200_000, seed=0)
+        pb = sample_surface(np.asarray(b.vertices), np.asarray(b.faces), 200_000, seed=1)
+        ch = chamfer_l1(pa, pb)
+        result["chamfer_l1_world"] = ch["chamfer_l1"]
+        result["chamfer_l1_radius"] = ch["chamfer_l1"] / radius
+        result["accuracy_radius"] = ch["accuracy"] / radius
+        result["completeness_radius"] = ch["completeness"] / radius
+        result["bounding_radius_world"] = radius
+
+    per_view = []
+    h, w = vs.resolution
+    for pos in held:
+        saved = model.rig
+        model.rig = CameraRig(vs.K[[pos]], vs.c2w[[pos]], refine=False)
+        try:
+            r = model.render_view(0, h, w, spp=spp)
+        finally:
+            model.rig = saved
+        photo = linear_to_srgb(vs.images[pos])
+        pred = np.clip(r["rgb_srgb"], 0, 1)
+        m = vs.masks[pos]
+        rec = {"view": vs.view_ids[pos], "psnr": psnr(pred, photo), "psnr_masked": psnr(pred, photo, m),
+               "ssim": ssim(pred, photo), "mask_iou": iou(r["hit"] >= 0.5, m)}
+        if vs.gt_dir is not None and (vs.gt_dir / "normal").is_dir() and not cfg.data.downscale > 1 and not cfg.data.res:
+            gt_n = read_exr(vs.gt_dir / "normal" / f"{vs.view_ids[pos]:04d}.exr")
+            both = m & (r["hit"] >= 0.999)
+            if both.any():
+                rec["normal_error_deg"] = float(normal_angle_deg(r["normal"][both], gt_n[both]).mean())
+        per_view.append(rec)
+    if per_view:
+        for key in ("psnr", "psnr_masked", "ssim", "mask_iou", "normal_error_deg"):
+            vals = [p[key] for p in per_view if key in p]
+            if vals:
+                result[key] = float(np.mean(vals))
+    result["per_view"] = per_view
+    (run / "eval.json").write_text(json.dumps(result, indent=1))
+    return result
