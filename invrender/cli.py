@@ -118,6 +118,8 @@ def fit(
     res: Optional[int] = typer.Option(None, "--res", help="resample images to this width instead"),
     train_cameras: bool = typer.Option(False, "--train-cameras", help="refine per-view poses (IDR's --train_cameras)"),
     seed: Optional[int] = typer.Option(None, "--seed", help="batch seed"),
+    deterministic: bool = typer.Option(False, "--deterministic",
+                                       help="one Dr.Jit thread: bit-for-bit reproducible runs and resumes (slower)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ):
     """Fit a neural SDF (with IDR's neural renderer) to a dataset; writes mesh.ply and metrics."""
@@ -126,7 +128,8 @@ def fit(
 
     _use_variant()
     cfg = None if resume else apply_overrides(get_preset(preset), iters=iters, minutes=minutes, downscale=downscale,
-                                               res=res, train_cameras=train_cameras, seed=seed)
+                                               res=res, train_cameras=train_cameras, seed=seed,
+                                               deterministic=deterministic)
     if not resume and dataset is None:
         raise InvRenderError("give the DATASET to fit (only --resume can omit it)")
     m = run_fit(dataset, out, cfg, resume=resume, quiet=quiet,

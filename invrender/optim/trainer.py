@@ -96,6 +96,11 @@ class FitConfig:
     """Marching-cubes grid for mesh.ply."""
     seed: int = 0
     """Seed of the batches (networks have their own seeds)."""
+    deterministic: bool = False
+    """Run Dr.Jit on one thread so the run is bit-for-bit reproducible (and ``--resume``
+    continues exactly as an uninterrupted run). With several threads the order of atomic
+    gradient accumulations varies, runs differ in the last bits, and Adam amplifies that;
+    one thread costs about 2/3 of the throughput on 2 cores."""
 
 
 @dataclass
@@ -131,7 +136,7 @@ class RunConfig:
 
 
 def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None, res=None,
-                    train_cameras: bool = False, seed=None) -> RunConfig:
+                    train_cameras: bool = False, seed=None, deterministic: bool = False) -> RunConfig:
     """A copy of *cfg* with the command-line overrides applied."""
     fit_kw = {}
     if iters is not None:
@@ -142,6 +147,8 @@ def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None,
         fit_kw["train_cameras"] = True
     if seed is not None:
         fit_kw["seed"] = int(seed)
+    if deterministic:
+        fit_kw["deterministic"] = True
     data_kw = {}
     if downscale is not None:
         data_kw["downscale"] = int(downscale)
@@ -239,10 +246,12 @@ class Model:
 
 
 def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = False,
-        quiet: bool = False, stop_after_minutes: float | None = None, iters_override: int | None = None) -> dict:
+        quiet: bool = False, stop_after_minutes: float | None = None, iters_override: int | None = None,
+        stop_at_iter: int | None = None) -> dict:
     """Fit geometry (+ neural appearance) to *dataset* (a path or a ViewSet) into run dir *out*.
 
-    Returns the final metrics dict (also written to ``metrics.json``)."""
+    ``stop_at_iter`` ends this session early at that step (checkpointed, resumable), as a
+    Ctrl-C would. Returns the final metrics dict (also written to ``metrics.json``)."""
     import drjit as dr
 
     from ..data import load_dataset
@@ -279,6 +288,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             "git": _git_hash(), "mitsuba": mi.__version__, "drjit": dr.__version__, "variant": mi.variant(),
             "dataset": str(vs.root), "format": vs.format, "train_views": [vs.view_ids[i] for i in train],
             "heldout_views": [vs.view_ids[i] for i in held], "resolution": list(vs.resolution),
+            "scale_mat": vs.scale_mat.tolist(),
             "started": time.strftime("%Y-%m-%d %H:%M:%S"),
         }, indent=1))
 
@@ -326,6 +336,9 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         interrupted["flag"] = True
 
     old_handler = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
+    threads_before = dr.thread_count()
+    if fc.deterministic:
+        dr.set_thread_count(1)
     limit_min = stop_after_minutes if stop_after_minutes is not None else fc.minutes
     from tqdm import tqdm
 
@@ -335,7 +348,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     compile_s = None
     try:
         while it < fc.iters:
-            if interrupted["flag"]:
+            if interrupted["flag"] or (stop_at_iter is not None and it >= stop_at_iter):
                 break
             if limit_min and (time.perf_counter() - t_start) / 60.0 >= limit_min:
                 break
@@ -411,6 +424,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         bar.close()
         if old_handler is not None:
             signal.signal(signal.SIGINT, old_handler)
+        dr.set_thread_count(threads_before)
     save_checkpoint(it)
     fit_seconds = time.perf_counter() - t_start
     # ---------------------------------------------------------------- outputs

@@ -65,6 +65,7 @@ def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None) -> Ra
     import drjit as dr
 
     ns = jit()
+    o, d = ns.Array3f(o), ns.Array3f(d)  # also accepts Mitsuba's Point3f / Vector3f
     tr = sphere_trace(sdf, dr.detach(o), dr.detach(d), trace_cfg)
     idx = dr.compress(tr.hit)
     o_h = dr.gather(ns.Array3f, o, idx)

@@ -1,0 +1,106 @@
+"""Fitting geometry end to end on a tiny synthetic capture (16 views at 32x32)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+
+import numpy as np
+import pytest
+
+from conftest import REPO
+
+
+@pytest.fixture(scope="session")
+def blob_capture(tmp_path_factory):
+    from invrender import synth
+    from invrender.synthetic.spec import load_scene_spec
+
+    spec = load_scene_spec(REPO / "scenes" / "blob.toml")
+    spec.render = dataclasses.replace(spec.render, aov_spp=4)
+    spec.object = dataclasses.replace(spec.object, mesh_resolution=96)
+    out = tmp_path_factory.mktemp("fit") / "blob"
+    synth(spec, out, views=16, res=32, spp=32, quiet=True)
+    return out
+
+
+def _tiny(iters: int):
+    from invrender.presets import tiny
+
+    cfg = tiny()
+    cfg.fit = dataclasses.replace(cfg.fit, iters=iters)
+    return cfg
+
+
+def _chamfer_of_init(vs, cfg) -> float:
+    """Chamfer-L1 (bounding radius units) of the network's initial sphere against gt."""
+    import trimesh
+
+    from invrender.geometry.mesh import extract_mesh, network_numpy_sdf
+    from invrender.geometry.sdf import SDFNetwork
+    from invrender.metrics import chamfer_l1, sample_surface
+
+    v, f = extract_mesh(network_numpy_sdf(SDFNetwork(cfg.sdf)), 96, bound=1.0, lipschitz=2.0)
+    gt = trimesh.load(vs.gt_dir / "mesh.ply", process=False)
+    pa = sample_surface(vs.to_world(v), f, 50_000)
+    pb = sample_surface(np.asarray(gt.vertices), np.asarray(gt.faces), 50_000, seed=1)
+    radius = vs.scale_mat[0, 0]
+    return chamfer_l1(pa, pb)["chamfer_l1"] / radius
+
+
+def test_fit_reduces_chamfer_well_below_the_initial_sphere(blob_capture, tmp_path):
+    from invrender import load_dataset
+    from invrender.optim.evaluate import evaluate
+    from invrender.optim.trainer import fit
+
+    cfg = _tiny(300)
+    run = tmp_path / "run"
+    m = fit(blob_capture, run, cfg, quiet=True)
+    assert m["iterations"] == 300
+    for name in ["config.json", "meta.json", "mesh.ply", "metrics.json", "log.jsonl"]:
+        assert (run / name).exists(), name
+    meta = json.loads((run / "meta.json").read_text())
+    assert meta["heldout_views"] == [0, 8] and len(meta["train_views"]) == 14
+    r = evaluate(run, blob_capture, spp=1)
+    vs = load_dataset(blob_capture)
+    init = _chamfer_of_init(vs, cfg)
+    assert r["chamfer_l1_radius"] < 0.4 * init, (r["chamfer_l1_radius"], init)
+    assert r["mask_iou"] > 0.9 and r["psnr"] > 17.0  # a black render scores about 10 dB here
+    # the mesh is in the dataset's world frame: it overlaps the ground truth's bounding box
+    import trimesh
+
+    fitted = trimesh.load(run / "mesh.ply", process=False)
+    gt = trimesh.load(blob_capture / "gt" / "mesh.ply", process=False)
+    assert np.allclose(fitted.bounds, gt.bounds, atol=0.1 * vs.scale_mat[0, 0])
+
+
+def test_resume_continues_bit_for_bit(blob_capture, tmp_path):
+    """With --deterministic, an interrupted and resumed run ends exactly where the
+    uninterrupted one does (every parameter and Adam moment, bit for bit)."""
+    from invrender.optim.trainer import fit
+
+    cfg = _tiny(30)
+    cfg.fit = dataclasses.replace(cfg.fit, checkpoint_every=10, deterministic=True)
+    fit(blob_capture, tmp_path / "straight", cfg, quiet=True)
+    fit(blob_capture, tmp_path / "split", cfg, quiet=True, stop_at_iter=20)
+    fit(None, tmp_path / "split", resume=True, quiet=True)
+    a = np.load(tmp_path / "straight" / "checkpoints" / "ckpt-0000030.npz")
+    b = np.load(tmp_path / "split" / "checkpoints" / "ckpt-0000030.npz")
+    assert sorted(a.files) == sorted(b.files)
+    for k in a.files:
+        assert np.array_equal(a[k], b[k]), k
+
+
+def test_cli_fit_and_eval(blob_capture, tmp_path, capsys):
+    from invrender.cli import main
+
+    run = tmp_path / "cli"
+    assert main(["fit", str(blob_capture), "--out", str(run), "--preset", "tiny", "--iters", "20", "--quiet"]) == 0
+    assert main(["eval", str(run), str(blob_capture), "--spp", "1", "--json"]) == 0
+    out = capsys.readouterr().out
+    res = json.loads(out[out.index("{"):])
+    assert {"chamfer_l1_radius", "psnr", "ssim", "mask_iou", "normal_error_deg"} <= set(res)
+    # refusing to overwrite a run, and a clear error for --resume without a run
+    assert main(["fit", str(blob_capture), "--out", str(run), "--preset", "tiny", "--quiet"]) == 2
+    assert main(["fit", "--out", str(tmp_path / "nothing"), "--resume"]) == 2
+    assert "config.json not found" in capsys.readouterr().err
