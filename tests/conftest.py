@@ -52,3 +52,28 @@ def effect_capture(tmp_path_factory):
         return cache[key]
 
     return make
+
+
+@pytest.fixture(scope="session")
+def blob_capture(tmp_path_factory):
+    from invrender import synth
+    from invrender.synthetic.spec import load_scene_spec
+
+    spec = load_scene_spec(REPO / "scenes" / "blob.toml")
+    spec.render = dataclasses.replace(spec.render, aov_spp=4)
+    spec.object = dataclasses.replace(spec.object, mesh_resolution=96)
+    out = tmp_path_factory.mktemp("fit") / "blob"
+    synth(spec, out, views=16, res=32, spp=32, quiet=True)
+    return out
+
+
+@pytest.fixture(scope="session")
+def blob_run(blob_capture, tmp_path_factory):
+    """The tiny preset fitted to the blob capture for 300 steps (shared by fit/render tests)."""
+    from invrender.optim.trainer import fit
+    from invrender.presets import tiny
+
+    run = tmp_path_factory.mktemp("runs") / "blob"
+    cfg = tiny()
+    metrics = fit(blob_capture, run, cfg, quiet=True)
+    return run, metrics, cfg

@@ -11,19 +11,6 @@ import pytest
 from conftest import REPO
 
 
-@pytest.fixture(scope="session")
-def blob_capture(tmp_path_factory):
-    from invrender import synth
-    from invrender.synthetic.spec import load_scene_spec
-
-    spec = load_scene_spec(REPO / "scenes" / "blob.toml")
-    spec.render = dataclasses.replace(spec.render, aov_spp=4)
-    spec.object = dataclasses.replace(spec.object, mesh_resolution=96)
-    out = tmp_path_factory.mktemp("fit") / "blob"
-    synth(spec, out, views=16, res=32, spp=32, quiet=True)
-    return out
-
-
 def _tiny(iters: int):
     from invrender.presets import tiny
 
@@ -48,14 +35,11 @@ def _chamfer_of_init(vs, cfg) -> float:
     return chamfer_l1(pa, pb)["chamfer_l1"] / radius
 
 
-def test_fit_reduces_chamfer_well_below_the_initial_sphere(blob_capture, tmp_path):
+def test_fit_reduces_chamfer_well_below_the_initial_sphere(blob_capture, blob_run):
     from invrender import load_dataset
     from invrender.optim.evaluate import evaluate
-    from invrender.optim.trainer import fit
 
-    cfg = _tiny(300)
-    run = tmp_path / "run"
-    m = fit(blob_capture, run, cfg, quiet=True)
+    run, m, cfg = blob_run
     assert m["iterations"] == 300
     for name in ["config.json", "meta.json", "mesh.ply", "metrics.json", "log.jsonl"]:
         assert (run / name).exists(), name

@@ -22,17 +22,20 @@ class NeuralRendererConfig:
     """Hidden layers (IDR: 4)."""
     view_frequencies: int = 4
     """Positional-encoding frequencies of the view direction (IDR: 4)."""
+    position_frequencies: int = 6
+    """Positional-encoding frequencies of the position (IDR: 0, raw x only). Spatially
+    varying albedo is much easier to represent with them."""
     seed: int = 1
     """Seed of the weight initialisation."""
 
 
 class NeuralRenderer:
-    """MLP over ``[x, PE(v), n, z]`` -> sRGB colour (sigmoid), ReLU hidden layers."""
+    """MLP over ``[PE(x), PE(v), n, z]`` -> sRGB colour (sigmoid), ReLU hidden layers."""
 
     def __init__(self, cfg: NeuralRendererConfig, feature_dim: int):
         self.cfg = cfg
         self.feature_dim = feature_dim
-        in_dim = 3 + 3 * (1 + 2 * cfg.view_frequencies) + 3 + feature_dim
+        in_dim = 3 * (1 + 2 * cfg.position_frequencies) + 3 * (1 + 2 * cfg.view_frequencies) + 3 + feature_dim
         dims = [in_dim] + [cfg.hidden] * cfg.layers + [3]
         self.mlp = TangentMLP(dims, (), 0.0, "renderer", activation="relu")
         rng = np.random.default_rng(cfg.seed)
@@ -53,7 +56,11 @@ class NeuralRenderer:
 
         ns = jit()
         n = dr.width(x)
-        rows = [x[0], x[1], x[2], view_dir[0], view_dir[1], view_dir[2]]
+        rows = [x[0], x[1], x[2]]
+        for k in range(self.cfg.position_frequencies):
+            f = 2.0**k
+            rows += [dr.sin(f * x[i]) for i in range(3)] + [dr.cos(f * x[i]) for i in range(3)]
+        rows += [view_dir[0], view_dir[1], view_dir[2]]
         for k in range(self.cfg.view_frequencies):
             f = 2.0**k
             rows += [dr.sin(f * view_dir[i]) for i in range(3)] + [dr.cos(f * view_dir[i]) for i in range(3)]

@@ -12,8 +12,8 @@ active (``dr.compress``), so the work follows the rays that have not converged.
 4. For rays that miss, the point of minimal SDF along the ray (uniform samples in
    ``[t_near, t_far]``) is returned too: IDR's mask loss uses it.
 
-The hit point is *not* differentiable here; :mod:`invrender.render.integrator` re-attaches
-gradients with IDR's implicit differentiation.
+The hit point is *not* differentiable here; :func:`invrender.render.idr.implicit_hit_point`
+re-attaches gradients with IDR's implicit differentiation.
 """
 
 from __future__ import annotations
@@ -107,7 +107,7 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
             ff = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m))
             fb = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m) + dr.opaque(ns.UInt32, m))
             conv_now = dr.abs(ff) < cfg.epsilon
-            # overshoot (inside the surface): step back by half the previous step
+            # overshoot (inside the surface, f < 0): step back by |f| / 2
             tf_next = dr.select(ff < 0, tf + 0.5 * ff, tf + ff)
             tb_next = dr.select(fb < 0, tb - 0.5 * fb, tb - fb)
             tf_next = dr.select(conv_now, tf, tf_next)

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvRenderError
-from .trainer import Model, RunConfig, holdout_split
+from .trainer import Model, RunConfig, holdout_split, without_sphere_prefit
 
 
 def load_run(run: str | Path, vs) -> tuple[RunConfig, Model]:
@@ -29,7 +29,7 @@ def load_run(run: str | Path, vs) -> tuple[RunConfig, Model]:
     if not ckpts:
         raise InvRenderError(f"{run}/checkpoints: no checkpoint")
     train, _ = holdout_split(vs.n_views, cfg.data.holdout_every)
-    model = Model(cfg, vs.K[train], vs.c2w[train])
+    model = Model(without_sphere_prefit(cfg), vs.K[train], vs.c2w[train])
     state = dict(np.load(ckpts[-1]))
     params = {}
     ns_params = model.params()
@@ -53,6 +53,8 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dic
     from ..data.resample import resample_viewset
     from ..metrics import chamfer_l1, iou, normal_angle_deg, psnr, sample_surface, ssim
 
+    if spp not in (1, 4):
+        raise InvRenderError(f"--spp {spp}: use 1 (pixel centres) or 4 (2 x 2 stratified)")
     run = Path(run)
     cfg_d = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else None
     if cfg_d is None:

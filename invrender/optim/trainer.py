@@ -7,11 +7,13 @@ A run directory holds::
     checkpoints/ckpt-NNNNNNN.npz   parameters, Adam moments and step (every N steps, at the end, on Ctrl-C)
     mesh.ply           extracted surface in the dataset's world coordinates (scale_mat applied)
     previews/iter-NNNNNNN.png      a held-out view: photo | render | normals
-    metrics.json       losses over time and the final evaluation
+    metrics.json       losses over time (this session), fit time, first-step (compile) time
+    eval.json          written by ``invrender eval``
     log.jsonl          one line per logged step
 
-Batches are drawn by a generator seeded with (seed, step), so a run is reproducible and
-``--resume`` continues exactly where the checkpoint left off.
+Batches are drawn by a generator seeded with (seed, step) and checkpoints hold the full
+optimiser state, so ``--resume`` continues from exactly the checkpointed state; with
+``deterministic`` (one thread) the whole run is bit-for-bit reproducible.
 """
 
 from __future__ import annotations
@@ -63,7 +65,7 @@ class FitConfig:
     batch_rays: int = 2048
     """Rays per step, drawn uniformly over all pixels of the training views."""
     lr: float = 5e-3
-    """Adam learning rate of the networks (IDR's MLP: 1e-4)."""
+    """Adam learning rate of the networks (IDR's own setting: 1e-4; the ``idr`` preset uses 5e-4)."""
     lr_final_factor: float = 0.1
     """Learning rate decays exponentially to lr x this factor at the last step."""
     warmup: int = 100
@@ -79,7 +81,7 @@ class FitConfig:
     mask_alpha: float = 50.0
     """Initial alpha of sigmoid(-alpha f) in the mask loss."""
     mask_alpha_doublings: int = 5
-    """alpha doubles this many times, evenly over the first 80% of the steps (IDR: 5)."""
+    """alpha doubles this many times, at steps 0.8 k / (d + 1) of the run, k = 1..d (IDR: 5)."""
     eikonal_weight: float = 0.1
     """Weight of the eikonal loss."""
     eikonal_points: int = 2048
@@ -156,6 +158,11 @@ def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None,
         data_kw["res"] = int(res)
     return dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, **fit_kw),
                                data=dataclasses.replace(cfg.data, **data_kw))
+
+
+def without_sphere_prefit(cfg: RunConfig) -> RunConfig:
+    """*cfg* with the SDF's sphere pre-fit off: for models whose weights come from a checkpoint."""
+    return dataclasses.replace(cfg, sdf=dataclasses.replace(cfg.sdf, init_steps=0))
 
 
 def holdout_split(n_views: int, every: int) -> tuple[list[int], list[int]]:
@@ -268,6 +275,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         cfg = RunConfig.from_dict(saved["config"])
         if iters_override is not None:  # extend (or shorten) a resumed run; the schedule follows
             cfg = apply_overrides(cfg, iters=iters_override)
+            saved["config"] = cfg.to_dict()
+            (out / "config.json").write_text(json.dumps(saved, indent=1))
         dataset = dataset if dataset is not None else saved["dataset"]
     cfg = cfg or RunConfig()
     if not resume and out.exists() and any(out.iterdir()):
@@ -281,7 +290,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     (out / "checkpoints").mkdir(exist_ok=True)
     (out / "previews").mkdir(exist_ok=True)
     if not resume:
-        (out / "config.json").write_text(json.dumps({"dataset": str(vs.root), "config": cfg.to_dict()}, indent=1))
+        (out / "config.json").write_text(json.dumps({"dataset": str(Path(vs.root).resolve()), "config": cfg.to_dict()},
+                                                    indent=1))
         import mitsuba as mi
 
         (out / "meta.json").write_text(json.dumps({
@@ -304,7 +314,10 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         levels.append(_Level(block_mean(imgs, f) if f > 1 else imgs,
                              (block_mean(msks.astype(np.float32), f) >= 0.5) if f > 1 else msks, f))
 
-    model = Model(cfg, vs.K[train], vs.c2w[train])
+    threads_before = dr.thread_count()
+    if fc.deterministic:  # before the model: its sphere pre-fit accumulates gradients too
+        dr.set_thread_count(1)
+    model = Model(without_sphere_prefit(cfg) if resume else cfg, vs.K[train], vs.c2w[train])
     opt = Adam(model.params(), lr=fc.lr, eps=1e-12)
     for k in opt.params:
         if k.startswith("cam/"):
@@ -336,9 +349,6 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         interrupted["flag"] = True
 
     old_handler = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
-    threads_before = dr.thread_count()
-    if fc.deterministic:
-        dr.set_thread_count(1)
     limit_min = stop_after_minutes if stop_after_minutes is not None else fc.minutes
     from tqdm import tqdm
 

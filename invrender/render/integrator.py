@@ -1,9 +1,10 @@
 """``invrender_idr``: a differentiable Mitsuba integrator for scenes holding a ``neural_sdf``.
 
-One ``sample()`` serves the primal and the adjoint passes: it computes the radiance with the
-AD graph attached (IDR's implicit hit point, normal, neural renderer) and, in backward mode,
-propagates the film's adjoint into the network parameters with ``dr.backward_from``; so
-``mi.render`` / ``dr.backward`` work as with Mitsuba's own integrators.
+One ``sample()`` serves the primal and the adjoint passes: outside primal mode it returns
+the radiance with the AD graph attached (IDR's implicit hit point, normal, neural renderer),
+and Mitsuba's ``ADIntegrator.render_backward`` / ``render_forward`` propagate the film's
+adjoint through it into whatever network parameters have gradients enabled; so
+``mi.render`` + ``dr.backward`` work as with Mitsuba's own integrators.
 
 Per ray it sphere-traces the SDF (in the run's normalised frame) and intersects the rest of
 the scene with ``scene.ray_intersect`` (skipping the SDF's own proxy mesh), and keeps the
@@ -40,7 +41,7 @@ def register() -> None:
     class IDRIntegrator(mi.ad.integrators.common.ADIntegrator):
         def __init__(self, props):
             super().__init__(props)
-            self.max_skips = int(props["max_proxy_skips"]) if props.has_property("max_proxy_skips") else 4
+            self.max_skips = int(props["max_proxy_skips"]) if "max_proxy_skips" in props else 4
 
         def _other_geometry(self, scene, proxy, ray, active):
             """First intersection with anything but the proxy mesh (re-launching past it)."""
@@ -58,13 +59,15 @@ def register() -> None:
             t_total = dr.select(si.is_valid(), t_acc + si.t, dr.inf)
             return si, t_total
 
-        def sample(self, mode, scene, sampler, ray, depth, δL, δaovs, state_in, active, **kwargs):
+        def sample(self, mode, scene, sampler, ray, depth=None, δL=None, δaovs=None, state_in=None,
+                   active=True, **kwargs):
             primal = mode == dr.ADMode.Primal
             proxy, loaded = find_neural_sdf(scene)
             with dr.resume_grad(when=not primal):
                 L = mi.Spectrum(0.0)
                 valid = mi.Bool(False)
                 n = dr.width(ray.o)
+                active = mi.Bool(active)
                 si, t_other = self._other_geometry(scene, proxy, ray, active)
                 if loaded is not None:
                     c = mi.Point3f(*[float(v) for v in loaded.center])
@@ -84,11 +87,7 @@ def register() -> None:
                     albedo = bsdf.eval_diffuse_reflectance(si, other)
                     L = dr.select(other, albedo, L)
                     valid = valid | other
-                if mode == dr.ADMode.Backward:
-                    dr.backward_from(δL * L)
-                elif mode == dr.ADMode.Forward:
-                    δL = dr.forward_to(L)
-            return (L if primal else (δL if mode == dr.ADMode.Forward else dr.detach(L))), valid, [], None
+            return L, valid, [], None
 
     mi.register_integrator("invrender_idr", lambda props: IDRIntegrator(props))
     _REGISTERED = True

@@ -30,7 +30,7 @@ class LoadedSDF:
     """A fitted model loaded from a run: SDF network, neural renderer, scale_mat."""
 
     def __init__(self, run: Path):
-        from ..optim.trainer import Model, RunConfig
+        from ..optim.trainer import Model, RunConfig, without_sphere_prefit
         from ..variant import jit
 
         ns = jit()
@@ -51,7 +51,7 @@ class LoadedSDF:
         n_train = len(meta["train_views"])
         eye = np.tile(np.eye(4), (n_train, 1, 1))
         K = np.tile(np.eye(3), (n_train, 1, 1))
-        model = Model(dataclasses_replace_init(cfg), K, eye)
+        model = Model(without_sphere_prefit(cfg), K, eye)
         state = dict(np.load(ckpt))
         params = {}
         for k, v in model.params().items():
@@ -71,13 +71,6 @@ class LoadedSDF:
         self.run = run
 
 
-def dataclasses_replace_init(cfg):
-    """The run's config with the SDF's sphere pre-fit disabled (weights come from the checkpoint)."""
-    import dataclasses
-
-    return dataclasses.replace(cfg, sdf=dataclasses.replace(cfg.sdf, init_steps=0))
-
-
 def register() -> None:
     """Register ``neural_sdf`` with Mitsuba (idempotent; needs the variant set)."""
     global _REGISTERED
@@ -89,17 +82,17 @@ def register() -> None:
 
     class NeuralSDFShape(mi.Mesh):
         def __init__(self, props):
-            if not props.has_property("checkpoint"):
+            if "checkpoint" not in props:
                 raise InvRenderError("neural_sdf: the 'checkpoint' property (a run directory) is required")
             loaded = LoadedSDF(Path(str(props["checkpoint"])))
-            res = int(props["resolution"]) if props.has_property("resolution") else 192
+            res = int(props["resolution"]) if "resolution" in props else 192
             from ..geometry.mesh import extract_mesh, network_numpy_sdf
             from ..geometry.sdf import SDFSample  # noqa: F401
 
             verts, faces = extract_mesh(network_numpy_sdf(loaded.model.sdf), res, bound=1.0, lipschitz=2.0)
             normals = _sdf_normals(loaded.model.sdf, verts)
             v_world = verts * loaded.radius + loaded.center
-            if not props.has_property("bsdf"):
+            if "bsdf" not in props:
                 props["bsdf"] = mi.load_dict({"type": "diffuse", "reflectance": {"type": "rgb", "value": 0.5}})
             super().__init__(props.id() or "neural_sdf", len(v_world), len(faces), props,
                              has_vertex_normals=True)

@@ -40,8 +40,7 @@ from .effects import (EFFECTS, apply_camera_effects, parse_effects, perturb_pose
 from .objects import ObjectMesh, build_object_mesh, material_at, spherical_uv_mesh
 from .spec import SceneSpec, load_scene_spec
 
-MI_TO_CV = np.diag([-1.0, -1.0, 1.0, 1.0])
-"""Mitsuba camera axes (+x left, +y up, +z forward) -> OpenCV (+x right, +y down, +z forward)."""
+from ..render.scene import MI_TO_CV
 
 BOUNDING_MARGIN = 1.1
 """scale_mat radius = margin x the object's bounding radius (keeps the surface off the sphere)."""
@@ -137,6 +136,8 @@ class _Renderer:
         self.mesh_world, self.uv, self.env = mesh_world, uv, env
         self.albedo, self.roughness, self.metallic = material_at(mesh_obj_pts, spec.material)
         self._scenes: dict[str, object] = {}
+        self.nonfinite = 0
+        """Non-finite pixel values Mitsuba returned (set to 0; reported in scene.json)."""
 
     def _mesh(self, bsdf: dict, interior: dict | None = None, with_uv: bool = False):
         mi = self.mi
@@ -226,8 +227,12 @@ class _Renderer:
         scene, params = scene_and_params
         params["sensor.to_world"] = mi.ScalarTransform4f(c2w_cv @ MI_TO_CV)
         params.update()
-        img = mi.render(scene, seed=seed, spp=spp or self.spp, integrator=integrator)
-        return np.array(img, dtype=np.float32)
+        img = np.array(mi.render(scene, seed=seed, spp=spp or self.spp, integrator=integrator), dtype=np.float32)
+        bad = ~np.isfinite(img)
+        if bad.any():  # rare NaN samples of Mitsuba's BSDFs: drop them, keep count
+            self.nonfinite += int(bad.sum())
+            img[bad] = 0.0
+        return img
 
 
 def _git_hash() -> str | None:
@@ -403,6 +408,7 @@ def synth(
             "camera_convention": "OpenCV: x right, y down, z forward; K pixel centres at integer coordinates",
             "envmap_convention": "Mitsuba envmap, +y up: u = atan2(x, -z) / 2pi, v = acos(y) / pi",
             "mask_coverage_mean": coverage_total / n_views,
+            "nonfinite_pixel_values_zeroed": renderer.nonfinite,
             "versions": {"mitsuba": mi.__version__, "variant": mi.variant(), "git": _git_hash()},
         }
         (tmp_dir / "gt" / "scene.json").write_text(json.dumps(meta, indent=1))
