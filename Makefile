@@ -16,12 +16,16 @@ $(VENV)/.installed: pyproject.toml
 install: $(VENV)/.installed
 
 # The main job on the built-in default scene: self-check, render a 32-view capture of
-# scenes/knot.toml with ground truth, validate it, and write a contact sheet.
+# scenes/knot.toml with ground truth, validate it, write a contact sheet, fit its geometry
+# (neural SDF, 1500 steps: a few minutes on 2 cores) and evaluate it on the held-out views.
 demo: install
 	$(CLI) doctor
 	$(CLI) synth scenes/knot.toml --out $(DEMO)/knot --overwrite
 	$(CLI) inspect $(DEMO)/knot
 	$(PY) scripts/contact_sheet.py $(DEMO)/knot --out $(DEMO)/knot.png
+	rm -rf $(DEMO)/knot-fit
+	$(CLI) fit $(DEMO)/knot --out $(DEMO)/knot-fit --iters 1500
+	$(CLI) eval $(DEMO)/knot-fit $(DEMO)/knot
 
 test: install
 	$(PY) -m pytest -q
