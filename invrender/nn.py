@@ -104,8 +104,6 @@ class TangentMLP:
 
         ``tangent_rows`` / ``value_rows`` limit the output tangent / value to their first rows
         (e.g. 1: only f and grad f), which skips the rest of the last layer's work."""
-        import drjit as dr
-
         ns = jit()
         inp_v, inp_t = value, tangent
         h_v, h_t = value, tangent

@@ -6,7 +6,7 @@ import dataclasses
 
 from .errors import InvRenderError
 from .geometry.sdf import SDFConfig
-from .optim.trainer import FitConfig, RunConfig
+from .optim.trainer import RunConfig
 
 
 def fast() -> RunConfig:

@@ -6,9 +6,7 @@ import dataclasses
 import json
 
 import numpy as np
-import pytest
 
-from conftest import REPO
 
 
 def _tiny(iters: int):

@@ -25,7 +25,7 @@ sphere of radius ``init_radius``.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvRenderError
-from .trainer import Model, RunConfig, holdout_split, without_sphere_prefit
+from .trainer import Model, RunConfig, holdout_split, model_from_checkpoint
 
 
 def load_run(run: str | Path, vs) -> tuple[RunConfig, Model]:
@@ -29,18 +29,7 @@ def load_run(run: str | Path, vs) -> tuple[RunConfig, Model]:
     if not ckpts:
         raise InvRenderError(f"{run}/checkpoints: no checkpoint")
     train, _ = holdout_split(vs.n_views, cfg.data.holdout_every)
-    model = Model(without_sphere_prefit(cfg), vs.K[train], vs.c2w[train])
-    state = dict(np.load(ckpts[-1]))
-    params = {}
-    ns_params = model.params()
-    from ..variant import jit
-
-    ns = jit()
-    for k, v in ns_params.items():
-        arr = np.asarray(state[f"param/{k}"], np.float32)
-        params[k] = ns.TensorXf(arr.reshape(v.shape)) if isinstance(v, ns.TensorXf) else ns.Float(arr.ravel())
-    model.load_params(params)
-    return cfg, model
+    return cfg, model_from_checkpoint(cfg, vs.K[train], vs.c2w[train], ckpts[-1])
 
 
 def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dict:

@@ -1,18 +1,10 @@
-"""Losses of the geometry fit (IDR): L1 colour on hits inside the mask, the mask loss on the
-minimal-SDF points of the other rays, and the eikonal regulariser. All return Dr.Jit Floats
+"""Losses of the geometry fit (IDR): L1 colour (sRGB values) on hits inside the mask, the
+mask loss on the minimal-SDF points of the other rays, and the eikonal regulariser. All return Dr.Jit Floats
 (size 1), normalised by the number of rays in the batch as IDR does."""
 
 from __future__ import annotations
 
 from ..variant import jit
-
-
-def srgb_encode(x):
-    """Linear -> sRGB transfer function (IEC 61966-2-1) on Dr.Jit arrays, differentiable."""
-    import drjit as dr
-
-    x = dr.clip(x, 0.0, 1.0)
-    return dr.select(x <= 0.0031308, 12.92 * x, 1.055 * dr.power(dr.maximum(x, 1e-10), 1.0 / 2.4) - 0.055)
 
 
 def rgb_l1(rgb_hit, target_hit, weight_hit, n_rays: int):

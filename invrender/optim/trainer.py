@@ -37,7 +37,7 @@ from ..geometry.trace import TraceConfig
 from ..render.idr import render_rays, scatter_hits
 from ..variant import jit
 from ..nn import Adam
-from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar, srgb_encode
+from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar
 
 
 @dataclass
@@ -250,6 +250,23 @@ class Model:
                     normal[pix] += np.array(scatter_hits(out.normal_hit, out.hit_index, n)).T / len(offsets)
                     hits[pix] += np.array(out.hit, dtype=np.float32) / len(offsets)
         return {"rgb_srgb": rgb.reshape(h, w, 3), "normal": normal.reshape(h, w, 3), "hit": hits.reshape(h, w)}
+
+
+def model_from_checkpoint(cfg: RunConfig, K: np.ndarray, c2w: np.ndarray, ckpt: str | Path) -> Model:
+    """A :class:`Model` for cameras (K, c2w) with the parameters stored in checkpoint *ckpt*
+    (no sphere pre-fit: the weights come from the file)."""
+    model = Model(without_sphere_prefit(cfg), K, c2w)
+    state = dict(np.load(ckpt))
+    ns = jit()
+    params = {}
+    for k, v in model.params().items():
+        key = f"param/{k}"
+        if key not in state:
+            raise InvRenderError(f"{ckpt}: no {key}; the checkpoint was written by another version or config")
+        arr = np.asarray(state[key], np.float32)
+        params[k] = ns.TensorXf(arr.reshape(v.shape)) if isinstance(v, ns.TensorXf) else ns.Float(arr.ravel())
+    model.load_params(params)
+    return model
 
 
 def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = False,

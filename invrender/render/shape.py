@@ -30,10 +30,8 @@ class LoadedSDF:
     """A fitted model loaded from a run: SDF network, neural renderer, scale_mat."""
 
     def __init__(self, run: Path):
-        from ..optim.trainer import Model, RunConfig, without_sphere_prefit
-        from ..variant import jit
+        from ..optim.trainer import RunConfig, model_from_checkpoint
 
-        ns = jit()
         run = Path(run)
         ckpt = None
         if run.suffix == ".npz":
@@ -51,14 +49,7 @@ class LoadedSDF:
         n_train = len(meta["train_views"])
         eye = np.tile(np.eye(4), (n_train, 1, 1))
         K = np.tile(np.eye(3), (n_train, 1, 1))
-        model = Model(without_sphere_prefit(cfg), K, eye)
-        state = dict(np.load(ckpt))
-        params = {}
-        for k, v in model.params().items():
-            arr = np.asarray(state[f"param/{k}"], np.float32)
-            params[k] = ns.TensorXf(arr.reshape(v.shape)) if isinstance(v, ns.TensorXf) else ns.Float(arr.ravel())
-        model.load_params(params)
-        self.model = model
+        self.model = model_from_checkpoint(cfg, K, eye, ckpt)
         self.cfg = cfg
         if "scale_mat" in meta:
             self.scale_mat = np.asarray(meta["scale_mat"], np.float64)
@@ -87,7 +78,6 @@ def register() -> None:
             loaded = LoadedSDF(Path(str(props["checkpoint"])))
             res = int(props["resolution"]) if "resolution" in props else 192
             from ..geometry.mesh import extract_mesh, network_numpy_sdf
-            from ..geometry.sdf import SDFSample  # noqa: F401
 
             verts, faces = extract_mesh(network_numpy_sdf(loaded.model.sdf), res, bound=1.0, lipschitz=2.0)
             normals = _sdf_normals(loaded.model.sdf, verts)

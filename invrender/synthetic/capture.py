@@ -35,7 +35,7 @@ import numpy as np
 from ..data.image_io import write_exr, write_mask, write_png
 from ..data.viewset import compose_projection
 from ..errors import InvRenderError
-from ..light.envmap import SGMixture, equirect_directions, pixel_solid_angles, sg_mixture_map, sun_sky_map
+from ..light.envmap import SGMixture, pixel_solid_angles, sg_mixture_map, sun_sky_map
 from .effects import (EFFECTS, apply_camera_effects, parse_effects, perturb_poses, sample_camera_effects)
 from .objects import ObjectMesh, build_object_mesh, material_at, spherical_uv_mesh
 from .spec import SceneSpec, load_scene_spec
