@@ -31,6 +31,7 @@ import numpy as np
 
 from ..appearance.neural_renderer import NeuralRenderer, NeuralRendererConfig
 from ..camera.pinhole import CameraRig
+from ..config import dataclass_from_dict
 from ..errors import InvRenderError
 from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig
@@ -119,22 +120,13 @@ class RunConfig:
         return dataclasses.asdict(self)
 
     @staticmethod
-    def from_dict(d: dict) -> "RunConfig":
-        def build(cls, data):
-            names = {f.name for f in dataclasses.fields(cls)}
-            bad = set(data) - names
-            if bad:
-                raise InvRenderError(f"unknown config key(s) {sorted(bad)} for {cls.__name__}; valid: {sorted(names)}")
-            kw = {}
-            for f in dataclasses.fields(cls):
-                if f.name in data:
-                    v = data[f.name]
-                    kw[f.name] = tuple(v) if isinstance(v, list) else v
-            return cls(**kw)
-
-        return RunConfig(build(DataConfig, d.get("data", {})), build(SDFConfig, d.get("sdf", {})),
-                         build(NeuralRendererConfig, d.get("renderer", {})), build(TraceConfig, d.get("trace", {})),
-                         build(FitConfig, d.get("fit", {})))
+    def from_dict(d: dict, where: str = "config") -> "RunConfig":
+        parts = {"data": DataConfig, "sdf": SDFConfig, "renderer": NeuralRendererConfig,
+                 "trace": TraceConfig, "fit": FitConfig}
+        unknown = sorted(set(d) - set(parts))
+        if unknown:
+            raise InvRenderError(f"{where}: unknown section(s) {unknown}; valid: {sorted(parts)}")
+        return RunConfig(**{k: dataclass_from_dict(cls, d.get(k, {}), f"{where} [{k}]") for k, cls in parts.items()})
 
 
 def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None, res=None,

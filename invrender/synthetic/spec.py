@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from ..config import dataclass_from_dict
 from ..errors import SceneSpecError
 
 
@@ -121,29 +122,13 @@ class SceneSpec:
         return dataclasses.asdict(self)
 
 
-def _build(cls, data: dict, where: str):
-    names = {f.name: f for f in dataclasses.fields(cls)}
-    unknown = sorted(set(data) - set(names))
-    if unknown:
-        raise SceneSpecError(f"{where}: unknown key(s) {unknown}; valid keys: {sorted(names)}")
-    kwargs = {}
-    for k, v in data.items():
-        default = getattr(cls(), k)
-        if isinstance(default, (int, float)) and not isinstance(default, bool):
-            if not isinstance(v, (int, float)) or isinstance(v, bool):
-                raise SceneSpecError(f"{where}.{k}: expected a number, got {v!r}")
-            v = type(default)(v) if isinstance(default, float) else v
-        kwargs[k] = v
-    return cls(**kwargs)
-
-
 def scene_spec_from_dict(data: dict, name: str = "scene", where: str = "scene") -> SceneSpec:
     data = dict(data)
     tables = {"object": ObjectSpec, "material": MaterialSpec, "light": LightSpec,
               "camera": CameraSpec, "render": RenderSpec}
     kwargs: dict[str, Any] = {"name": data.pop("name", name), "description": data.pop("description", "")}
     for key, cls in tables.items():
-        kwargs[key] = _build(cls, data.pop(key, {}), f"{where} [{key}]")
+        kwargs[key] = dataclass_from_dict(cls, data.pop(key, {}), f"{where} [{key}]", SceneSpecError)
     if data:
         raise SceneSpecError(f"{where}: unknown table(s) {sorted(data)}; valid: {sorted(tables)}")
     spec = SceneSpec(**kwargs)
