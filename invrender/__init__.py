@@ -4,6 +4,8 @@ Python API (the CLI is a thin layer over these):
 
 * :func:`load_dataset` — read an IDR/DTU, NeRF-synthetic or LLFF capture into a :class:`ViewSet`;
 * :func:`synth` — render a synthetic capture with ground truth and optional effects;
+* :func:`fit` — fit a neural SDF (+ IDR's neural renderer) to a capture (``invrender fit``);
+* :func:`evaluate` — Chamfer and held-out image metrics of a run (``invrender eval``);
 * :func:`doctor` — check the Mitsuba/Dr.Jit installation.
 
 Importing the package does not import Mitsuba or Dr.Jit; the first call that needs them
@@ -27,7 +29,8 @@ def synth(scene, out, **kwargs):
     return _synth(scene, out, **kwargs)
 
 
-__all__ = ["load_dataset", "synth", "doctor", "ViewSet", "load_scene_spec", "EFFECTS", "__version__"]
+__all__ = ["load_dataset", "synth", "fit", "evaluate", "doctor", "ViewSet", "load_scene_spec", "EFFECTS",
+           "__version__"]
 
 
 def __getattr__(name: str):
@@ -43,6 +46,14 @@ def __getattr__(name: str):
         from .synthetic.effects import EFFECTS
 
         return EFFECTS
+    if name == "fit":
+        from .optim.trainer import fit
+
+        return fit
+    if name == "evaluate":
+        from .optim.evaluate import evaluate
+
+        return evaluate
     if name == "doctor":
         from .doctor import doctor
 

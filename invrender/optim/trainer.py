@@ -474,8 +474,11 @@ def export_mesh(model: Model, vs, path: Path, resolution: int) -> Path:
         verts, faces = extract_mesh(network_numpy_sdf(model.sdf), resolution, bound=1.0, lipschitz=2.0)
     except ValueError as e:
         raise InvRenderError(f"cannot extract a mesh from the fitted SDF: {e}") from None
+    from ..data.image_io import atomic_path
+
     verts_world = vs.to_world(verts)
-    trimesh.Trimesh(verts_world, faces, process=False).export(path)
+    with atomic_path(path) as tmp:
+        trimesh.Trimesh(verts_world, faces, process=False).export(tmp, file_type="ply")
     return path
 
 
