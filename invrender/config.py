@@ -4,6 +4,8 @@
 from __future__ import annotations
 
 import dataclasses
+import subprocess
+from pathlib import Path
 
 from .errors import InvRenderError
 
@@ -33,3 +35,17 @@ def dataclass_from_dict(cls, data: dict, where: str, error: type[InvRenderError]
             value = tuple(value)
         kwargs[key] = value
     return cls(**kwargs)
+
+
+def git_hash() -> str | None:
+    """The package checkout's git commit (``-dirty`` when tracked files are modified), or
+    ``None`` outside a git checkout; written into run directories and capture metadata."""
+    here = Path(__file__).resolve().parent
+    try:
+        head = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
+        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], cwd=here,
+                               capture_output=True, text=True, timeout=5)
+    except (OSError, subprocess.SubprocessError):
+        return None
+    h = head.stdout.strip()
+    return (h + ("-dirty" if dirty.stdout.strip() else "")) if h else None

@@ -43,7 +43,6 @@ def test_proxy_mesh_renders_with_stock_path_tracer(mitsuba_setup):
 
 
 def test_idr_integrator_matches_direct_rendering_and_occlusion(mitsuba_setup):
-    from invrender.camera.pinhole import CameraRig
     from invrender.data.image_io import srgb_to_linear
     from invrender.render.shape import find_neural_sdf
 
@@ -54,9 +53,8 @@ def test_idr_integrator_matches_direct_rendering_and_occlusion(mitsuba_setup):
     img = np.array(mi.render(scene, seed=0))
     _, loaded = find_neural_sdf(scene)
     model = loaded.model
-    model.rig = CameraRig(vs.K[[0]], vs.c2w[[0]])
     h, w = vs.resolution
-    ref = model.render_view(0, h, w)
+    ref = model.render_camera(vs.K[0], vs.c2w[0], h, w)
     inside = ref["hit"] > 0.999
     # same surface and colour as the trainer's renderer (1 spp: Mitsuba jitters within the pixel)
     from invrender.metrics import iou

@@ -17,14 +17,19 @@ from ..errors import InvRenderError
 from .trainer import Model, RunConfig, holdout_split, model_from_checkpoint
 
 
-def load_run(run: str | Path, vs) -> tuple[RunConfig, Model]:
+def read_run_config(run: str | Path) -> RunConfig:
+    """The resolved configuration a run was made with (its ``config.json``)."""
+    cfg_path = Path(run) / "config.json"
+    if not cfg_path.exists():
+        raise InvRenderError(f"{run}: not a run directory (no config.json); run `invrender fit` first")
+    return RunConfig.from_dict(json.loads(cfg_path.read_text())["config"], where=str(cfg_path))
+
+
+def load_run(run: str | Path, vs, cfg: RunConfig | None = None) -> tuple[RunConfig, Model]:
     """Rebuild the model of *run* from its config and latest checkpoint, for the views of *vs*
     (already resampled as in the run)."""
     run = Path(run)
-    cfg_path = run / "config.json"
-    if not cfg_path.exists():
-        raise InvRenderError(f"{run}: not a run directory (no config.json); run `invrender fit` first")
-    cfg = RunConfig.from_dict(json.loads(cfg_path.read_text())["config"])
+    cfg = cfg or read_run_config(run)
     ckpts = sorted((run / "checkpoints").glob("ckpt-*.npz"))
     if not ckpts:
         raise InvRenderError(f"{run}/checkpoints: no checkpoint")
@@ -36,7 +41,6 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dic
     """Evaluate *run* against *dataset* (path or ViewSet); returns and writes ``eval.json``."""
     import trimesh
 
-    from ..camera.pinhole import CameraRig
     from ..data import load_dataset
     from ..data.image_io import linear_to_srgb, read_exr
     from ..data.resample import resample_viewset
@@ -45,13 +49,10 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dic
     if spp not in (1, 4):
         raise InvRenderError(f"--spp {spp}: use 1 (pixel centres) or 4 (2 x 2 stratified)")
     run = Path(run)
-    cfg_d = json.loads((run / "config.json").read_text()) if (run / "config.json").exists() else None
-    if cfg_d is None:
-        raise InvRenderError(f"{run}: not a run directory (no config.json)")
-    cfg = RunConfig.from_dict(cfg_d["config"])
+    cfg = read_run_config(run)
     vs_full = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
     vs = resample_viewset(vs_full, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
-    cfg, model = load_run(run, vs)
+    cfg, model = load_run(run, vs, cfg)
     _, held = holdout_split(vs.n_views, cfg.data.holdout_every)
     result: dict = {"run": str(run), "dataset": str(vs.root), "heldout_views": [vs.view_ids[i] for i in held]}
 
@@ -73,12 +74,7 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dic
     per_view = []
     h, w = vs.resolution
     for pos in held:
-        saved = model.rig
-        model.rig = CameraRig(vs.K[[pos]], vs.c2w[[pos]], refine=False)
-        try:
-            r = model.render_view(0, h, w, spp=spp)
-        finally:
-            model.rig = saved
+        r = model.render_camera(vs.K[pos], vs.c2w[pos], h, w, spp=spp)
         photo = linear_to_srgb(vs.images[pos])
         pred = np.clip(r["rgb_srgb"], 0, 1)
         m = vs.masks[pos]

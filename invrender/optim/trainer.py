@@ -22,7 +22,6 @@ import dataclasses
 import json
 import math
 import signal
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -31,7 +30,8 @@ import numpy as np
 
 from ..appearance.neural_renderer import NeuralRenderer, NeuralRendererConfig
 from ..camera.pinhole import CameraRig
-from ..config import dataclass_from_dict
+from ..config import dataclass_from_dict, git_hash
+from ..data.image_io import linear_to_srgb
 from ..errors import InvRenderError
 from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig
@@ -166,18 +166,6 @@ def holdout_split(n_views: int, every: int) -> tuple[list[int], list[int]]:
     return train, held
 
 
-def _git_hash() -> str | None:
-    try:
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=Path(__file__).resolve().parent,
-                             capture_output=True, text=True, timeout=5)
-        dirty = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"],
-                               cwd=Path(__file__).resolve().parent, capture_output=True, text=True, timeout=5)
-        h = out.stdout.strip()
-        return (h + ("-dirty" if dirty.stdout.strip() else "")) if h else None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
 class _Level:
     """One level of the coarse-to-fine pyramid of the training views, as Dr.Jit arrays."""
 
@@ -185,16 +173,10 @@ class _Level:
         ns = jit()
         self.factor = factor
         self.n, self.h, self.w = images.shape[:3]
-        srgb = _srgb_np(images)
+        srgb = linear_to_srgb(images)
         self.rgb = ns.Array3f(srgb.reshape(-1, 3).T.astype(np.float32))  # [n * h * w]
         self.mask = ns.Bool(masks.reshape(-1))
         self.count = self.n * self.h * self.w
-
-
-def _srgb_np(lin: np.ndarray) -> np.ndarray:
-    from ..data.image_io import linear_to_srgb
-
-    return linear_to_srgb(lin)
 
 
 class Model:
@@ -219,8 +201,14 @@ class Model:
         self.renderer.load_params(part("renderer/"))
         self.rig.load_params(part("cam/"))
 
-    def render_view(self, view: int, h: int, w: int, chunk: int = 1 << 14, spp: int = 1) -> dict:
-        """Render a full view (positions index the rig): sRGB colour, normals, hit mask."""
+    def render_camera(self, K: np.ndarray, c2w: np.ndarray, h: int, w: int, spp: int = 1) -> dict:
+        """Render a camera that is not in the rig (e.g. a held-out view): K ``[3, 3]``, c2w
+        ``[4, 4]`` in normalised coordinates, no pose correction. See :meth:`render_view`."""
+        return self.render_view(0, h, w, spp=spp, rig=CameraRig(K[None], c2w[None]))
+
+    def render_view(self, view: int, h: int, w: int, chunk: int = 1 << 14, spp: int = 1, rig=None) -> dict:
+        """Render a full view of *rig* (default: the model's; *view* indexes it): sRGB colour,
+        normals, hit coverage, each ``[H, W, ...]``. ``spp`` 1 (pixel centres) or 4 (2 x 2)."""
         import drjit as dr
 
         ns = jit()
@@ -235,7 +223,7 @@ class Model:
                     col = ns.Float((pix % w).astype(np.float32) + dx)
                     row = ns.Float((pix // w).astype(np.float32) + dy)
                     view_idx = dr.zeros(ns.UInt32, len(pix)) + view
-                    o, d = self.rig.rays(view_idx, col, row)
+                    o, d = (rig or self.rig).rays(view_idx, col, row)
                     out = render_rays(self.sdf, self.renderer, o, d, self.cfg.trace)
                     n = len(pix)
                     rgb[pix] += np.array(scatter_hits(out.rgb_hit, out.hit_index, n)).T / len(offsets)
@@ -304,7 +292,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         import mitsuba as mi
 
         (out / "meta.json").write_text(json.dumps({
-            "git": _git_hash(), "mitsuba": mi.__version__, "drjit": dr.__version__, "variant": mi.variant(),
+            "git": git_hash(), "mitsuba": mi.__version__, "drjit": dr.__version__, "variant": mi.variant(),
             "dataset": str(vs.root), "format": vs.format, "train_views": [vs.view_ids[i] for i in train],
             "heldout_views": [vs.view_ids[i] for i in held], "resolution": list(vs.resolution),
             "scale_mat": vs.scale_mat.tolist(),
@@ -485,12 +473,7 @@ def export_mesh(model: Model, vs, path: Path, resolution: int) -> Path:
 def _write_preview(model: Model, vs, train, view_pos: int, path: Path, write_png) -> None:
     """photo | render | normals of a held-out view (its own camera, not in the rig)."""
     h, w = vs.resolution
-    rig_backup = model.rig
-    model.rig = CameraRig(vs.K[[view_pos]], vs.c2w[[view_pos]], refine=False)
-    try:
-        r = model.render_view(0, h, w)
-    finally:
-        model.rig = rig_backup
-    photo = _srgb_np(vs.images[view_pos])
+    r = model.render_camera(vs.K[view_pos], vs.c2w[view_pos], h, w)
+    photo = linear_to_srgb(vs.images[view_pos])
     normals = (r["normal"] * 0.5 + 0.5) * r["hit"][..., None]
     write_png(path, encoded=np.concatenate([photo, r["rgb_srgb"], normals], axis=1))

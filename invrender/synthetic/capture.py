@@ -25,13 +25,13 @@ import json
 import math
 import os
 import shutil
-import subprocess
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from ..config import git_hash
 from ..data.image_io import write_exr, write_mask, write_png
 from ..data.viewset import compose_projection
 from ..errors import InvRenderError
@@ -235,15 +235,6 @@ class _Renderer:
         return img
 
 
-def _git_hash() -> str | None:
-    try:
-        here = Path(__file__).resolve().parent
-        out = subprocess.run(["git", "rev-parse", "HEAD"], cwd=here, capture_output=True, text=True, timeout=5)
-        return out.stdout.strip() or None
-    except (OSError, subprocess.SubprocessError):
-        return None
-
-
 def _progress(iterable, total: int, desc: str, quiet: bool):
     if quiet:
         return iterable
@@ -409,7 +400,7 @@ def synth(
             "envmap_convention": "Mitsuba envmap, +y up: u = atan2(x, -z) / 2pi, v = acos(y) / pi",
             "mask_coverage_mean": coverage_total / n_views,
             "nonfinite_pixel_values_zeroed": renderer.nonfinite,
-            "versions": {"mitsuba": mi.__version__, "variant": mi.variant(), "git": _git_hash()},
+            "versions": {"mitsuba": mi.__version__, "variant": mi.variant(), "git": git_hash()},
         }
         (tmp_dir / "gt" / "scene.json").write_text(json.dumps(meta, indent=1))
         if out.exists():
