@@ -141,7 +141,7 @@ def fit(
 def eval_cmd(
     run: Path = typer.Argument(..., help="run directory of `invrender fit`"),
     dataset: Path = typer.Argument(..., help="the dataset (with gt/ for geometry metrics)"),
-    spp: int = typer.Option(4, "--spp", help="rays per pixel of the held-out renders (1 or 4)"),
+    spp: int = typer.Option(4, "--spp", help="rays per pixel of the held-out renders: 1, 4, 9 or 16 (stratified)"),
     as_json: bool = typer.Option(False, "--json", help="print the full result as JSON"),
 ):
     """Chamfer-L1 against gt/mesh.ply, and PSNR/SSIM/IoU/normal error on held-out views."""

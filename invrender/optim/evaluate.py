@@ -46,8 +46,8 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dic
     from ..data.resample import resample_viewset
     from ..metrics import chamfer_l1, iou, normal_angle_deg, psnr, sample_surface, ssim
 
-    if spp not in (1, 4):
-        raise InvRenderError(f"--spp {spp}: use 1 (pixel centres) or 4 (2 x 2 stratified)")
+    if spp not in (1, 4, 9, 16):
+        raise InvRenderError(f"--spp {spp}: use 1 (pixel centres), 4, 9 or 16 (a stratified grid in each pixel)")
     run = Path(run)
     cfg = read_run_config(run)
     vs_full = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset

@@ -77,6 +77,11 @@ class FitConfig:
     """Refine per-view rotation and translation (IDR's --train_cameras)."""
     rgb_weight: float = 1.0
     """Weight of the L1 colour loss (on sRGB values)."""
+    rgb_boundary_px: int = 1
+    """Pixels within this many pixels of a mask edge are left out of the colour loss (they
+    still count for the mask loss). A silhouette pixel's value blends object and background
+    in proportion to its coverage, so fitting a surface colour to it teaches the renderer
+    dark rims. 0: every pixel inside the mask, as IDR."""
     mask_weight: float = 100.0
     """Weight of IDR's mask loss."""
     mask_alpha: float = 50.0
@@ -169,13 +174,20 @@ def holdout_split(n_views: int, every: int) -> tuple[list[int], list[int]]:
 class _Level:
     """One level of the coarse-to-fine pyramid of the training views, as Dr.Jit arrays."""
 
-    def __init__(self, images: np.ndarray, masks: np.ndarray, factor: int):
+    def __init__(self, images: np.ndarray, masks: np.ndarray, factor: int, boundary_px: int = 0):
+        from scipy import ndimage
+
         ns = jit()
         self.factor = factor
         self.n, self.h, self.w = images.shape[:3]
         srgb = linear_to_srgb(images)
         self.rgb = ns.Array3f(srgb.reshape(-1, 3).T.astype(np.float32))  # [n * h * w]
         self.mask = ns.Bool(masks.reshape(-1))
+        # pixels whose colour is trusted: the mask, less a band along its edges
+        colour = masks if boundary_px <= 0 else np.stack([
+            ndimage.binary_erosion(m, structure=np.ones((3, 3), bool), iterations=boundary_px,
+                                   border_value=1) for m in masks])
+        self.colour_mask = ns.Bool(colour.reshape(-1))
         self.count = self.n * self.h * self.w
 
 
@@ -208,14 +220,23 @@ class Model:
 
     def render_view(self, view: int, h: int, w: int, chunk: int = 1 << 14, spp: int = 1, rig=None) -> dict:
         """Render a full view of *rig* (default: the model's; *view* indexes it): sRGB colour,
-        normals, hit coverage, each ``[H, W, ...]``. ``spp`` 1 (pixel centres) or 4 (2 x 2)."""
+        normals, hit coverage, each ``[H, W, ...]``. ``spp`` a square: 1 (pixel centres), 4 (2 x 2), ...
+
+        Sub-pixel samples are averaged in *linear* radiance (misses count as black), as a
+        camera's pixel integrates light, and only then encoded to sRGB: averaging sRGB values
+        darkens every partly covered silhouette pixel."""
         import drjit as dr
 
+        from ..data.image_io import linear_to_srgb, srgb_to_linear
+
         ns = jit()
-        rgb = np.zeros((h * w, 3), np.float32)
+        rgb_linear = np.zeros((h * w, 3), np.float32)
         normal = np.zeros((h * w, 3), np.float32)
         hits = np.zeros(h * w, np.float32)
-        offsets = [(0.0, 0.0)] if spp == 1 else [((i + 0.5) / 2 - 0.5, (j + 0.5) / 2 - 0.5) for i in range(2) for j in range(2)]
+        side = int(round(math.sqrt(spp)))
+        if side * side != spp or side < 1:
+            raise InvRenderError(f"spp {spp}: use a square number (1, 4, 9, 16): the samples form a stratified grid")
+        offsets = [((i + 0.5) / side - 0.5, (j + 0.5) / side - 0.5) for i in range(side) for j in range(side)]
         with dr.suspend_grad():
             for s in range(0, h * w, chunk):
                 pix = np.arange(s, min(s + chunk, h * w))
@@ -226,9 +247,11 @@ class Model:
                     o, d = (rig or self.rig).rays(view_idx, col, row)
                     out = render_rays(self.sdf, self.renderer, o, d, self.cfg.trace)
                     n = len(pix)
-                    rgb[pix] += np.array(scatter_hits(out.rgb_hit, out.hit_index, n)).T / len(offsets)
+                    rgb_srgb = np.array(scatter_hits(out.rgb_hit, out.hit_index, n)).T
+                    rgb_linear[pix] += srgb_to_linear(np.clip(rgb_srgb, 0.0, 1.0)) / len(offsets)
                     normal[pix] += np.array(scatter_hits(out.normal_hit, out.hit_index, n)).T / len(offsets)
                     hits[pix] += np.array(out.hit, dtype=np.float32) / len(offsets)
+        rgb = linear_to_srgb(rgb_linear).astype(np.float32)
         return {"rgb_srgb": rgb.reshape(h, w, 3), "normal": normal.reshape(h, w, 3), "hit": hits.reshape(h, w)}
 
 
@@ -309,7 +332,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         if f > 1 and (vs.resolution[0] // f < 8 or vs.resolution[1] // f < 8):
             f = 1
         levels.append(_Level(block_mean(imgs, f) if f > 1 else imgs,
-                             (block_mean(msks.astype(np.float32), f) >= 0.5) if f > 1 else msks, f))
+                             (block_mean(msks.astype(np.float32), f) >= 0.5) if f > 1 else msks, f,
+                             fc.rgb_boundary_px))
 
     threads_before = dr.thread_count()
     if fc.deterministic:  # before the model: its sphere pre-fit accumulates gradients too
@@ -373,12 +397,13 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             pix_d = ns.UInt32(pix.astype(np.uint32))
             target = dr.gather(ns.Array3f, lv.rgb, pix_d)
             gt_mask = dr.gather(ns.Bool, lv.mask, pix_d)
+            colour_mask = dr.gather(ns.Bool, lv.colour_mask, pix_d)
             o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float(col.astype(np.float32)),
                                   ns.Float(row.astype(np.float32)))
             res = render_rays(model.sdf, model.renderer, o, d, cfg.trace)
             n = fc.batch_rays
             # colour: hits inside the mask
-            m_hit = dr.gather(ns.Bool, gt_mask, res.hit_index)
+            m_hit = dr.gather(ns.Bool, colour_mask, res.hit_index)
             t_hit = dr.gather(ns.Array3f, target, res.hit_index)
             w_hit = dr.select(m_hit, 1.0, 0.0)
             l_rgb = rgb_l1(res.rgb_hit, t_hit, w_hit, n)

@@ -1,0 +1,211 @@
+"""Spherical-Gaussian light (invrender.light.sg) and SG shading (invrender.render.sg_shading)
+against numerical integration."""
+
+import math
+
+import numpy as np
+import pytest
+
+import invrender  # noqa: F401
+from invrender.light.envmap import equirect_directions, pixel_solid_angles
+from invrender.light.sg import SGLobes, fibonacci_sphere, initial_lobes, lobes_to_envmap, sg_product
+
+
+def _random_lobes(k, seed, sharp_range=(2.0, 60.0)):
+    rng = np.random.default_rng(seed)
+    axis = rng.normal(size=(k, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    sharp = np.exp(rng.uniform(np.log(sharp_range[0]), np.log(sharp_range[1]), k))
+    amp = rng.uniform(0.2, 2.0, (k, 3))
+    return SGLobes(axis, sharp, amp)
+
+
+def _quadrature(h=1024):
+    d = equirect_directions(h, 2 * h).reshape(-1, 3)
+    sa = pixel_solid_angles(h, 2 * h).reshape(-1)
+    return d, sa
+
+
+def test_fibonacci_and_initial_light_are_uniform():
+    a = fibonacci_sphere(128)
+    assert np.allclose(np.linalg.norm(a, axis=1), 1.0)
+    assert np.linalg.norm(a.mean(0)) < 0.02
+    lobes = initial_lobes(128, radiance=0.5)
+    d, sa = _quadrature(128)
+    L = lobes.radiance(d)[:, 0]
+    assert abs(np.sum(L * sa) / (4 * np.pi) - 0.5) < 0.01
+    assert L.std() / L.mean() < 0.05
+
+
+def test_integral_and_product_closed_forms():
+    lobes = _random_lobes(5, 1)
+    d, sa = _quadrature()
+    for j in range(lobes.count):
+        one = SGLobes(lobes.axis[j:j + 1], lobes.sharpness[j:j + 1], lobes.amplitude[j:j + 1])
+        num = np.sum(one.radiance(d) * sa[:, None], 0)
+        assert np.allclose(one.integral()[0], num, rtol=2e-3)
+    a, s, m = sg_product(lobes.axis[0], lobes.sharpness[0], lobes.amplitude[0],
+                         lobes.axis[1], lobes.sharpness[1], lobes.amplitude[1])
+    prod = SGLobes(a[None], np.array([s]), m[None])
+    pa = SGLobes(lobes.axis[:1], lobes.sharpness[:1], lobes.amplitude[:1]).radiance(d[:1000])
+    pb = SGLobes(lobes.axis[1:2], lobes.sharpness[1:2], lobes.amplitude[1:2]).radiance(d[:1000])
+    assert np.allclose(prod.radiance(d[:1000]), pa * pb, rtol=1e-6, atol=1e-12)
+
+
+def test_array_round_trip_and_rotation():
+    lobes = _random_lobes(7, 2)
+    back = SGLobes.from_array(lobes.to_array())
+    assert np.allclose(back.axis, lobes.axis, atol=1e-6) and np.allclose(back.amplitude, lobes.amplitude, rtol=1e-6)
+    r = lobes.rotated_y(90.0)
+    assert np.allclose(r.axis[:, 1], lobes.axis[:, 1])
+    env = lobes_to_envmap(lobes, 64, 128)
+    assert env.shape == (64, 128, 3) and env.dtype == np.float32
+    with pytest.raises(ValueError, match="K, 7"):
+        SGLobes.from_array(np.zeros((3, 6)))
+
+
+def _mc_reference(lobes, base, rough, metal, n, v):
+    """Quadrature over the sphere of f(v, w) cos(w) L(w) with the exact BRDF."""
+    import drjit as dr
+
+    from invrender.appearance.brdf import BRDFParams, eval_terms
+    from invrender.variant import jit
+
+    ns = jit()
+    d, sa = _quadrature(1024)
+    L = lobes.radiance(d)
+    m = len(sa)
+    p = BRDFParams(ns.Array3f(*base) + dr.zeros(ns.Array3f, m), ns.Float(rough) + dr.zeros(ns.Float, m),
+                   ns.Float(metal) + dr.zeros(ns.Float, m))
+    t = eval_terms(p, ns.Array3f(*map(float, n)), ns.Array3f(*map(float, v)), ns.Array3f(d.T.astype(np.float32)))
+    w = (sa[:, None] * L)
+    return (np.sum(np.array(t.diffuse).T * w, 0), np.sum(np.array(t.specular).T * w, 0))
+
+
+def test_sg_shading_against_numerical_integration():
+    import drjit as dr
+
+    from invrender.appearance.brdf import BRDFParams
+    from invrender.light.sg import SGLight
+    from invrender.render.sg_shading import shade_sg
+    from invrender.variant import jit
+
+    ns = jit()
+    lobes = _random_lobes(6, 3)
+    rng = np.random.default_rng(4)
+    cases = []
+    for base, rough, metal in [((0.75, 0.25, 0.12), 0.2, 0.0), ((0.15, 0.35, 0.7), 0.6, 0.0),
+                               ((0.9, 0.6, 0.3), 0.35, 1.0), ((0.5, 0.5, 0.5), 0.45, 0.3)]:
+        for _ in range(3):
+            n = rng.normal(size=3); n /= np.linalg.norm(n)
+            v = rng.normal(size=3); v /= np.linalg.norm(v)
+            if v @ n < 0.2:
+                v = v - (v @ n - 0.2 - rng.uniform(0, 0.7)) * n
+                v /= np.linalg.norm(v)
+            cases.append((base, rough, metal, n, v))
+    k = len(cases)
+    p = BRDFParams(ns.Array3f(np.array([c[0] for c in cases], np.float32).T),
+                   ns.Float(np.array([c[1] for c in cases], np.float32)),
+                   ns.Float(np.array([c[2] for c in cases], np.float32)))
+    nrm = ns.Array3f(np.array([c[3] for c in cases], np.float32).T)
+    view = ns.Array3f(np.array([c[4] for c in cases], np.float32).T)
+    sh = shade_sg(SGLight.from_lobes(lobes), p, nrm, view)
+    dif, spc = np.array(sh.diffuse).T, np.array(sh.specular).T
+    errs_d, errs_s, errs_t = [], [], []
+    for i, (base, rough, metal, n, v) in enumerate(cases):
+        rd, rs = _mc_reference(lobes, base, rough, metal, n, v)
+        tot = rd + rs
+        errs_t.append(np.abs(dif[i] + spc[i] - tot).max() / tot.max())
+        if metal == 0:
+            errs_d.append(np.abs(dif[i] - rd).max() / rd.max())
+        errs_s.append(np.abs(spc[i] - rs).max() / max(rs.max(), 0.05 * tot.max()))
+    print(f"SG shading vs quadrature: diffuse rel. err mean {np.mean(errs_d):.3f} max {np.max(errs_d):.3f}; "
+          f"specular mean {np.mean(errs_s):.3f} max {np.max(errs_s):.3f}; total mean {np.mean(errs_t):.3f} max {np.max(errs_t):.3f}")
+    # measured: diffuse mean 0.7 %, max 2.2 %; specular mean 15 %, max 38 % (metals: the
+    # isotropic warp of the GGX lobe); total mean 7.4 %, max 38 %
+    assert np.max(errs_d) < 0.05
+    assert np.mean(errs_s) < 0.2 and np.mean(errs_t) < 0.1
+
+
+def test_envmap_to_lobes_recovers_an_sg_map():
+    from invrender.light.sg import SGFitConfig, envmap_fit_error, envmap_to_lobes
+
+    truth = _random_lobes(6, 5, sharp_range=(3.0, 40.0))
+    env = lobes_to_envmap(truth, 64, 128) + 0.05
+    lobes, err = envmap_to_lobes(env, SGFitConfig(lobes=32, iters=400, height=32))
+    assert lobes.count == 32 and np.all(lobes.sharpness > 0) and np.all(lobes.amplitude >= 0)
+    full = envmap_fit_error(lobes, env)
+    init = envmap_fit_error(initial_lobes(32, radiance=float(env.mean())), env)
+    assert full["rel_l2"] < 0.12 and full["rel_l2"] < 0.3 * init["rel_l2"], (full, init)
+    assert abs(full["energy_ratio"] - 1.0) < 0.05
+
+
+@pytest.mark.skipif(not __import__("pathlib").Path(__file__).parents[2].joinpath("shared/data/envmaps").is_dir(),
+                    reason="../shared/data/envmaps absent")
+def test_physg_fit_convention_matches_its_map():
+    """PhySG's own SG fit, with axes mapped as documented in scripts/bench_sg.py, matches
+    its map better than under any other axis permutation."""
+    from pathlib import Path
+
+    from invrender.data.image_io import read_exr
+    from invrender.light.sg import envmap_fit_error, load_reference_fit
+
+    root = Path(__file__).parents[2] / "shared/data/envmaps"
+    env = read_exr(root / "physg_envmap1.exr")[::4, ::4]
+    ours = envmap_fit_error(load_reference_fit(root / "physg_envmap1_sg100.npy"), env)["rel_l2"]
+    raw = np.load(root / "physg_envmap1_sg100.npy").astype(np.float64)
+    raw[:, 4:] = np.abs(raw[:, 4:])
+    assert ours < 0.5 and ours < 0.5 * envmap_fit_error(SGLobes.from_array(raw), env)["rel_l2"]
+
+
+def test_sg_shading_matches_a_mitsuba_render():
+    """The whole chain at once: SG light -> equirect map -> Mitsuba's envmap emitter, and a
+    sphere with Mitsuba's principled BSDF, path traced; against shade_sg at the same pixels."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from invrender.appearance.brdf import BRDFParams
+    from invrender.light.sg import SGLight
+    from invrender.render.sg_shading import shade_sg
+    from invrender.variant import jit
+
+    ns = jit()
+    lobes = _random_lobes(5, 8, sharp_range=(3.0, 20.0))
+    env = lobes_to_envmap(lobes, 256, 512)
+    base, rough = (0.6, 0.4, 0.3), 0.5
+    res = 24
+    scene = mi.load_dict({
+        "type": "scene",
+        "integrator": {"type": "path", "max_depth": 2},
+        "env": {"type": "envmap", "bitmap": mi.Bitmap(env)},
+        "ball": {"type": "sphere", "radius": 1.0,
+                 "bsdf": {"type": "principled", "base_color": {"type": "rgb", "value": list(base)},
+                          "roughness": rough, "metallic": 0.0}},
+        "sensor": {"type": "perspective", "fov": 35.0,
+                   "to_world": mi.ScalarTransform4f().look_at(origin=[0.5, 1.0, 4.0], target=[0, 0, 0], up=[0, 1, 0]),
+                   "film": {"type": "hdrfilm", "width": res, "height": res, "rfilter": {"type": "box"}},
+                   "sampler": {"type": "independent", "sample_count": 256}},
+    })
+    img = np.array(mi.render(scene, seed=3), np.float32).reshape(-1, 3)
+    # pixel-centre rays of the same sensor, intersected with the unit sphere
+    idx = np.arange(res * res)
+    pos = mi.Point2f(((idx % res) + 0.5) / res, ((idx // res) + 0.5) / res)
+    ray, _ = scene.sensors()[0].sample_ray(0.0, 0.5, pos, mi.Point2f(0.5))
+    o, d = np.array(ray.o).T, np.array(ray.d).T
+    b = np.sum(o * d, 1)
+    disc = b * b - (np.sum(o * o, 1) - 1.0)
+    t = -b - np.sqrt(np.maximum(disc, 0))
+    hit = disc > 0.05  # away from the silhouette, where pixels are partly covered
+    x = o[hit] + t[hit, None] * d[hit]
+    m = int(hit.sum())
+    p = BRDFParams(ns.Array3f(*base) + dr.zeros(ns.Array3f, m), ns.Float(rough) + dr.zeros(ns.Float, m),
+                   dr.zeros(ns.Float, m))
+    sh = shade_sg(SGLight.from_lobes(lobes), p, ns.Array3f(x.T.astype(np.float32)),
+                  ns.Array3f((-d[hit]).T.astype(np.float32)))
+    ours = np.array(sh.total).T
+    ref = img[hit]
+    rel_mean = np.abs(ours.mean(0) - ref.mean(0)) / ref.mean(0)
+    rel_px = np.abs(ours - ref).mean() / ref.mean()
+    print(f"SG shading vs Mitsuba path tracing (sphere, {m} px): mean rel. err {rel_mean.max():.3f}, "
+          f"per-pixel rel. err {rel_px:.3f}")
+    assert rel_mean.max() < 0.03 and rel_px < 0.08
