@@ -120,13 +120,24 @@ def fit(
     seed: Optional[int] = typer.Option(None, "--seed", help="batch seed"),
     deterministic: bool = typer.Option(False, "--deterministic",
                                        help="one Dr.Jit thread: bit-for-bit reproducible runs and resumes (slower)"),
+    stage: str = typer.Option("all", "--stage",
+                              help="all (geometry, then material and light) | geometry | material (on the run in --out)"),
+    material_iters: int = typer.Option(1000, "--material-iters", help="steps of the material-and-light stage"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ):
-    """Fit a neural SDF (with IDR's neural renderer) to a dataset; writes mesh.ply and metrics."""
+    """Fit a neural SDF (with IDR's neural renderer), then an SVBRDF and an SG environment
+    light on the frozen geometry; writes mesh.ply, light_sg.npy, envmap.exr and metrics."""
+    from .optim.material import MaterialFitConfig, fit_material
     from .optim.trainer import apply_overrides, fit as run_fit
     from .presets import preset as get_preset
 
     _use_variant()
+    if stage not in ("all", "geometry", "material"):
+        raise InvRenderError(f"--stage {stage}: use all, geometry or material")
+    if stage == "material":
+        m = fit_material(out, dataset, MaterialFitConfig(iters=iters or material_iters), quiet=quiet)
+        print(f"fitted material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s; light: {out}/envmap.exr")
+        return
     cfg = None if resume else apply_overrides(get_preset(preset), iters=iters, minutes=minutes, downscale=downscale,
                                                res=res, train_cameras=train_cameras, seed=seed,
                                                deterministic=deterministic)
@@ -135,6 +146,9 @@ def fit(
     m = run_fit(dataset, out, cfg, resume=resume, quiet=quiet,
                 stop_after_minutes=minutes if resume else None, iters_override=iters if resume else None)
     print(f"fitted {m['iterations']} steps in {m['fit_seconds']:.0f} s; mesh: {m['mesh']}")
+    if stage == "all" and material_iters > 0:
+        mm = fit_material(out, dataset, MaterialFitConfig(iters=material_iters), quiet=quiet)
+        print(f"fitted material and light: {mm['iterations']} steps in {mm['fit_seconds']:.0f} s; light: {out}/envmap.exr")
 
 
 @app.command("eval")
@@ -144,13 +158,16 @@ def eval_cmd(
     spp: int = typer.Option(4, "--spp", help="rays per pixel of the held-out renders: 1, 4, 9 or 16 (stratified)"),
     as_json: bool = typer.Option(False, "--json", help="print the full result as JSON"),
 ):
-    """Chamfer-L1 against gt/mesh.ply, and PSNR/SSIM/IoU/normal error on held-out views."""
+    """Chamfer-L1 against gt/mesh.ply, and PSNR/SSIM/IoU/normal error on held-out views;
+    with a material stage also its held-out PSNR, scale-aligned albedo PSNR and roughness MAE."""
     from .optim.evaluate import evaluate
+    from .optim.material import evaluate_material
 
     _use_variant()
     r = evaluate(run, dataset, spp=spp)
+    mat = evaluate_material(run, dataset, spp=spp) if (Path(run) / "material_config.json").exists() else None
     if as_json:
-        print(json.dumps(r, indent=1))
+        print(json.dumps({**r, "material": mat} if mat else r, indent=1))
         return
     for key, label in [("chamfer_l1_radius", "Chamfer-L1 (bounding radius)"), ("chamfer_l1_world", "Chamfer-L1 (scene units)"),
                        ("psnr", "held-out PSNR (dB)"), ("psnr_masked", "held-out PSNR in mask (dB)"),
@@ -159,6 +176,34 @@ def eval_cmd(
         if key in r:
             print(f"{label:32s} {r[key]:.4f}")
     print(f"wrote {Path(run) / 'eval.json'}")
+    if mat:
+        for key, label in [("psnr", "material: held-out PSNR (dB)"), ("psnr_masked", "material: PSNR in mask (dB)"),
+                           ("albedo_psnr_aligned", "albedo PSNR, scale-aligned (dB)"),
+                           ("roughness_mae", "roughness MAE"), ("metallic_mae", "metallic MAE")]:
+            if mat.get(key) is not None:
+                print(f"{label:32s} {mat[key]:.4f}")
+        print(f"wrote {Path(run) / 'material_eval.json'}")
+
+
+@app.command("relight")
+def relight_cmd(
+    run: Path = typer.Argument(..., help="run directory with a material stage"),
+    envmap: Path = typer.Option(..., "--envmap", help="equirectangular HDR environment (EXR, Mitsuba's convention)"),
+    out: Path = typer.Option(..., "--out", help="output directory: NNNN.exr (with AOVs) and NNNN.png per view"),
+    rotate: float = typer.Option(0.0, "--rotate", help="turn the environment about +y (degrees)"),
+    spp: int = typer.Option(64, "--spp", help="path-tracing samples per pixel"),
+    views: Optional[str] = typer.Option(None, "--views", help="comma-separated dataset view indices (default: all)"),
+    cameras: Optional[Path] = typer.Option(None, "--cameras", help="dataset whose cameras to use (default: the fitted one)"),
+    max_depth: int = typer.Option(8, "--max-depth", help="path length (2: direct light only)"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
+):
+    """Render the reconstructed object under a new environment with Mitsuba's path tracer."""
+    from .export.relight import RelightConfig, relight
+
+    _use_variant()
+    info = relight(run, envmap, out, RelightConfig(spp=spp, max_depth=max_depth, rotate_deg=rotate),
+                   views=views, cameras=cameras, quiet=quiet)
+    print(f"relit {len(info['views'])} views in {info['render_seconds']:.1f} s (+{info['bake_seconds']:.1f} s baking) -> {out}")
 
 
 def main(argv: list[str] | None = None) -> int:

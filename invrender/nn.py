@@ -32,6 +32,18 @@ def tangent_rows_to_tensor(rows, n: int):
     return ns.TensorXf(dr.concat(flat), shape=(len(rows), 3, n))
 
 
+def positional_rows(v, frequencies: int) -> list:
+    """NeRF/IDR positional encoding of an Array3f as a list of Float rows:
+    ``v, sin(2^k v), cos(2^k v)`` for ``k < frequencies`` (``3 (1 + 2 F)`` rows)."""
+    import drjit as dr
+
+    rows = [v[0], v[1], v[2]]
+    for k in range(frequencies):
+        f = 2.0**k
+        rows += [dr.sin(f * v[i]) for i in range(3)] + [dr.cos(f * v[i]) for i in range(3)]
+    return rows
+
+
 def softplus(z, beta: float):
     """Softplus(beta) and its derivative sigmoid(beta z), elementwise on tensors."""
     import drjit as dr

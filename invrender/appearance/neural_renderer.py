@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..nn import TangentMLP, init_linear, rows_to_tensor, row
+from ..nn import TangentMLP, init_linear, positional_rows, row, rows_to_tensor
 from ..variant import jit
 
 
@@ -56,14 +56,7 @@ class NeuralRenderer:
 
         ns = jit()
         n = dr.width(x)
-        rows = [x[0], x[1], x[2]]
-        for k in range(self.cfg.position_frequencies):
-            f = 2.0**k
-            rows += [dr.sin(f * x[i]) for i in range(3)] + [dr.cos(f * x[i]) for i in range(3)]
-        rows += [view_dir[0], view_dir[1], view_dir[2]]
-        for k in range(self.cfg.view_frequencies):
-            f = 2.0**k
-            rows += [dr.sin(f * view_dir[i]) for i in range(3)] + [dr.cos(f * view_dir[i]) for i in range(3)]
+        rows = positional_rows(x, self.cfg.position_frequencies) + positional_rows(view_dir, self.cfg.view_frequencies)
         rows += [normal[0], normal[1], normal[2]]
         inp = rows_to_tensor(rows, n)
         if self.feature_dim > 0:

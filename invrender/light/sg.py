@@ -166,6 +166,45 @@ class SGLight:
                        np.array(self.amplitude, np.float64).T)
 
 
+class TrainableSGLight:
+    """SG lobes as raw, unconstrained Dr.Jit parameters (for Adam): interleaved axis
+    ``[3K]`` (normalised when used), log sharpness ``[K]``, log amplitude ``[3K]``."""
+
+    def __init__(self, lobes: SGLobes):
+        from ..variant import jit
+
+        ns = jit()
+        f32 = np.float32
+        self.count = lobes.count
+        self.raw = {
+            "axis": ns.Float(lobes.axis.astype(f32).reshape(-1)),
+            "log_sharpness": ns.Float(np.log(np.maximum(lobes.sharpness, 1e-6)).astype(f32)),
+            "log_amplitude": ns.Float(np.log(np.maximum(lobes.amplitude, 1e-8)).astype(f32).reshape(-1)),
+        }
+
+    def params(self) -> dict:
+        return dict(self.raw)
+
+    def load_params(self, p: dict) -> None:
+        self.raw = {k: p[k] for k in self.raw}
+
+    def light(self) -> SGLight:
+        """The lobes as an :class:`SGLight` (differentiable in the raw parameters)."""
+        import drjit as dr
+
+        from ..variant import jit
+
+        ns = jit()
+        return SGLight(dr.normalize(_as_vec3(ns, self.raw["axis"])), dr.exp(self.raw["log_sharpness"]),
+                       dr.exp(_as_vec3(ns, self.raw["log_amplitude"])))
+
+    def lobes(self) -> SGLobes:
+        p = {k: np.array(v, np.float64) for k, v in self.raw.items()}
+        axis = p["axis"].reshape(-1, 3)
+        return SGLobes(axis / np.linalg.norm(axis, axis=1, keepdims=True), np.exp(p["log_sharpness"]),
+                       np.exp(p["log_amplitude"]).reshape(-1, 3))
+
+
 def sg_product(axis1, sharp1, amp1, axis2, sharp2, amp2):
     """Product of two lobes (numpy, broadcasting): ``(axis, sharpness, amplitude)``."""
     v = sharp1[..., None] * axis1 + sharp2[..., None] * axis2
@@ -261,11 +300,9 @@ def envmap_to_lobes(env: np.ndarray, cfg: SGFitConfig | None = None) -> tuple[SG
     # each lobe starts at the map's radiance at its axis, scaled for the lobes' overlap
     at_axis = target.reshape(-1, 3)[np.argmax(dirs @ axis0.T, axis=0)]
     amp0 = np.maximum(at_axis, 1e-4) * init.amplitude[0, 0]
-    opt = Adam({
-        "axis": ns.Float(axis0.astype(np.float32).reshape(-1)),
-        "log_sharpness": ns.Float(np.full(k, math.log(init.sharpness[0]), np.float32)),
-        "log_amplitude": ns.Float(np.log(amp0).astype(np.float32).reshape(-1)),
-    }, lr=cfg.lr)
+    trainable = TrainableSGLight(SGLobes(axis0 / np.linalg.norm(axis0, axis=1, keepdims=True),
+                                         init.sharpness, amp0))
+    opt = Adam(trainable.params(), lr=cfg.lr)
     # one element per (pixel, lobe), summed over lobes with block_sum
     elem = dr.arange(ns.UInt32, n_px * k)
     lobe, pix = elem % k, elem // k
@@ -276,20 +313,19 @@ def envmap_to_lobes(env: np.ndarray, cfg: SGFitConfig | None = None) -> tuple[SG
     scale = float(np.sum(target.reshape(-1, 3) ** 2 * (sa / sa.sum())[:, None])) + 1e-12
 
     for _ in range(cfg.iters):
-        p = opt.params
-        a = dr.normalize(dr.gather(ns.Array3f, _as_vec3(ns, p["axis"]), lobe))
-        sharp = dr.exp(dr.gather(ns.Float, p["log_sharpness"], lobe))
-        amp = dr.exp(dr.gather(ns.Array3f, _as_vec3(ns, p["log_amplitude"]), lobe))
+        trainable.load_params(opt.params)
+        lt = trainable.light()
+        a = dr.gather(ns.Array3f, lt.axis, lobe)
+        sharp = dr.gather(ns.Float, lt.sharpness, lobe)
+        amp = dr.gather(ns.Array3f, lt.amplitude, lobe)
         contrib = amp * dr.exp(sharp * (dr.dot(a, d) - 1.0))
         L = ns.Array3f(*[dr.block_sum(contrib[c], k) for c in range(3)])
         lin = dr.sum(wgt * dr.squared_norm(L - t)) / scale
         lg = dr.sum(wgt * dr.squared_norm(dr.log(dr.maximum(L, 0.0) + 1e-3) - log_t))
         dr.backward(lin + cfg.log_weight * lg)
         opt.step()
-    p = {name: np.array(v).astype(np.float64) for name, v in opt.params.items()}
-    axis = p["axis"].reshape(k, 3)
-    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
-    lobes = SGLobes(axis, np.exp(p["log_sharpness"]), np.exp(p["log_amplitude"]).reshape(k, 3))
+    trainable.load_params(opt.params)
+    lobes = trainable.lobes()
     return lobes, envmap_fit_error(lobes, target)
 
 

@@ -53,3 +53,12 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     """Intersection over union of two boolean masks."""
     union = np.logical_or(a, b).sum()
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
+
+
+def channel_scale(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """Per-channel least-squares scale ``s`` minimising ``|s * pred - target|^2`` over the
+    rows of ``[N, C]`` arrays (Stanford-ORB's alignment for albedo, which inverse rendering
+    recovers only up to the light's scale)."""
+    pred = np.asarray(pred, np.float64)
+    target = np.asarray(target, np.float64)
+    return np.sum(pred * target, 0) / np.maximum(np.sum(pred * pred, 0), 1e-12)

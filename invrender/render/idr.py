@@ -74,7 +74,10 @@ def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None) -> Ra
     x, _ = implicit_hit_point(sdf, o_h, d_h, t_h)
     s = sdf(x, with_gradient=True, with_feature=True)
     normal = s.gradient / dr.maximum(dr.norm(s.gradient), 1e-8)
-    rgb = renderer(x, normal, d_h, s.feature)
+    if getattr(renderer, "uses_hit_index", False):  # e.g. per-ray precomputed visibility
+        rgb = renderer(x, normal, d_h, s.feature, hit_index=idx)
+    else:
+        rgb = renderer(x, normal, d_h, s.feature)
     return RayBatchOutput(hit=tr.hit, hit_index=idx, rgb_hit=rgb, normal_hit=normal, x_hit=x,
                           t=tr.t, x_trace=tr.x, in_sphere=tr.in_sphere)
 

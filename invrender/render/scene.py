@@ -36,3 +36,52 @@ def world_c2w(vs, view: int) -> np.ndarray:
     out = np.array(vs.c2w[view], np.float64)  # rotation unchanged: scale_mat is scale + shift
     out[:3, 3] = vs.to_world(out[None, :3, 3])[0]
     return out
+
+
+def principled_attribute_bsdf(specular: float = 0.5, anisotropic: float = 0.0) -> dict:
+    """Mitsuba ``principled`` BSDF reading base colour, roughness and metallic from the mesh
+    attributes that :func:`attributed_mesh` adds (no sheen, clearcoat, tint or transmission:
+    the model of :mod:`invrender.appearance.brdf`)."""
+    return {
+        "type": "principled",
+        "base_color": {"type": "mesh_attribute", "name": "vertex_albedo"},
+        "roughness": {"type": "mesh_attribute", "name": "vertex_roughness"},
+        "metallic": {"type": "mesh_attribute", "name": "vertex_metallic"},
+        "specular": float(specular),
+        "anisotropic": float(anisotropic),
+        "spec_tint": 0.0, "sheen": 0.0, "clearcoat": 0.0, "spec_trans": 0.0,
+    }
+
+
+def roughness_metallic_aov_bsdf() -> dict:
+    """A diffuse BSDF whose reflectance is (roughness, metallic, 0): its ``albedo`` AOV
+    renders the two parameters."""
+    return {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_rm"}}
+
+
+def attributed_mesh(mi, name: str, vertices: np.ndarray, faces: np.ndarray, normals: np.ndarray,
+                    albedo: np.ndarray, roughness: np.ndarray, metallic: np.ndarray, bsdf: dict,
+                    interior: dict | None = None, uv: np.ndarray | None = None):
+    """A ``mi.Mesh`` with per-vertex normals and BRDF attributes (``vertex_albedo`` [V, 3],
+    ``vertex_roughness``, ``vertex_metallic`` [V], ``vertex_rm`` [V, 3]) and *bsdf*."""
+    props = mi.Properties()
+    props["bsdf"] = mi.load_dict(bsdf)
+    if interior is not None:
+        props["interior"] = mi.load_dict(interior)
+    mesh = mi.Mesh(name, len(vertices), len(faces), props=props, has_vertex_normals=True,
+                   has_vertex_texcoords=uv is not None)
+    params = mi.traverse(mesh)
+    params["vertex_positions"] = mi.Float(np.asarray(vertices, np.float32).ravel())
+    params["faces"] = mi.UInt32(np.asarray(faces, np.uint32).ravel())
+    params["vertex_normals"] = mi.Float(np.asarray(normals, np.float32).ravel())
+    if uv is not None:
+        params["vertex_texcoords"] = mi.Float(np.asarray(uv, np.float32).ravel())
+    params.update()
+    roughness = np.asarray(roughness, np.float32).reshape(-1)
+    metallic = np.asarray(metallic, np.float32).reshape(-1)
+    mesh.add_attribute("vertex_albedo", 3, mi.Float(np.asarray(albedo, np.float32).ravel()))
+    mesh.add_attribute("vertex_roughness", 1, mi.Float(roughness))
+    mesh.add_attribute("vertex_metallic", 1, mi.Float(metallic))
+    rm = np.stack([roughness, metallic, np.zeros_like(metallic)], -1)
+    mesh.add_attribute("vertex_rm", 3, mi.Float(rm.ravel()))
+    return mesh

@@ -40,7 +40,7 @@ from .effects import (EFFECTS, apply_camera_effects, parse_effects, perturb_pose
 from .objects import ObjectMesh, build_object_mesh, material_at, spherical_uv_mesh
 from .spec import SceneSpec, load_scene_spec
 
-from ..render.scene import MI_TO_CV
+from ..render.scene import MI_TO_CV, attributed_mesh, principled_attribute_bsdf, roughness_metallic_aov_bsdf
 
 BOUNDING_MARGIN = 1.1
 """scale_mat radius = margin x the object's bounding radius (keeps the surface off the sphere)."""
@@ -99,6 +99,24 @@ def camera_rig(spec: SceneSpec, n_views: int, res: int, bound_center: np.ndarray
     return K, c2w, distance
 
 
+def _read_envmap(path: str, width: int, height: int) -> np.ndarray:
+    from scipy import ndimage
+
+    from ..data.image_io import read_exr
+
+    if not path:
+        raise InvRenderError('[light] type = "envmap" needs path = "FILE.exr"')
+    p = Path(path)
+    if not p.exists():
+        raise InvRenderError(f"[light] path {path}: no such file")
+    env = read_exr(p)[..., :3].astype(np.float64)
+    if env.shape[1] != 2 * env.shape[0]:
+        raise InvRenderError(f"[light] path {path}: shape {env.shape}, expected an equirect map of aspect 2:1")
+    if env.shape[:2] != (height, width):
+        env = ndimage.zoom(env, (height / env.shape[0], width / env.shape[1], 1), order=1)
+    return np.maximum(env, 0.0)
+
+
 def environment_map(spec: SceneSpec) -> np.ndarray:
     """The procedural HDR environment ``[H, W, 3]`` (linear, Mitsuba envmap convention)."""
     light = spec.light
@@ -118,8 +136,10 @@ def environment_map(spec: SceneSpec) -> np.ndarray:
         sun = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
         env = sun_sky_map(sun, light.sun_radiance, light.sun_sharpness, np.array([0.25, 0.45, 0.9]),
                           np.array([0.9, 0.9, 0.95]), np.array([0.12, 0.1, 0.08]), height, width)
+    elif light.type == "envmap":
+        env = _read_envmap(light.path, width, height)
     else:
-        raise InvRenderError(f"unknown light type {light.type!r}; choose sg_mixture or sun_sky")
+        raise InvRenderError(f"unknown light type {light.type!r}; choose sg_mixture, sun_sky or envmap")
     return (env * light.intensity).astype(np.float32)
 
 
@@ -140,39 +160,12 @@ class _Renderer:
         """Non-finite pixel values Mitsuba returned (set to 0; reported in scene.json)."""
 
     def _mesh(self, bsdf: dict, interior: dict | None = None, with_uv: bool = False):
-        mi = self.mi
-        props = mi.Properties()
-        props["bsdf"] = mi.load_dict(bsdf)
-        if interior is not None:
-            props["interior"] = mi.load_dict(interior)
         m = self.mesh_world
-        mesh = mi.Mesh("object", len(m.vertices), len(m.faces), props=props, has_vertex_normals=True,
-                       has_vertex_texcoords=with_uv)
-        params = mi.traverse(mesh)
-        params["vertex_positions"] = mi.Float(m.vertices.astype(np.float32).ravel())
-        params["faces"] = mi.UInt32(m.faces.astype(np.uint32).ravel())
-        params["vertex_normals"] = mi.Float(m.normals.astype(np.float32).ravel())
-        if with_uv:
-            params["vertex_texcoords"] = mi.Float(self.uv.astype(np.float32).ravel())
-        params.update()
-        mesh.add_attribute("vertex_albedo", 3, mi.Float(self.albedo.astype(np.float32).ravel()))
-        mesh.add_attribute("vertex_roughness", 1, mi.Float(self.roughness.astype(np.float32)))
-        mesh.add_attribute("vertex_metallic", 1, mi.Float(self.metallic.astype(np.float32)))
-        rm = np.stack([self.roughness, self.metallic, np.zeros_like(self.metallic)], -1)
-        mesh.add_attribute("vertex_rm", 3, mi.Float(rm.astype(np.float32).ravel()))
-        return mesh
+        return attributed_mesh(self.mi, "object", m.vertices, m.faces, m.normals, self.albedo, self.roughness,
+                               self.metallic, bsdf, interior, self.uv if with_uv else None)
 
     def principled(self, anisotropic: float = 0.0) -> dict:
-        mat = self.spec.material
-        return {
-            "type": "principled",
-            "base_color": {"type": "mesh_attribute", "name": "vertex_albedo"},
-            "roughness": {"type": "mesh_attribute", "name": "vertex_roughness"},
-            "metallic": {"type": "mesh_attribute", "name": "vertex_metallic"},
-            "specular": float(mat.specular),
-            "anisotropic": float(anisotropic),
-            "spec_tint": 0.0, "sheen": 0.0, "clearcoat": 0.0, "spec_trans": 0.0,
-        }
+        return principled_attribute_bsdf(float(self.spec.material.specular), anisotropic)
 
     def scene(self, key: str, effects: dict[str, float], focus_distance: float, distance: float,
               near_light: dict | None):
@@ -214,7 +207,7 @@ class _Renderer:
                 emitters["near_light"] = {"type": "point", "position": near_light["position"],
                                           "intensity": {"type": "rgb", "value": intensity}}
         elif key == "aov_rm":
-            bsdf = {"type": "diffuse", "reflectance": {"type": "mesh_attribute", "name": "vertex_rm"}}
+            bsdf = roughness_metallic_aov_bsdf()
         scene_dict = {"type": "scene", "integrator": integrator, "sensor": sensor,
                       "object": self._mesh(bsdf, interior, with_uv), **emitters}
         scene = mi.load_dict(scene_dict)

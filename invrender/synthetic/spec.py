@@ -56,7 +56,11 @@ class MaterialSpec:
 @dataclass
 class LightSpec:
     type: str = "sg_mixture"
-    """``sg_mixture`` (a few spherical Gaussians + ambient) or ``sun_sky``."""
+    """``sg_mixture`` (a few spherical Gaussians + ambient), ``sun_sky``, or ``envmap`` (an
+    equirect EXR, ``path``)."""
+    path: str = ""
+    """The EXR of ``type = "envmap"`` (relative paths: from the scene file's directory, or
+    the working directory); Mitsuba's envmap convention, resampled to ``width``."""
     width: int = 512
     """Equirect map width (height is width / 2)."""
     intensity: float = 1.0
@@ -146,4 +150,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
         data = tomllib.loads(path.read_text())
     except tomllib.TOMLDecodeError as e:
         raise SceneSpecError(f"{path}: invalid TOML ({e})") from None
-    return scene_spec_from_dict(data, name=path.stem, where=str(path))
+    spec = scene_spec_from_dict(data, name=path.stem, where=str(path))
+    if spec.light.path and not Path(spec.light.path).is_absolute() and (path.parent / spec.light.path).exists():
+        spec.light.path = str((path.parent / spec.light.path).resolve())
+    return spec

@@ -1,0 +1,91 @@
+"""The fitted object as a triangle mesh with per-vertex BRDF parameters, in the dataset's
+world coordinates: the input of relighting (Mitsuba) and of the file exports."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InvRenderError
+from ..variant import jit
+
+
+@dataclass
+class BakedAsset:
+    """A mesh with per-vertex material (all numpy, world coordinates)."""
+
+    vertices: np.ndarray
+    """``[V, 3]`` world positions."""
+    faces: np.ndarray
+    """``[F, 3]`` vertex indices, counter-clockwise seen from outside."""
+    normals: np.ndarray
+    """``[V, 3]`` unit normals (the SDF gradient)."""
+    albedo: np.ndarray
+    """``[V, 3]`` linear base colour."""
+    roughness: np.ndarray
+    """``[V]``."""
+    metallic: np.ndarray
+    """``[V]``."""
+    specular: float = 0.5
+    """Mitsuba principled's ``specular`` of the whole object."""
+
+
+def bake_asset(model, phys, vs, resolution: int = 256, chunk: int = 1 << 16) -> BakedAsset:
+    """Marching cubes of the SDF, then the SVBRDF network and the SDF normal at every vertex."""
+    import drjit as dr
+
+    from ..geometry.mesh import extract_mesh, network_numpy_sdf
+
+    ns = jit()
+    try:
+        verts, faces = extract_mesh(network_numpy_sdf(model.sdf), resolution, bound=1.0, lipschitz=2.0)
+    except ValueError as e:
+        raise InvRenderError(f"cannot extract a mesh from the fitted SDF: {e}") from None
+    n_v = len(verts)
+    albedo = np.zeros((n_v, 3), np.float32)
+    rough = np.zeros(n_v, np.float32)
+    metal = np.zeros(n_v, np.float32)
+    normals = np.zeros((n_v, 3), np.float32)
+    with dr.suspend_grad():
+        for s in range(0, n_v, chunk):
+            x = ns.Array3f(verts[s:s + chunk].T.astype(np.float32))
+            smp = model.sdf(x, with_gradient=True, with_feature=True)
+            p = phys.svbrdf(x, smp.feature)
+            n = dr.normalize(smp.gradient)
+            sl = slice(s, s + chunk)
+            albedo[sl] = np.array(p.base_color).T
+            rough[sl] = np.array(p.roughness)
+            metal[sl] = np.array(p.metallic)
+            normals[sl] = np.array(n).T
+    return BakedAsset(vs.to_world(verts), faces.astype(np.int64), normals, albedo, rough, metal,
+                      float(phys.svbrdf.cfg.specular))
+
+
+def load_fitted(run: str | Path, cameras=None):
+    """(run config, geometry model, physical renderer, views) of a run with a material stage;
+    *cameras*: a dataset path or ViewSet for the cameras (default: the fitted dataset)."""
+    import json
+
+    from ..data import load_dataset
+    from ..data.resample import resample_viewset
+    from ..optim.evaluate import read_run_config
+    from ..optim.material import _material_model, load_material
+    from ..optim.trainer import holdout_split
+
+    run = Path(run)
+    cfg = read_run_config(run)
+    fitted = json.loads((run / "config.json").read_text())["dataset"]
+    vs_fit = load_dataset(fitted, images=cfg.data.images)
+    vs_fit = resample_viewset(vs_fit, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    train, _ = holdout_split(vs_fit.n_views, cfg.data.holdout_every)
+    cfg, model = _material_model(run, vs_fit, train)
+    _, phys = load_material(run, model)
+    vs = vs_fit
+    if cameras is not None:
+        vs = load_dataset(cameras, images=cfg.data.images) if not hasattr(cameras, "images") else cameras
+        if not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
+            raise InvRenderError(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's "
+                                 f"({fitted}); the cameras must share the fitted world frame")
+    return cfg, model, phys, vs

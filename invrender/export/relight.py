@@ -1,0 +1,124 @@
+"""``invrender relight``: the fitted object under a new environment, path traced by Mitsuba.
+
+The asset is the baked mesh (:func:`invrender.export.asset.bake_asset`) with Mitsuba's
+``principled`` BSDF reading the per-vertex SVBRDF (the BRDF the model was fitted with, see
+:mod:`invrender.appearance.brdf`), lit by an ``envmap`` emitter; ``path`` with
+``max_depth`` bounces, so shadows and interreflection are simulated, not approximated.
+Each view is written as ``DIR/NNNN.exr`` (channels R, G, B, albedo.R/G/B, roughness,
+metallic, normal.X/Y/Z, depth; linear, world-space normals, depth = distance along the ray)
+and ``DIR/NNNN.png`` (sRGB preview), named by the dataset's view index.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InvRenderError
+
+
+@dataclass
+class RelightConfig:
+    """Settings of one relighting job."""
+
+    spp: int = 64
+    """Samples per pixel of the path tracer."""
+    max_depth: int = 8
+    """Path length (2: direct light only)."""
+    rotate_deg: float = 0.0
+    """Rotation of the environment about the world up axis (+y), degrees."""
+    mesh_resolution: int = 256
+    """Marching-cubes grid of the baked mesh."""
+    aov_spp: int = 16
+    """Samples per pixel of the AOV channels (albedo, roughness, metallic, normal, depth)."""
+    seed: int = 0
+    """Sampler seed (view i uses seed + i)."""
+
+
+def parse_views(text: str | None, n_views: int, view_ids) -> list[int]:
+    """``"0,3,7"`` (dataset view indices) -> positions in the ViewSet; None: all views."""
+    if text is None or text == "":
+        return list(range(n_views))
+    ids = list(view_ids)
+    out = []
+    for tok in text.split(","):
+        tok = tok.strip()
+        if not tok.isdigit() or int(tok) not in ids:
+            raise InvRenderError(f"--views {text}: {tok!r} is not a view index of the dataset (it has {ids[:8]}...)")
+        out.append(ids.index(int(tok)))
+    return out
+
+
+def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightConfig | None = None,
+            views: str | None = None, cameras=None, quiet: bool = False) -> dict:
+    """Render the fitted object of *run* under *envmap* (equirect EXR, Mitsuba convention)."""
+    from tqdm import tqdm
+
+    from ..data.image_io import read_exr, write_exr, write_png
+    from ..render.scene import (attributed_mesh, perspective_sensor, principled_attribute_bsdf,
+                                roughness_metallic_aov_bsdf, world_c2w)
+    from ..variant import set_variant
+    from .asset import bake_asset, load_fitted
+
+    cfg = cfg or RelightConfig()
+    envmap, out = Path(envmap), Path(out)
+    if not envmap.exists():
+        raise InvRenderError(f"--envmap {envmap}: no such file")
+    env = read_exr(envmap)[..., :3]
+    if env.ndim != 3 or env.shape[1] != 2 * env.shape[0]:
+        raise InvRenderError(f"--envmap {envmap}: shape {env.shape}; expected an equirectangular map of aspect 2:1")
+    mi = set_variant()
+    t0 = time.perf_counter()
+    run_cfg, model, phys, vs = load_fitted(run, cameras)
+    asset = bake_asset(model, phys, vs, cfg.mesh_resolution)
+    t_bake = time.perf_counter() - t0
+    positions = parse_views(views, vs.n_views, vs.view_ids)
+    out.mkdir(parents=True, exist_ok=True)
+    emitter = {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env, np.float32)),
+               "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], cfg.rotate_deg)}
+
+    def mesh(bsdf):
+        return attributed_mesh(mi, "object", asset.vertices, asset.faces, asset.normals, asset.albedo,
+                               asset.roughness, asset.metallic, bsdf)
+
+    h, w = vs.resolution
+    obj = mesh(principled_attribute_bsdf(asset.specular))
+    obj_rm = mesh(roughness_metallic_aov_bsdf())
+    integ = mi.load_dict({"type": "path", "max_depth": cfg.max_depth, "hide_emitters": True})
+    aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal,dd:depth",
+                        "inner": {"type": "path", "max_depth": 1, "hide_emitters": True}})
+    aov_rm = mi.load_dict({"type": "aov", "aovs": "rm:albedo", "inner": {"type": "path", "max_depth": 1,
+                                                                           "hide_emitters": True}})
+    written, t_render = [], time.perf_counter()
+    for pos in tqdm(positions, desc="relight", disable=quiet, dynamic_ncols=True):
+        sensor = perspective_sensor(mi, vs.K[pos], world_c2w(vs, pos), w, h, cfg.spp)
+        scene = mi.load_dict({"type": "scene", "sensor": sensor, "object": obj, "env": emitter})
+        scene_rm = mi.load_dict({"type": "scene", "sensor": sensor, "object": obj_rm, "env": emitter})
+        seed = cfg.seed + int(vs.view_ids[pos])
+        rgb = np.array(mi.render(scene, seed=seed, spp=cfg.spp, integrator=integ), np.float32)
+        a = np.array(mi.render(scene, seed=seed, spp=cfg.aov_spp, integrator=aov), np.float32)
+        r = np.array(mi.render(scene_rm, seed=seed, spp=cfg.aov_spp, integrator=aov_rm), np.float32)
+        cov = a[..., 3:4]
+        inv = np.where(cov > 0, 1.0 / np.maximum(cov, 1e-6), 0.0)  # AOVs of covered pixels, unblended
+        albedo, normal, depth = a[..., 4:7] * inv, a[..., 7:10] * inv, a[..., 10] * inv[..., 0]
+        rm = r[..., 4:7] * np.where(r[..., 3:4] > 0, 1.0 / np.maximum(r[..., 3:4], 1e-6), 0.0)
+        rgb = np.nan_to_num(rgb)
+        name = f"{int(vs.view_ids[pos]):04d}"
+        write_exr(out / f"{name}.exr", {
+            "R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": rgb[..., 3],
+            "albedo.R": albedo[..., 0], "albedo.G": albedo[..., 1], "albedo.B": albedo[..., 2],
+            "roughness": rm[..., 0], "metallic": rm[..., 1],
+            "normal.X": normal[..., 0], "normal.Y": normal[..., 1], "normal.Z": normal[..., 2],
+            "depth": depth,
+        })
+        write_png(out / f"{name}.png", rgb[..., :3])
+        written.append(name)
+    info = {"run": str(run), "envmap": str(envmap), "views": written, "config": asdict(cfg),
+            "vertices": int(len(asset.vertices)), "bake_seconds": t_bake,
+            "render_seconds": time.perf_counter() - t_render}
+    (out / "relight.json").write_text(json.dumps(info, indent=1))
+    return info

@@ -1,0 +1,356 @@
+"""The material-and-light stage: with the fitted geometry frozen, replace the neural
+renderer by the SVBRDF network and an SG environment light and fit both to the photos.
+
+``invrender fit DATASET --out RUN --stage material`` runs it on a run whose geometry stage
+is done. It writes ``RUN/material_config.json``, checkpoints ``RUN/checkpoints/material-NNNNNNN.npz``,
+the light as ``RUN/light_sg.npy`` (``[K, 7]``: axis, sharpness, RGB amplitude, our frame) and
+``RUN/envmap.exr`` (Mitsuba's envmap convention), ``RUN/material_log.jsonl`` and
+``RUN/material_metrics.json``.
+
+Not modelled yet: shadows and self-occlusion of the environment (visibility), and
+interreflection; a surface in a cavity is explained by darker albedo.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..appearance.svbrdf import SVBRDFConfig, SVBRDFNetwork
+from ..config import dataclass_from_dict, git_hash
+from ..errors import InvRenderError
+from ..light.sg import TrainableSGLight, initial_lobes, lobes_to_envmap
+from ..nn import Adam
+from ..render.visibility import VisibilityConfig
+from ..variant import jit
+
+
+@dataclass
+class MaterialFitConfig:
+    """The material-and-light stage (``RUN/material_config.json``)."""
+
+    iters: int = 1000
+    """Optimisation steps."""
+    batch_rays: int = 2048
+    """Rays per step, drawn from the training pixels inside the (eroded) masks."""
+    lr: float = 5e-3
+    """Adam learning rate of the SVBRDF network."""
+    light_lr: float = 2e-2
+    """Adam learning rate of the raw light parameters (axis, log sharpness, log amplitude)."""
+    lr_final_factor: float = 0.1
+    """Both learning rates decay exponentially to this fraction at the last step."""
+    lobes: int = 128
+    """Number of SG lobes of the environment light (PhySG: 128)."""
+    light_overlap: float = 1.0
+    """Initial lobe width in units of the mean spacing of the Fibonacci axes (1.0: sharpness
+    10 for 128 lobes, a uniform grey sky within 0.5 %; wider lobes are slow to sharpen)."""
+    boundary_px: int = 1
+    """Pixels this close to a mask edge are not used (their colour blends in background)."""
+    log_every: int = 25
+    """Log (and read back the loss) every k steps."""
+    checkpoint_every: int = 500
+    """Write a checkpoint every k steps."""
+    seed: int = 0
+    """Seed of the ray sampling."""
+    shadows: bool = True
+    """Model the visibility of the environment (shadow rays against the SDF)."""
+    svbrdf: SVBRDFConfig = field(default_factory=SVBRDFConfig)
+    """The SVBRDF network and its priors."""
+    visibility: VisibilityConfig = field(default_factory=VisibilityConfig)
+    """Shadow-ray sampling (precomputed per training pixel, traced on the fly for renders)."""
+
+
+def _material_model(run: Path, vs, train):
+    from .evaluate import read_run_config
+    from .trainer import model_from_checkpoint
+
+    cfg = read_run_config(run)
+    ckpts = sorted((run / "checkpoints").glob("ckpt-*.npz"))
+    if not ckpts:
+        raise InvRenderError(f"{run}/checkpoints: no geometry checkpoint; run the geometry stage first "
+                             f"(`invrender fit DATASET --out {run}`)")
+    return cfg, model_from_checkpoint(cfg, vs.K[train], vs.c2w[train], ckpts[-1])
+
+
+def load_material(run: str | Path, model):
+    """The fitted :class:`PhysicalRenderer` of *run* (latest material checkpoint)."""
+    from ..render.physical import PhysicalRenderer
+
+    run = Path(run)
+    path = run / "material_config.json"
+    if not path.exists():
+        raise InvRenderError(f"{run}: no material stage (no material_config.json); run "
+                             f"`invrender fit DATASET --out {run} --stage material`")
+    raw = json.loads(path.read_text())
+    raw.pop("git", None)
+    sv = dataclass_from_dict(SVBRDFConfig, raw.pop("svbrdf", {}), f"{path} [svbrdf]")
+    vis = dataclass_from_dict(VisibilityConfig, raw.pop("visibility", {}), f"{path} [visibility]")
+    mc = dataclass_from_dict(MaterialFitConfig, raw, str(path))
+    mc.svbrdf, mc.visibility = sv, vis
+    ckpts = sorted((run / "checkpoints").glob("material-*.npz"))
+    if not ckpts:
+        raise InvRenderError(f"{run}/checkpoints: no material checkpoint")
+    from ..render.physical import traced_visibility
+
+    phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, model.sdf.cfg.feature_dim), TrainableSGLight(initial_lobes(mc.lobes)),
+                            mc.visibility, traced_visibility(model.sdf, mc.visibility) if mc.shadows else None)
+    state = dict(np.load(ckpts[-1]))
+    ns = jit()
+    params = {}
+    for k, v in phys.params().items():
+        arr = np.asarray(state[f"param/{k}"], np.float32)
+        params[k] = ns.TensorXf(arr.reshape(v.shape)) if isinstance(v, ns.TensorXf) else ns.Float(arr.ravel())
+    phys.load_params(params)
+    return mc, phys
+
+
+def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = None, quiet: bool = False) -> dict:
+    """Fit the SVBRDF and the SG light of *run* (geometry frozen). Returns the metrics."""
+    import drjit as dr
+    from scipy import ndimage
+    from tqdm import tqdm
+
+    from ..data import load_dataset
+    from ..data.image_io import linear_to_srgb, write_exr
+    from ..data.resample import resample_viewset
+    from ..render.idr import render_rays
+    from ..render.physical import PhysicalRenderer
+    from .losses import rgb_l1, scalar
+    from .trainer import holdout_split
+
+    ns = jit()
+    run = Path(run)
+    from .evaluate import read_run_config
+
+    cfg = read_run_config(run)
+    if dataset is None:
+        dataset = json.loads((run / "config.json").read_text())["dataset"]
+    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    train, _ = holdout_split(vs.n_views, cfg.data.holdout_every)
+    cfg, model = _material_model(run, vs, train)
+    mc = mc or MaterialFitConfig()
+    (run / "material_config.json").write_text(json.dumps({**asdict(mc), "git": git_hash()}, indent=1, default=list))
+
+    imgs, msks = vs.images[train], vs.masks[train]
+    colour = np.stack([ndimage.binary_erosion(m, np.ones((3, 3), bool), iterations=mc.boundary_px, border_value=1)
+                       if mc.boundary_px > 0 else m for m in msks])
+    pix_ok = np.flatnonzero(colour.reshape(-1))
+    if len(pix_ok) == 0:
+        raise InvRenderError(f"{vs.root}: the masks of the training views are empty")
+    n_train, h, w = imgs.shape[:3]
+    target_all = ns.Array3f(linear_to_srgb(imgs).reshape(-1, 3).T.astype(np.float32))
+    # initial light: grey, bright enough that albedo 0.5 explains the mean in-mask radiance
+    mean_rad = float(imgs.reshape(-1, 3)[pix_ok].mean())
+    light = TrainableSGLight(initial_lobes(mc.lobes, radiance=max(mean_rad / 0.5, 1e-3), overlap=mc.light_overlap))
+    phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, cfg.sdf.feature_dim), light, mc.visibility)
+    t_vis = time.perf_counter()
+    if mc.shadows:
+        table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet)
+        row_of_pixel = np.full(n_train * h * w, 0, np.int64)
+        row_of_pixel[pix_ok] = np.arange(len(pix_ok))
+    vis_seconds = time.perf_counter() - t_vis
+    opt = Adam(phys.params(), lr=mc.lr)
+    for k in opt.params:
+        if k.startswith("light/"):
+            opt.lr_scale[k] = mc.light_lr / mc.lr
+    sv = mc.svbrdf
+    log_path = run / "material_log.jsonl"
+    log_path.write_text("")
+    history, t0, compile_s = [], time.perf_counter(), None
+    bar = tqdm(total=mc.iters, desc="material", disable=quiet, dynamic_ncols=True)
+
+    def save(it):
+        state = opt.state_numpy()
+        np.savez(run / "checkpoints" / f"material-{it:07d}.npz", **state)
+
+    for it in range(mc.iters):
+        t_it = time.perf_counter()
+        rng = np.random.default_rng([mc.seed, 7, it])
+        pix = pix_ok[rng.integers(0, len(pix_ok), mc.batch_rays)]
+        jitter = rng.random((2, mc.batch_rays))
+        v = pix // (h * w)
+        rem = pix % (h * w)
+        o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float((rem % w + jitter[0] - 0.5).astype(np.float32)),
+                              ns.Float((rem // w + jitter[1] - 0.5).astype(np.float32)))
+        phys.load_params(opt.params)
+        if mc.shadows:
+            rows = ns.UInt32(row_of_pixel[pix].astype(np.uint32))
+            phys.visibility_source = _table_source(table, rows, mc.visibility.directions)
+        res = render_rays(model.sdf, phys, o, d, cfg.trace)
+        target = dr.gather(ns.Array3f, target_all, dr.gather(ns.UInt32, ns.UInt32(pix.astype(np.uint32)), res.hit_index))
+        n_hit = dr.width(res.hit_index)
+        l_rgb = rgb_l1(res.rgb_hit, target, dr.full(ns.Float, 1.0, n_hit), mc.batch_rays)
+        loss = l_rgb
+        # priors: smoothness (parameters at x vs a nearby point) and sparse metal
+        x = dr.detach(res.x_hit)
+        with dr.suspend_grad():
+            rng_n = rng.normal(size=(3, n_hit)).astype(np.float32) * sv.smoothness_sigma
+            x2 = x + ns.Array3f(rng_n)
+            f1 = model.sdf(x, with_gradient=False, with_feature=True).feature
+            f2 = model.sdf(x2, with_gradient=False, with_feature=True).feature
+        p1, p2 = phys.svbrdf(x, f1), phys.svbrdf(x2, f2)
+        diff = dr.abs(p1.base_color - p2.base_color)
+        l_smooth = dr.mean(diff[0] + diff[1] + diff[2] + dr.abs(p1.roughness - p2.roughness)
+                           + dr.abs(p1.metallic - p2.metallic))
+        l_metal = dr.mean(p1.metallic)
+        loss = loss + sv.smoothness_weight * l_smooth + sv.metallic_sparsity_weight * l_metal
+        dr.backward(loss)
+        opt.step(mc.lr * mc.lr_final_factor ** (it / max(1, mc.iters - 1)))
+        if compile_s is None:
+            compile_s = time.perf_counter() - t_it
+        if (it + 1) % mc.log_every == 0 or it + 1 == mc.iters:
+            mse = scalar(dr.mean(dr.squared_norm(dr.detach(res.rgb_hit) - target))) / 3.0
+            rec = {"iter": it + 1, "loss": scalar(loss), "rgb": scalar(l_rgb), "smooth": scalar(l_smooth),
+                   "metallic_mean": scalar(l_metal), "psnr_batch": 10 * math.log10(1.0 / max(mse, 1e-12)),
+                   "elapsed_s": time.perf_counter() - t0}
+            history.append(rec)
+            with open(log_path, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+            bar.set_postfix(loss=f"{rec['loss']:.4f}", psnr=f"{rec['psnr_batch']:.2f}")
+        bar.update(1)
+        if (it + 1) % mc.checkpoint_every == 0:
+            save(it + 1)
+    bar.close()
+    save(mc.iters)
+    phys.load_params(opt.params)
+    lobes = light.lobes()
+    np.save(run / "light_sg.npy", lobes.to_array())
+    write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))
+    metrics = {"iterations": mc.iters, "fit_seconds": time.perf_counter() - t0, "first_step_seconds": compile_s,
+               "visibility_seconds": vis_seconds, "history": history}
+    (run / "material_metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics
+
+
+def _table_source(table, rows, m: int):
+    """``visibility_source`` reading the precomputed samples of the batch's pixels (*rows*:
+    the table row of each ray of the batch)."""
+    import drjit as dr
+
+    ns = jit()
+
+    def source(x, normal, hit_index):
+        n_hit = dr.width(hit_index)
+        elem = dr.arange(ns.UInt32, n_hit * m)
+        ray = dr.gather(ns.UInt32, hit_index, elem // m)
+        return dr.gather(ns.Float, table, dr.gather(ns.UInt32, rows, ray) * m + elem % m)
+
+    return source
+
+
+def _visibility_table(model, pix, h: int, w: int, trace_cfg, vis_cfg, quiet: bool, chunk: int = 1 << 14):
+    """Visibility samples ``Float [len(pix) * M]`` at the pixel-centre surface points of the
+    training pixels *pix* (flat indices into ``[n_train, h, w]``); pixels whose centre ray
+    misses see everything."""
+    import drjit as dr
+    from tqdm import tqdm
+
+    from ..render.idr import render_rays
+    from ..render.visibility import trace_visibility
+
+    ns = jit()
+    m = vis_cfg.directions
+    out = np.ones((len(pix), m), np.float32)
+
+    def normals(x, normal, view_dir, feature):
+        return normal
+
+    with dr.suspend_grad():
+        for s in tqdm(range(0, len(pix), chunk), desc="visibility", disable=quiet, dynamic_ncols=True):
+            p = pix[s:s + chunk]
+            v, rem = p // (h * w), p % (h * w)
+            o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float((rem % w).astype(np.float32)),
+                                  ns.Float((rem // w).astype(np.float32)))
+            res = render_rays(model.sdf, normals, o, d, trace_cfg)
+            if dr.width(res.hit_index) == 0:
+                continue
+            samples = np.array(trace_visibility(model.sdf, res.x_hit, res.rgb_hit, vis_cfg)).reshape(-1, m)
+            out[s + np.array(res.hit_index, np.int64)] = samples
+    return ns.Float(out.reshape(-1))
+
+
+def evaluate_material(run: str | Path, dataset=None, spp: int = 4) -> dict:
+    """Held-out views of a run's material stage: image PSNR of the physical renders, and,
+    where the dataset has ground truth (``gt/albedo``, ``gt/roughness``, ``gt/metallic``),
+    albedo PSNR after per-channel scale alignment, roughness and metallic MAE. Writes and
+    returns ``RUN/material_eval.json``."""
+    import drjit as dr
+
+    from ..data import load_dataset
+    from ..data.image_io import linear_to_srgb, read_exr
+    from ..data.resample import resample_viewset
+    from ..camera.pinhole import CameraRig
+    from ..metrics import channel_scale, psnr
+    from ..render.idr import render_rays, scatter_hits
+    from .evaluate import read_run_config
+    from .trainer import holdout_split
+
+    ns = jit()
+    run = Path(run)
+    cfg = read_run_config(run)
+    if dataset is None:
+        dataset = json.loads((run / "config.json").read_text())["dataset"]
+    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
+    cfg, model = _material_model(run, vs, train)
+    _, phys = load_material(run, model)
+    model.renderer = phys
+    h, w = vs.resolution
+    gt = vs.gt_dir
+    has_gt = gt is not None and (gt / "albedo").is_dir() and cfg.data.downscale <= 1 and not cfg.data.res
+    per_view, alb_p, alb_t, rough_p, rough_t, met_p, met_t = [], [], [], [], [], [], []
+    for pos in held:
+        r = model.render_camera(vs.K[pos], vs.c2w[pos], h, w, spp=spp)
+        photo = linear_to_srgb(vs.images[pos])
+        m = vs.masks[pos]
+        rec = {"view": vs.view_ids[pos], "psnr": psnr(np.clip(r["rgb_srgb"], 0, 1), photo),
+               "psnr_masked": psnr(np.clip(r["rgb_srgb"], 0, 1), photo, m)}
+        per_view.append(rec)
+        if not has_gt:
+            continue
+        # BRDF parameters at the pixel centres
+        captured = {}
+
+        def recorder(x, normal, view_dir, feature):
+            captured["p"] = phys.svbrdf(x, feature)
+            return captured["p"].base_color
+
+        pix = np.arange(h * w)
+        with dr.suspend_grad():
+            o, d = CameraRig(vs.K[pos][None], vs.c2w[pos][None]).rays(
+                dr.zeros(ns.UInt32, h * w), ns.Float((pix % w).astype(np.float32)), ns.Float((pix // w).astype(np.float32)))
+            out = render_rays(model.sdf, recorder, o, d, cfg.trace)
+            p = captured["p"]
+            alb = np.array(scatter_hits(p.base_color, out.hit_index, h * w)).T
+            rough = np.array(scatter_hits(ns.Array3f(p.roughness), out.hit_index, h * w))[0]
+            met = np.array(scatter_hits(ns.Array3f(p.metallic), out.hit_index, h * w))[0]
+        sel = (m & np.array(out.hit, bool).reshape(h, w)).reshape(-1)
+        name = f"{vs.view_ids[pos]:04d}.exr"
+        alb_p.append(alb[sel]); alb_t.append(read_exr(gt / "albedo" / name).reshape(-1, 3)[sel])
+        rough_p.append(rough[sel]); rough_t.append(read_exr(gt / "roughness" / name).reshape(-1, 3)[sel, 0])
+        if (gt / "metallic").is_dir():
+            met_p.append(met[sel]); met_t.append(read_exr(gt / "metallic" / name).reshape(-1, 3)[sel, 0])
+    result = {"run": str(run), "heldout_views": [vs.view_ids[i] for i in held], "spp": spp,
+              "psnr": float(np.mean([p["psnr"] for p in per_view])) if per_view else None,
+              "psnr_masked": float(np.mean([p["psnr_masked"] for p in per_view])) if per_view else None,
+              "per_view": per_view}
+    if alb_p:
+        ap, at = np.concatenate(alb_p), np.concatenate(alb_t)
+        s = channel_scale(ap, at)
+        result["albedo_scale"] = s.tolist()
+        result["albedo_psnr_aligned"] = psnr(np.clip(ap * s, 0, 1), at)
+        result["albedo_psnr_raw"] = psnr(np.clip(ap, 0, 1), at)
+        # scale-free agreement of the pattern: mean per-channel Pearson correlation
+        result["albedo_correlation"] = float(np.mean([np.corrcoef(ap[:, c], at[:, c])[0, 1] for c in range(3)]))
+        result["roughness_mae"] = float(np.mean(np.abs(np.concatenate(rough_p) - np.concatenate(rough_t))))
+        if met_p:
+            result["metallic_mae"] = float(np.mean(np.abs(np.concatenate(met_p) - np.concatenate(met_t))))
+    (run / "material_eval.json").write_text(json.dumps(result, indent=1))
+    return result

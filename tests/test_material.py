@@ -1,0 +1,71 @@
+"""The material-and-light stage on the tiny blob run: it fits, recovers the albedo pattern
+up to scale, writes the light, and runs from the CLI."""
+
+import json
+import shutil
+
+import numpy as np
+
+import invrender  # noqa: F401
+
+
+def test_material_stage_fits_and_recovers_albedo(blob_run, blob_capture, tmp_path):
+    from invrender.cli import main
+    from invrender.data.image_io import read_exr
+    from invrender.light.sg import SGLobes
+    from invrender.optim.evaluate import evaluate
+    from invrender.optim.material import MaterialFitConfig, evaluate_material, fit_material
+
+    src, _, _ = blob_run
+    run = tmp_path / "blob"
+    shutil.copytree(src, run)
+    m = fit_material(run, blob_capture, MaterialFitConfig(iters=200, batch_rays=1024, lobes=32, log_every=20),
+                     quiet=True)
+    hist = m["history"]
+    assert hist[-1]["rgb"] < 0.6 * hist[0]["rgb"], (hist[0], hist[-1])
+    lobes = SGLobes.from_array(np.load(run / "light_sg.npy"))
+    assert lobes.count == 32 and np.all(np.isfinite(lobes.amplitude))
+    env = read_exr(run / "envmap.exr")
+    assert env.shape == (256, 512, 3) and env.min() >= 0
+    ev = evaluate_material(run, blob_capture, spp=1)
+    base = evaluate(run, blob_capture, spp=1, quiet=True)
+    # the physical model explains held-out photos at least as well as the neural renderer
+    # (measured: 26.0 vs 20.1 dB in the mask), and the checkered albedo shows through
+    # (measured correlation 0.34 on this tiny, 11-degree-normal-error geometry; 0.69 on the
+    # default scene, docs/benchmarks.md)
+    assert ev["psnr_masked"] > base["psnr_masked"] - 1.0, (ev, base)
+    assert ev["albedo_correlation"] > 0.2, ev
+    assert ev["albedo_psnr_aligned"] > ev["albedo_psnr_raw"] - 1e-6
+    assert 0.0 <= ev["roughness_mae"] < 0.6
+    saved = json.loads((run / "material_eval.json").read_text())
+    assert saved["albedo_psnr_aligned"] == ev["albedo_psnr_aligned"]
+    # the CLI resumes at the stage
+    assert main(["fit", str(blob_capture), "--out", str(run), "--stage", "material", "--iters", "5", "--quiet"]) == 0
+    assert main(["fit", str(blob_capture), "--out", str(run), "--stage", "bogus", "--quiet"]) == 2
+
+    # relighting the fitted asset under a new environment, with AOVs
+    from invrender.data import load_dataset
+    from invrender.data.image_io import read_exr_channels, write_exr
+    from invrender.light.sg import initial_lobes, lobes_to_envmap
+
+    env_path = tmp_path / "env.exr"
+    lobes = initial_lobes(8, radiance=0.3, overlap=1.0)
+    lobes = SGLobes(lobes.axis, lobes.sharpness, lobes.amplitude * np.linspace(0.2, 3.0, 8)[:, None])
+    write_exr(env_path, lobes_to_envmap(lobes, 32, 64))
+    out = tmp_path / "relit"
+    assert main(["relight", str(run), "--envmap", str(env_path), "--out", str(out), "--spp", "4",
+                 "--views", "0,1", "--quiet"]) == 0
+    ch = read_exr_channels(out / "0001.exr")
+    for name in ["R", "G", "B", "albedo.R", "albedo.G", "albedo.B", "roughness", "metallic",
+                 "normal.X", "normal.Y", "normal.Z", "depth"]:
+        assert name in ch and np.isfinite(ch[name]).all(), name
+    assert (out / "0001.png").exists() and not (out / "0002.exr").exists()
+    vs = load_dataset(blob_capture)
+    covered = ch["A"] > 0.5
+    inter = (covered & vs.masks[1]).sum() / max(1, (covered | vs.masks[1]).sum())
+    assert inter > 0.85, inter
+    assert ch["R"][covered].mean() > 0.01
+    n = np.stack([ch["normal.X"], ch["normal.Y"], ch["normal.Z"]], -1)[covered]
+    assert np.abs(np.linalg.norm(n, axis=-1) - 1).mean() < 0.05
+    assert main(["relight", str(run), "--envmap", str(tmp_path / "missing.exr"), "--out", str(out)]) == 2
+    assert main(["relight", str(run), "--envmap", str(env_path), "--out", str(out), "--views", "99"]) == 2
