@@ -195,15 +195,33 @@ def relight_cmd(
     views: Optional[str] = typer.Option(None, "--views", help="comma-separated dataset view indices (default: all)"),
     cameras: Optional[Path] = typer.Option(None, "--cameras", help="dataset whose cameras to use (default: the fitted one)"),
     max_depth: int = typer.Option(8, "--max-depth", help="path length (2: direct light only)"),
+    mesh_resolution: int = typer.Option(256, "--mesh-resolution", help="marching-cubes grid of the baked mesh"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ):
     """Render the reconstructed object under a new environment with Mitsuba's path tracer."""
     from .export.relight import RelightConfig, relight
 
     _use_variant()
-    info = relight(run, envmap, out, RelightConfig(spp=spp, max_depth=max_depth, rotate_deg=rotate),
+    info = relight(run, envmap, out, RelightConfig(spp=spp, max_depth=max_depth, rotate_deg=rotate,
+                                                   mesh_resolution=mesh_resolution),
                    views=views, cameras=cameras, quiet=quiet)
     print(f"relit {len(info['views'])} views in {info['render_seconds']:.1f} s (+{info['bake_seconds']:.1f} s baking) -> {out}")
+
+
+@app.command("export")
+def export_cmd(
+    run: Path = typer.Argument(..., help="run directory with a material stage"),
+    fmt: str = typer.Option(..., "--format", help="ply | obj | glb | mitsuba"),
+    out: Path = typer.Option(..., "--out", help="output file (ply, obj, glb) or directory (mitsuba)"),
+    texture_size: int = typer.Option(1024, "--texture-size", help="baked texture width = height"),
+    mesh_resolution: int = typer.Option(256, "--mesh-resolution", help="marching-cubes grid"),
+):
+    """Export the fitted mesh with its baked material (and, for mitsuba, the fitted light)."""
+    from .export.files import export
+
+    _use_variant()
+    info = export(run, fmt, out, texture_size=texture_size, mesh_resolution=mesh_resolution)
+    print(f"exported {info['vertices']} vertices, {info['faces']} faces -> {', '.join(info['files'])}")
 
 
 def main(argv: list[str] | None = None) -> int:

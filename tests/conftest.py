@@ -77,3 +77,19 @@ def blob_run(blob_capture, tmp_path_factory):
     cfg = tiny()
     metrics = fit(blob_capture, run, cfg, quiet=True)
     return run, metrics, cfg
+
+
+@pytest.fixture(scope="session")
+def blob_material_run(blob_run, blob_capture, tmp_path_factory):
+    """A copy of ``blob_run`` with a short material-and-light stage (shared by the material,
+    relight and export tests)."""
+    import shutil
+
+    from invrender.optim.material import MaterialFitConfig, fit_material
+
+    src, _, _ = blob_run
+    run = tmp_path_factory.mktemp("material") / "blob"
+    shutil.copytree(src, run)
+    metrics = fit_material(run, blob_capture, MaterialFitConfig(iters=200, batch_rays=1024, lobes=32, log_every=20),
+                           quiet=True)
+    return run, metrics

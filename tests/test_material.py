@@ -9,18 +9,16 @@ import numpy as np
 import invrender  # noqa: F401
 
 
-def test_material_stage_fits_and_recovers_albedo(blob_run, blob_capture, tmp_path):
+def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture, tmp_path):
     from invrender.cli import main
     from invrender.data.image_io import read_exr
     from invrender.light.sg import SGLobes
     from invrender.optim.evaluate import evaluate
-    from invrender.optim.material import MaterialFitConfig, evaluate_material, fit_material
+    from invrender.optim.material import evaluate_material
 
-    src, _, _ = blob_run
+    src, m = blob_material_run
     run = tmp_path / "blob"
     shutil.copytree(src, run)
-    m = fit_material(run, blob_capture, MaterialFitConfig(iters=200, batch_rays=1024, lobes=32, log_every=20),
-                     quiet=True)
     hist = m["history"]
     assert hist[-1]["rgb"] < 0.6 * hist[0]["rgb"], (hist[0], hist[-1])
     lobes = SGLobes.from_array(np.load(run / "light_sg.npy"))

@@ -1,0 +1,65 @@
+"""invrender export: the formats load in the tools they are for, and the Mitsuba scene
+renders what relighting renders."""
+
+import json
+
+import numpy as np
+
+import invrender  # noqa: F401
+
+
+def test_export_formats(blob_material_run, tmp_path):
+    import trimesh
+
+    from invrender.cli import main
+    from invrender.data.image_io import linear_to_srgb, read_exr_channels
+    from invrender.metrics import psnr
+    from invrender.variant import set_variant
+
+    run, _ = blob_material_run
+    small = ["--mesh-resolution", "64", "--texture-size", "128"]
+    # PLY: per-vertex material as float properties
+    assert main(["export", str(run), "--format", "ply", "--out", str(tmp_path / "a.ply"), *small]) == 0
+    header = (tmp_path / "a.ply").read_bytes()[:1000].decode("latin-1")
+    for prop in ["roughness", "metallic", "albedo_r", "red"]:
+        assert f" {prop}" in header, header
+    ply = trimesh.load(tmp_path / "a.ply", process=False)
+    assert len(ply.vertices) > 100
+    # OBJ with textures and the PBR extension
+    assert main(["export", str(run), "--format", "obj", "--out", str(tmp_path / "b.obj"), *small]) == 0
+    mtl = (tmp_path / "b.mtl").read_text()
+    assert "map_Kd b_albedo.png" in mtl and "map_Pr" in mtl and "map_Pm" in mtl
+    obj = trimesh.load(tmp_path / "b.obj", process=False, force="mesh")
+    assert obj.visual.uv is not None and obj.visual.uv.min() >= 0 and obj.visual.uv.max() <= 1
+    # glTF binary with a metallic-roughness material
+    assert main(["export", str(run), "--format", "glb", "--out", str(tmp_path / "c.glb"), *small]) == 0
+    glb = trimesh.load(tmp_path / "c.glb", force="mesh")
+    mat = glb.visual.material
+    assert mat.baseColorTexture is not None and mat.metallicRoughnessTexture is not None
+    # Mitsuba XML: loads unchanged, and renders view 0 like `invrender relight` does
+    out = tmp_path / "mi"
+    assert main(["export", str(run), "--format", "mitsuba", "--out", str(out), *small]) == 0
+    mi = set_variant()
+    scene = mi.load_file(str(out / "scene.xml"))
+    img = np.array(mi.render(scene, spp=64, seed=1), np.float32)[..., :3]
+    relit = tmp_path / "relit"
+    assert main(["relight", str(run), "--envmap", str(run / "envmap.exr"), "--out", str(relit), "--views", "0",
+                 "--spp", "64", "--mesh-resolution", "64", "--quiet"]) == 0
+    ch = read_exr_channels(relit / "0000.exr")
+    ref = np.stack([ch["R"], ch["G"], ch["B"]], -1)
+    p = psnr(linear_to_srgb(img), linear_to_srgb(ref))
+    print(f"Mitsuba export vs relight, view 0: {p:.1f} dB")
+    # measured here 32.0 dB (two 64-spp renders); on the default scene at 128 px 43.8 dB, and
+    # 27.4 dB with the texture coordinates v-flipped
+    assert p > 28.0
+    # the textures land where the vertex attributes were: albedo AOVs agree
+    aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo",
+                        "inner": {"type": "path", "max_depth": 1, "hide_emitters": True}})
+    a = np.array(mi.render(scene, spp=16, integrator=aov), np.float32)  # R, G, B, albedo (no alpha)
+    both = ch["A"] > 0.99  # inside the object, away from the silhouette
+    alb_xml = a[..., 3:6][both]
+    alb_rel = np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1)[both]
+    corr = np.mean([np.corrcoef(alb_xml[:, c], alb_rel[:, c])[0, 1] for c in range(3)])
+    assert corr > 0.95, corr
+    assert json.loads((run / "export-mitsuba.json").read_text())["format"] == "mitsuba"
+    assert main(["export", str(run), "--format", "fbx", "--out", str(tmp_path / "x.fbx")]) == 2
