@@ -17,7 +17,8 @@ install: $(VENV)/.installed
 
 # The main job on the built-in default scene: self-check, render a 32-view capture of
 # scenes/knot.toml with ground truth, validate it, write a contact sheet, fit its geometry
-# (neural SDF, 1500 steps: a few minutes on 2 cores) and evaluate it on the held-out views.
+# (neural SDF, 1500 steps) and then its material and light (1000 steps): about 10 minutes on
+# 2 cores; evaluate it on the held-out views.
 demo: install
 	$(CLI) doctor
 	$(CLI) synth scenes/knot.toml --out $(DEMO)/knot --overwrite

@@ -224,6 +224,20 @@ def export_cmd(
     print(f"exported {info['vertices']} vertices, {info['faces']} faces -> {', '.join(info['files'])}")
 
 
+@app.command("transfer")
+def transfer_cmd(
+    run_a: Path = typer.Argument(..., help="run whose material (SVBRDF) to take"),
+    run_b: Path = typer.Argument(..., help="run whose geometry (and light, if it has one) to keep"),
+    out: Path = typer.Option(..., "--out", help="new run directory RUN_C"),
+):
+    """Put A's material on B's geometry: a new run that relight/export/eval accept."""
+    from .export.transfer import transfer
+
+    info = transfer(run_a, run_b, out)
+    print(f"{out}: material of {info['material_run']} on the geometry of {info['geometry_run']}, "
+          f"light of {info['light_run']}")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point: user errors become one line on stderr and exit code 2."""
     warnings.showwarning = _show_warning

@@ -63,3 +63,28 @@ def test_export_formats(blob_material_run, tmp_path):
     assert corr > 0.95, corr
     assert json.loads((run / "export-mitsuba.json").read_text())["format"] == "mitsuba"
     assert main(["export", str(run), "--format", "fbx", "--out", str(tmp_path / "x.fbx")]) == 2
+
+
+def test_transfer_onto_the_same_geometry_is_the_identity(blob_material_run, tmp_path):
+    """A's material on A's own geometry renders like A (the projection onto A's surface is
+    then nearly the identity); the new run works with relight."""
+    from invrender.cli import main
+    from invrender.data.image_io import linear_to_srgb, read_exr_channels
+    from invrender.metrics import psnr
+
+    run, _ = blob_material_run
+    c = tmp_path / "c"
+    assert main(["transfer", str(run), str(run), "--out", str(c)]) == 0
+    assert (c / "transfer.json").exists() and (c / "checkpoints" / "source-geometry.npz").exists()
+    imgs = []
+    for r in (run, c):
+        out = tmp_path / f"relit-{r.name}"
+        assert main(["relight", str(r), "--envmap", str(run / "envmap.exr"), "--out", str(out), "--views", "1",
+                     "--spp", "16", "--mesh-resolution", "64", "--quiet"]) == 0
+        ch = read_exr_channels(out / "0001.exr")
+        imgs.append(np.stack([ch["albedo.R"], ch["albedo.G"], ch["albedo.B"]], -1) * ch["A"][..., None])
+    p = psnr(linear_to_srgb(imgs[0]), linear_to_srgb(imgs[1]))
+    print(f"transfer onto the same geometry: albedo PSNR {p:.1f} dB")
+    assert p > 35.0
+    assert main(["transfer", str(c), str(run), "--out", str(tmp_path / "d")]) == 2  # no transfer of a transfer
+    assert main(["transfer", str(run), str(run), "--out", str(c)]) == 2  # not empty

@@ -97,7 +97,13 @@ def load_material(run: str | Path, model):
         raise InvRenderError(f"{run}/checkpoints: no material checkpoint")
     from ..render.physical import traced_visibility
 
-    phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, model.sdf.cfg.feature_dim), TrainableSGLight(initial_lobes(mc.lobes)),
+    transferred = (run / "transfer.json").exists()
+    feature_dim = model.sdf.cfg.feature_dim
+    if transferred:  # the SVBRDF network was fitted on the source run's geometry features
+        from .trainer import RunConfig
+
+        feature_dim = RunConfig.from_dict(json.loads((run / "source_config.json").read_text())["config"]).sdf.feature_dim
+    phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, feature_dim), TrainableSGLight(initial_lobes(mc.lobes)),
                             mc.visibility, traced_visibility(model.sdf, mc.visibility) if mc.shadows else None)
     state = dict(np.load(ckpts[-1]))
     ns = jit()
@@ -106,6 +112,8 @@ def load_material(run: str | Path, model):
         arr = np.asarray(state[f"param/{k}"], np.float32)
         params[k] = ns.TensorXf(arr.reshape(v.shape)) if isinstance(v, ns.TensorXf) else ns.Float(arr.ravel())
     phys.load_params(params)
+    if transferred:
+        phys = load_transferred_material(run, phys)
     return mc, phys
 
 
@@ -354,3 +362,23 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4) -> dict:
             result["metallic_mae"] = float(np.mean(np.abs(np.concatenate(met_p) - np.concatenate(met_t))))
     (run / "material_eval.json").write_text(json.dumps(result, indent=1))
     return result
+
+
+def load_transferred_material(run: Path, phys):
+    """Turn the :class:`PhysicalRenderer` built for RUN_C (A's SVBRDF weights already loaded)
+    into the transferred one: A's geometry for the lookup, the chosen light."""
+    from ..light.sg import SGLobes
+    from ..render.physical import TransferredSVBRDF
+    from .trainer import RunConfig, model_from_checkpoint
+
+    src_cfg = RunConfig.from_dict(json.loads((run / "source_config.json").read_text())["config"],
+                                  where=str(run / "source_config.json"))
+    eye = np.eye(3)[None]
+    cam = np.eye(4)[None]
+    cam[0, 2, 3] = -3.0
+    model_a = model_from_checkpoint(src_cfg, eye, cam, run / "checkpoints" / "source-geometry.npz")
+    if model_a.sdf.cfg.feature_dim != phys.svbrdf.feature_dim and phys.svbrdf.cfg.use_feature:
+        raise InvRenderError(f"{run}: the source geometry's feature size does not match its SVBRDF network")
+    phys.svbrdf = TransferredSVBRDF(model_a.sdf, phys.svbrdf)
+    phys.light = TrainableSGLight(SGLobes.from_array(np.load(run / "light_sg.npy"), str(run / "light_sg.npy")))
+    return phys

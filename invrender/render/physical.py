@@ -71,3 +71,33 @@ def traced_visibility(sdf, cfg):
         return trace_visibility(sdf, x, normal, cfg)
 
     return source
+
+
+class TransferredSVBRDF:
+    """A's SVBRDF network evaluated at the projection of x onto A's surface."""
+
+    def __init__(self, sdf_a, svbrdf_a, projections: int = 2):
+        self.sdf_a = sdf_a
+        self.svbrdf_a = svbrdf_a
+        self.cfg = svbrdf_a.cfg
+        self.projections = projections
+
+    def params(self) -> dict:
+        return self.svbrdf_a.params()
+
+    def load_params(self, p: dict) -> None:
+        self.svbrdf_a.load_params(p)
+
+    def project(self, x):
+        import drjit as dr
+
+        with dr.suspend_grad():
+            for _ in range(self.projections):
+                s = self.sdf_a(x, with_gradient=True)
+                g = s.gradient
+                x = x - s.distance * g / dr.maximum(dr.squared_norm(g), 1e-8)
+        return x
+
+    def __call__(self, x, feature=None):
+        x_a = self.project(x)
+        return self.svbrdf_a(x_a, self.sdf_a(x_a, with_gradient=False, with_feature=True).feature)
