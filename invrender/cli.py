@@ -121,22 +121,29 @@ def fit(
     deterministic: bool = typer.Option(False, "--deterministic",
                                        help="one Dr.Jit thread: bit-for-bit reproducible runs and resumes (slower)"),
     stage: str = typer.Option("all", "--stage",
-                              help="all (geometry, then material and light) | geometry | material (on the run in --out)"),
+                              help="all (geometry, material and light, [joint]) | geometry | material | joint "
+                                   "(material and joint run on the run in --out)"),
     material_iters: int = typer.Option(1000, "--material-iters", help="steps of the material-and-light stage"),
+    joint_iters: int = typer.Option(0, "--joint-iters",
+                                    help="steps of the optional joint fine-tune of geometry, material and light"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ):
     """Fit a neural SDF (with IDR's neural renderer), then an SVBRDF and an SG environment
     light on the frozen geometry; writes mesh.ply, light_sg.npy, envmap.exr and metrics."""
-    from .optim.material import MaterialFitConfig, fit_material
+    from .optim.material import JointFitConfig, MaterialFitConfig, fit_joint, fit_material
     from .optim.trainer import apply_overrides, fit as run_fit
     from .presets import preset as get_preset
 
     _use_variant()
-    if stage not in ("all", "geometry", "material"):
-        raise InvRenderError(f"--stage {stage}: use all, geometry or material")
+    if stage not in ("all", "geometry", "material", "joint"):
+        raise InvRenderError(f"--stage {stage}: use all, geometry, material or joint")
     if stage == "material":
         m = fit_material(out, dataset, MaterialFitConfig(iters=iters or material_iters), quiet=quiet)
         print(f"fitted material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s; light: {out}/envmap.exr")
+        return
+    if stage == "joint":
+        m = fit_joint(out, dataset, JointFitConfig(iters=iters or joint_iters or JointFitConfig.iters), quiet=quiet)
+        print(f"fine-tuned geometry, material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s")
         return
     cfg = None if resume else apply_overrides(get_preset(preset), iters=iters, minutes=minutes, downscale=downscale,
                                                res=res, train_cameras=train_cameras, seed=seed,
@@ -149,6 +156,9 @@ def fit(
     if stage == "all" and material_iters > 0:
         mm = fit_material(out, dataset, MaterialFitConfig(iters=material_iters), quiet=quiet)
         print(f"fitted material and light: {mm['iterations']} steps in {mm['fit_seconds']:.0f} s; light: {out}/envmap.exr")
+        if joint_iters > 0:
+            mj = fit_joint(out, dataset, JointFitConfig(iters=joint_iters), quiet=quiet)
+            print(f"fine-tuned geometry, material and light: {mj['iterations']} steps in {mj['fit_seconds']:.0f} s")
 
 
 @app.command("eval")

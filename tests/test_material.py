@@ -67,3 +67,29 @@ def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture
     assert np.abs(np.linalg.norm(n, axis=-1) - 1).mean() < 0.05
     assert main(["relight", str(run), "--envmap", str(tmp_path / "missing.exr"), "--out", str(out)]) == 2
     assert main(["relight", str(run), "--envmap", str(env_path), "--out", str(out), "--views", "99"]) == 2
+
+
+def test_joint_fine_tune_writes_loadable_checkpoints(blob_material_run, blob_capture, tmp_path):
+    """The joint stage moves the geometry and the material, and leaves checkpoints that
+    every loader (eval, relight) picks up."""
+    from invrender.cli import main
+    from invrender.optim.evaluate import read_run_config
+    from invrender.optim.material import JointFitConfig, fit_joint
+
+    src, _ = blob_material_run
+    run = tmp_path / "blob"
+    shutil.copytree(src, run)
+    geo_before = sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1]
+    mat_before = sorted((run / "checkpoints").glob("material-*.npz"))[-1]
+    m = fit_joint(run, blob_capture, JointFitConfig(iters=30, batch_rays=1024, log_every=10), quiet=True)
+    assert len(m["history"]) == 3 and all(np.isfinite(h["loss"]) for h in m["history"])
+    geo_after = sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1]
+    mat_after = sorted((run / "checkpoints").glob("material-*.npz"))[-1]
+    assert geo_after != geo_before and mat_after != mat_before
+    a, b = np.load(geo_before), np.load(geo_after)
+    moved = [k for k in a.files if k.startswith("param/sdf/") and not np.array_equal(a[k], b[k])]
+    assert moved, "the SDF did not change"
+    assert all(np.array_equal(a[k], b[k]) for k in a.files if k.startswith("param/renderer/"))
+    assert int(b["iteration"]) == int(a["iteration"]) + 30
+    assert read_run_config(run).fit.iters > 0
+    assert main(["eval", str(run), str(blob_capture), "--spp", "1"]) == 0

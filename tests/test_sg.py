@@ -1,8 +1,6 @@
 """Spherical-Gaussian light (invrender.light.sg) and SG shading (invrender.render.sg_shading)
 against numerical integration."""
 
-import math
-
 import numpy as np
 import pytest
 
@@ -83,8 +81,6 @@ def _mc_reference(lobes, base, rough, metal, n, v):
 
 
 def test_sg_shading_against_numerical_integration():
-    import drjit as dr
-
     from invrender.appearance.brdf import BRDFParams
     from invrender.light.sg import SGLight
     from invrender.render.sg_shading import shade_sg
@@ -103,7 +99,6 @@ def test_sg_shading_against_numerical_integration():
                 v = v - (v @ n - 0.2 - rng.uniform(0, 0.7)) * n
                 v /= np.linalg.norm(v)
             cases.append((base, rough, metal, n, v))
-    k = len(cases)
     p = BRDFParams(ns.Array3f(np.array([c[0] for c in cases], np.float32).T),
                    ns.Float(np.array([c[1] for c in cases], np.float32)),
                    ns.Float(np.array([c[2] for c in cases], np.float32)))

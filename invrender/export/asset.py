@@ -66,26 +66,15 @@ def bake_asset(model, phys, vs, resolution: int = 256, chunk: int = 1 << 16) -> 
 def load_fitted(run: str | Path, cameras=None):
     """(run config, geometry model, physical renderer, views) of a run with a material stage;
     *cameras*: a dataset path or ViewSet for the cameras (default: the fitted dataset)."""
-    import json
-
     from ..data import load_dataset
-    from ..data.resample import resample_viewset
-    from ..optim.evaluate import read_run_config
-    from ..optim.material import _material_model, load_material
-    from ..optim.trainer import holdout_split
+    from ..optim.material import load_material, run_views_and_geometry
 
-    run = Path(run)
-    cfg = read_run_config(run)
-    fitted = json.loads((run / "config.json").read_text())["dataset"]
-    vs_fit = load_dataset(fitted, images=cfg.data.images)
-    vs_fit = resample_viewset(vs_fit, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
-    train, _ = holdout_split(vs_fit.n_views, cfg.data.holdout_every)
-    cfg, model = _material_model(run, vs_fit, train)
+    cfg, vs_fit, _, _, model = run_views_and_geometry(Path(run))
     _, phys = load_material(run, model)
     vs = vs_fit
     if cameras is not None:
         vs = load_dataset(cameras, images=cfg.data.images) if not hasattr(cameras, "images") else cameras
         if not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
             raise InvRenderError(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's "
-                                 f"({fitted}); the cameras must share the fitted world frame")
+                                 f"({vs_fit.root}); the cameras must share the fitted world frame")
     return cfg, model, phys, vs

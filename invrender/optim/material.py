@@ -77,6 +77,34 @@ def _material_model(run: Path, vs, train):
     return cfg, model_from_checkpoint(cfg, vs.K[train], vs.c2w[train], ckpts[-1])
 
 
+def run_views_and_geometry(run: Path, dataset=None):
+    """(run config, views resampled as fitted, train and held-out positions, geometry model)."""
+    from ..data import load_dataset
+    from ..data.resample import resample_viewset
+    from .evaluate import read_run_config
+    from .trainer import holdout_split
+
+    cfg = read_run_config(run)
+    if dataset is None:
+        dataset = json.loads((run / "config.json").read_text())["dataset"]
+    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
+    cfg, model = _material_model(run, vs, train)
+    return cfg, vs, train, held, model
+
+
+def _colour_masks(masks: np.ndarray, boundary_px: int) -> np.ndarray:
+    """The masks less a band of *boundary_px* pixels along their edges (pixels whose colour
+    is the object's, not a blend with the background)."""
+    from scipy import ndimage
+
+    if boundary_px <= 0:
+        return masks
+    return np.stack([ndimage.binary_erosion(m, np.ones((3, 3), bool), iterations=boundary_px, border_value=1)
+                     for m in masks])
+
+
 def load_material(run: str | Path, model):
     """The fitted :class:`PhysicalRenderer` of *run* (latest material checkpoint)."""
     from ..render.physical import PhysicalRenderer
@@ -120,34 +148,21 @@ def load_material(run: str | Path, model):
 def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = None, quiet: bool = False) -> dict:
     """Fit the SVBRDF and the SG light of *run* (geometry frozen). Returns the metrics."""
     import drjit as dr
-    from scipy import ndimage
     from tqdm import tqdm
 
-    from ..data import load_dataset
     from ..data.image_io import linear_to_srgb, write_exr
-    from ..data.resample import resample_viewset
     from ..render.idr import render_rays
     from ..render.physical import PhysicalRenderer
     from .losses import rgb_l1, scalar
-    from .trainer import holdout_split
 
     ns = jit()
     run = Path(run)
-    from .evaluate import read_run_config
-
-    cfg = read_run_config(run)
-    if dataset is None:
-        dataset = json.loads((run / "config.json").read_text())["dataset"]
-    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
-    vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
-    train, _ = holdout_split(vs.n_views, cfg.data.holdout_every)
-    cfg, model = _material_model(run, vs, train)
+    cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
     mc = mc or MaterialFitConfig()
     (run / "material_config.json").write_text(json.dumps({**asdict(mc), "git": git_hash()}, indent=1, default=list))
 
     imgs, msks = vs.images[train], vs.masks[train]
-    colour = np.stack([ndimage.binary_erosion(m, np.ones((3, 3), bool), iterations=mc.boundary_px, border_value=1)
-                       if mc.boundary_px > 0 else m for m in msks])
+    colour = _colour_masks(msks, mc.boundary_px)
     pix_ok = np.flatnonzero(colour.reshape(-1))
     if len(pix_ok) == 0:
         raise InvRenderError(f"{vs.root}: the masks of the training views are empty")
@@ -290,24 +305,14 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4) -> dict:
     returns ``RUN/material_eval.json``."""
     import drjit as dr
 
-    from ..data import load_dataset
     from ..data.image_io import linear_to_srgb, read_exr
-    from ..data.resample import resample_viewset
     from ..camera.pinhole import CameraRig
     from ..metrics import channel_scale, psnr
     from ..render.idr import render_rays, scatter_hits
-    from .evaluate import read_run_config
-    from .trainer import holdout_split
 
     ns = jit()
     run = Path(run)
-    cfg = read_run_config(run)
-    if dataset is None:
-        dataset = json.loads((run / "config.json").read_text())["dataset"]
-    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
-    vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
-    train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
-    cfg, model = _material_model(run, vs, train)
+    cfg, vs, train, held, model = run_views_and_geometry(run, dataset)
     _, phys = load_material(run, model)
     model.renderer = phys
     h, w = vs.resolution
@@ -382,3 +387,124 @@ def load_transferred_material(run: Path, phys):
     phys.svbrdf = TransferredSVBRDF(model_a.sdf, phys.svbrdf)
     phys.light = TrainableSGLight(SGLobes.from_array(np.load(run / "light_sg.npy"), str(run / "light_sg.npy")))
     return phys
+
+
+@dataclass
+class JointFitConfig:
+    """The optional last stage: geometry, material and light fine-tuned together."""
+
+    iters: int = 300
+    """Optimisation steps."""
+    batch_rays: int = 2048
+    """Rays per step, drawn from every training pixel (the mask loss needs the outside too)."""
+    sdf_lr: float = 2e-4
+    """Adam learning rate of the SDF network (small: the geometry is already fitted)."""
+    material_lr: float = 1e-3
+    """Adam learning rate of the SVBRDF network."""
+    light_lr: float = 5e-3
+    """Adam learning rate of the raw light parameters."""
+    seed: int = 0
+    """Seed of the ray and eikonal sampling."""
+    log_every: int = 25
+    """Log every k steps."""
+
+
+def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, quiet: bool = False) -> dict:
+    """Fine-tune the SDF, the SVBRDF and the light of *run* together with the photometric
+    loss of the physical model plus IDR's mask and eikonal losses (at the geometry stage's
+    final mask sharpness). Shadows use the material stage's visibility table, recomputed once
+    here for the current geometry and then held fixed. Writes a new geometry checkpoint
+    ``ckpt-*.npz`` and material checkpoint ``material-*.npz`` (the loaders take the newest),
+    ``mesh.ply`` and ``joint_log.jsonl`` / ``joint_metrics.json``."""
+    import drjit as dr
+    from tqdm import tqdm
+
+    from ..data.image_io import linear_to_srgb, write_exr
+    from ..render.idr import render_rays
+    from .losses import rgb_l1, scalar
+    from .trainer import export_mesh, geometry_losses
+
+    ns = jit()
+    jc = jc or JointFitConfig()
+    run = Path(run)
+    cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
+    if (run / "transfer.json").exists():
+        raise InvRenderError(f"{run}: a transferred run has no photos of its material to fine-tune on")
+    mc, phys = load_material(run, model)
+    geo_it = int(np.load(sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1])["iteration"])
+    mat_it = int(sorted((run / "checkpoints").glob("material-*.npz"))[-1].stem.split("-")[1])
+    imgs, msks = vs.images[train], vs.masks[train]
+    n_train, h, w = imgs.shape[:3]
+    colour = _colour_masks(msks, mc.boundary_px)
+    target_all = ns.Array3f(linear_to_srgb(imgs).reshape(-1, 3).T.astype(np.float32))
+    mask_all = ns.Bool(msks.reshape(-1))
+    colour_all = ns.Bool(colour.reshape(-1))
+    phys.visibility_source = None
+    if mc.shadows:
+        pix_ok = np.flatnonzero(colour.reshape(-1))
+        table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet)
+        row_of_pixel = np.zeros(n_train * h * w, np.int64)
+        row_of_pixel[pix_ok] = np.arange(len(pix_ok))
+    geo_params = {k: v for k, v in model.params().items() if k.startswith("sdf/")}
+    params = {**geo_params, **phys.params()}
+    opt = Adam(params, lr=jc.material_lr)
+    for k in opt.params:
+        opt.lr_scale[k] = (jc.sdf_lr if k.startswith("sdf/") else jc.light_lr if k.startswith("light/")
+                           else jc.material_lr) / jc.material_lr
+    fc = cfg.fit
+    alpha = fc.mask_alpha * 2.0 ** fc.mask_alpha_doublings
+    log_path = run / "joint_log.jsonl"
+    log_path.write_text("")
+    history, t0 = [], time.perf_counter()
+    bar = tqdm(total=jc.iters, desc="joint", disable=quiet, dynamic_ncols=True)
+    for it in range(jc.iters):
+        rng = np.random.default_rng([jc.seed, 11, it])
+        pix = rng.integers(0, n_train * h * w, jc.batch_rays)
+        jitter = rng.random((2, jc.batch_rays))
+        v, rem = pix // (h * w), pix % (h * w)
+        model.load_params({**model.params(), **{k: opt.params[k] for k in geo_params}})
+        phys.load_params({k: opt.params[k] for k in opt.params if not k.startswith("sdf/")})
+        if mc.shadows:
+            phys.visibility_source = _table_source(table, ns.UInt32(row_of_pixel[pix].astype(np.uint32)),
+                                                   mc.visibility.directions)
+        o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float((rem % w + jitter[0] - 0.5).astype(np.float32)),
+                              ns.Float((rem // w + jitter[1] - 0.5).astype(np.float32)))
+        res = render_rays(model.sdf, phys, o, d, cfg.trace)
+        pix_d = ns.UInt32(pix.astype(np.uint32))
+        gt_mask = dr.gather(ns.Bool, mask_all, pix_d)
+        hit_pix = dr.gather(ns.UInt32, pix_d, res.hit_index)
+        w_hit = dr.select(dr.gather(ns.Bool, colour_all, hit_pix), 1.0, 0.0)
+        l_rgb = rgb_l1(res.rgb_hit, dr.gather(ns.Array3f, target_all, hit_pix), w_hit, jc.batch_rays)
+        l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, jc.batch_rays, fc.eikonal_points, rng)
+        loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
+        dr.backward(loss)
+        opt.step()
+        if (it + 1) % jc.log_every == 0 or it + 1 == jc.iters:
+            rec = {"iter": it + 1, "loss": scalar(loss), "rgb": scalar(l_rgb), "mask": scalar(l_mask),
+                   "eikonal": scalar(l_eik), "elapsed_s": time.perf_counter() - t0}
+            history.append(rec)
+            with open(log_path, "a") as fh:
+                fh.write(json.dumps(rec) + "\n")
+            bar.set_postfix(loss=f"{rec['loss']:.4f}", rgb=f"{rec['rgb']:.4f}")
+        bar.update(1)
+    bar.close()
+    model.load_params({**model.params(), **{k: opt.params[k] for k in geo_params}})
+    phys.load_params({k: opt.params[k] for k in opt.params if not k.startswith("sdf/")})
+    # checkpoints in the formats the geometry and material loaders read
+    state = opt.state_numpy()
+    geo_state = {"iteration": np.array(geo_it + jc.iters), "adam.t": state["adam.t"]}
+    for k, val in model.params().items():
+        arr = np.array(val, np.float32)
+        geo_state[f"param/{k}"] = arr
+        geo_state[f"adam.m/{k}"] = state.get(f"adam.m/{k}", np.zeros_like(arr))
+        geo_state[f"adam.v/{k}"] = state.get(f"adam.v/{k}", np.zeros_like(arr))
+    np.savez(run / "checkpoints" / f"ckpt-{geo_it + jc.iters:07d}.npz", **geo_state)
+    mat_state = {key: val for key, val in state.items() if not key.split("/", 1)[-1].startswith("sdf/")}
+    np.savez(run / "checkpoints" / f"material-{mat_it + jc.iters:07d}.npz", **mat_state)
+    lobes = phys.light.lobes()
+    np.save(run / "light_sg.npy", lobes.to_array())
+    write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))
+    export_mesh(model, vs, run / "mesh.ply", fc.mesh_resolution)
+    metrics = {"iterations": jc.iters, "fit_seconds": time.perf_counter() - t0, "history": history}
+    (run / "joint_metrics.json").write_text(json.dumps(metrics, indent=1))
+    return metrics

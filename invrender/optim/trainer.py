@@ -407,26 +407,9 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             t_hit = dr.gather(ns.Array3f, target, res.hit_index)
             w_hit = dr.select(m_hit, 1.0, 0.0)
             l_rgb = rgb_l1(res.rgb_hit, t_hit, w_hit, n)
-            # mask: every other ray in the sphere, at its hit / minimal-SDF point
-            sel = dr.compress(~(res.hit & gt_mask) & res.in_sphere)
             alpha = fc.mask_alpha * 2.0 ** min(fc.mask_alpha_doublings,
                                                math.floor(frac / 0.8 * (fc.mask_alpha_doublings + 1)))
-            if dr.width(sel) > 0:
-                f_sel = model.sdf.distance(dr.gather(ns.Array3f, res.x_trace, sel))
-                l_mask = mask_loss(f_sel, dr.gather(ns.Bool, gt_mask, sel), opaque(alpha), n)
-            else:
-                l_mask = ns.Float(0.0)
-            # eikonal: uniform + near the surface
-            n_uni = fc.eikonal_points // 2
-            p_uni = rng.uniform(-1.0, 1.0, (3, n_uni)).astype(np.float32)
-            pts = ns.Array3f(p_uni)
-            n_hit = dr.width(res.hit_index)
-            if n_hit > 0:
-                k = min(n_hit, fc.eikonal_points - n_uni)
-                near = dr.gather(ns.Array3f, dr.detach(res.x_hit), ns.UInt32(rng.integers(0, n_hit, k).astype(np.uint32)))
-                near = near + ns.Array3f(rng.normal(0.0, 0.02, (3, k)).astype(np.float32))
-                pts = ns.Array3f(*[dr.concat([pts[i], near[i]]) for i in range(3)])
-            l_eik = eikonal_loss(model.sdf(pts, with_gradient=True).gradient)
+            l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, n, fc.eikonal_points, rng)
             loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
             dr.backward(loss)
             warm = min(1.0, (it + 1) / max(1, fc.warmup))
@@ -469,6 +452,30 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if interrupted["flag"]:
         raise KeyboardInterrupt
     return metrics
+
+
+def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng):
+    """IDR's mask loss (every ray in the sphere that is not a hit inside the mask, at its hit
+    or minimal-SDF point) and the eikonal loss (half uniform in [-1, 1]^3, half near the
+    batch's hits) for a batch rendered by :func:`render_rays`."""
+    import drjit as dr
+
+    ns = jit()
+    sel = dr.compress(~(res.hit & gt_mask) & res.in_sphere)
+    if dr.width(sel) > 0:
+        f_sel = sdf.distance(dr.gather(ns.Array3f, res.x_trace, sel))
+        l_mask = mask_loss(f_sel, dr.gather(ns.Bool, gt_mask, sel), opaque(alpha), n_rays)
+    else:
+        l_mask = ns.Float(0.0)
+    n_uni = eikonal_points // 2
+    pts = ns.Array3f(rng.uniform(-1.0, 1.0, (3, n_uni)).astype(np.float32))
+    n_hit = dr.width(res.hit_index)
+    if n_hit > 0:
+        k = min(n_hit, eikonal_points - n_uni)
+        near = dr.gather(ns.Array3f, dr.detach(res.x_hit), ns.UInt32(rng.integers(0, n_hit, k).astype(np.uint32)))
+        near = near + ns.Array3f(rng.normal(0.0, 0.02, (3, k)).astype(np.float32))
+        pts = ns.Array3f(*[dr.concat([pts[i], near[i]]) for i in range(3)])
+    return l_mask, eikonal_loss(sdf(pts, with_gradient=True).gradient)
 
 
 def _main_thread() -> bool:
