@@ -39,6 +39,8 @@ def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture
     assert saved["albedo_psnr_aligned"] == ev["albedo_psnr_aligned"]
     # the CLI resumes at the stage
     assert main(["fit", str(blob_capture), "--out", str(run), "--stage", "material", "--iters", "5", "--quiet"]) == 0
+    # ... and the rerun replaces the stage: its checkpoint is the one the loaders see
+    assert [p.name for p in (run / "checkpoints").glob("material-*.npz")] == ["material-0000005.npz"]
     assert main(["fit", str(blob_capture), "--out", str(run), "--stage", "bogus", "--quiet"]) == 2
 
     # relighting the fitted asset under a new environment, with AOVs

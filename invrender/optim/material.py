@@ -159,6 +159,8 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
     run = Path(run)
     cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
     mc = mc or MaterialFitConfig()
+    for old in (run / "checkpoints").glob("material-*.npz"):  # a rerun replaces the stage
+        old.unlink()
     (run / "material_config.json").write_text(json.dumps({**asdict(mc), "git": git_hash()}, indent=1, default=list))
 
     imgs, msks = vs.images[train], vs.masks[train]
@@ -188,9 +190,10 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
     history, t0, compile_s = [], time.perf_counter(), None
     bar = tqdm(total=mc.iters, desc="material", disable=quiet, dynamic_ncols=True)
 
+    from .trainer import save_npz
+
     def save(it):
-        state = opt.state_numpy()
-        np.savez(run / "checkpoints" / f"material-{it:07d}.npz", **state)
+        save_npz(run / "checkpoints" / f"material-{it:07d}.npz", opt.state_numpy())
 
     for it in range(mc.iters):
         t_it = time.perf_counter()
@@ -422,7 +425,7 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
     from ..data.image_io import linear_to_srgb, write_exr
     from ..render.idr import render_rays
     from .losses import rgb_l1, scalar
-    from .trainer import export_mesh, geometry_losses
+    from .trainer import export_mesh, geometry_losses, save_npz
 
     ns = jit()
     jc = jc or JointFitConfig()
@@ -498,9 +501,9 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
         geo_state[f"param/{k}"] = arr
         geo_state[f"adam.m/{k}"] = state.get(f"adam.m/{k}", np.zeros_like(arr))
         geo_state[f"adam.v/{k}"] = state.get(f"adam.v/{k}", np.zeros_like(arr))
-    np.savez(run / "checkpoints" / f"ckpt-{geo_it + jc.iters:07d}.npz", **geo_state)
+    save_npz(run / "checkpoints" / f"ckpt-{geo_it + jc.iters:07d}.npz", geo_state)
     mat_state = {key: val for key, val in state.items() if not key.split("/", 1)[-1].startswith("sdf/")}
-    np.savez(run / "checkpoints" / f"material-{mat_it + jc.iters:07d}.npz", **mat_state)
+    save_npz(run / "checkpoints" / f"material-{mat_it + jc.iters:07d}.npz", mat_state)
     lobes = phys.light.lobes()
     np.save(run / "light_sg.npy", lobes.to_array())
     write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))

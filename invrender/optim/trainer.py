@@ -354,12 +354,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     model.load_params(opt.params)
 
     def save_checkpoint(it: int) -> Path:
-        from ..data.image_io import atomic_path
-
         path = out / "checkpoints" / f"ckpt-{it:07d}.npz"
-        with atomic_path(path) as tmp:
-            with open(tmp, "wb") as fh:
-                np.savez(fh, iteration=np.array(it), **opt.state_numpy())
+        save_npz(path, {"iteration": np.array(it), **opt.state_numpy()})
         return path
 
     log_path = out / "log.jsonl"
@@ -452,6 +448,15 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if interrupted["flag"]:
         raise KeyboardInterrupt
     return metrics
+
+
+def save_npz(path: Path, arrays: dict) -> None:
+    """Write a checkpoint atomically (a crash never leaves a truncated newest file)."""
+    from ..data.image_io import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "wb") as fh:
+            np.savez(fh, **arrays)
 
 
 def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng):
