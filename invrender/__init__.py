@@ -6,6 +6,10 @@ Python API (the CLI is a thin layer over these):
 * :func:`synth` — render a synthetic capture with ground truth and optional effects;
 * :func:`fit` — fit a neural SDF (+ IDR's neural renderer) to a capture (``invrender fit``);
 * :func:`evaluate` — Chamfer and held-out image metrics of a run (``invrender eval``);
+* :func:`fit_material`, :func:`fit_joint`, :func:`evaluate_material` — the material-and-light
+  stage, the joint fine-tune and their metrics (``invrender fit --stage``);
+* :func:`relight`, :func:`transfer` — ``invrender relight / transfer``; files for other tools:
+  ``from invrender.export.files import export`` (``invrender export``);
 * :func:`doctor` — check the Mitsuba/Dr.Jit installation.
 
 Importing the package does not import Mitsuba or Dr.Jit; the first call that needs them
@@ -29,8 +33,13 @@ def synth(scene, out, **kwargs):
     return _synth(scene, out, **kwargs)
 
 
-__all__ = ["load_dataset", "synth", "fit", "evaluate", "doctor", "ViewSet", "load_scene_spec", "EFFECTS",
-           "__version__"]
+__all__ = ["load_dataset", "synth", "fit", "evaluate", "fit_material", "fit_joint", "evaluate_material",
+           "relight", "transfer", "doctor", "ViewSet", "load_scene_spec", "EFFECTS", "__version__"]
+
+_LAZY = {
+    "fit_material": "optim.material", "fit_joint": "optim.material", "evaluate_material": "optim.material",
+    "relight": "export.relight", "transfer": "export.transfer",
+}
 
 
 def __getattr__(name: str):
@@ -58,4 +67,8 @@ def __getattr__(name: str):
         from .doctor import doctor
 
         return doctor
+    if name in _LAZY:
+        import importlib
+
+        return getattr(importlib.import_module(f".{_LAZY[name]}", __name__), name)
     raise AttributeError(f"module 'invrender' has no attribute {name!r}")

@@ -95,3 +95,11 @@ def test_joint_fine_tune_writes_loadable_checkpoints(blob_material_run, blob_cap
     assert int(b["iteration"]) == int(a["iteration"]) + 30
     assert read_run_config(run).fit.iters > 0
     assert main(["eval", str(run), str(blob_capture), "--spp", "1"]) == 0
+
+
+def test_public_api_resolves():
+    import invrender
+
+    for name in invrender.__all__:
+        assert getattr(invrender, name) is not None, name
+    assert invrender.relight.__module__ == "invrender.export.relight"
