@@ -9,7 +9,7 @@ import numpy as np
 import invrender  # noqa: F401
 
 
-def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture, tmp_path):
+def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture, knot_capture, tmp_path):
     from invrender.cli import main
     from invrender.data.image_io import read_exr
     from invrender.light.sg import SGLobes
@@ -67,6 +67,13 @@ def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture
     assert ch["R"][covered].mean() > 0.01
     n = np.stack([ch["normal.X"], ch["normal.Y"], ch["normal.Z"]], -1)[covered]
     assert np.abs(np.linalg.norm(n, axis=-1) - 1).mean() < 0.05
+    # other cameras in the same frame are fine; a dataset in another frame is refused
+    out2 = tmp_path / "relit-cams"
+    assert main(["relight", str(run), "--envmap", str(env_path), "--out", str(out2), "--views", "2", "--spp", "2",
+                 "--cameras", str(blob_capture), "--quiet"]) == 0
+    assert (out2 / "0002.exr").exists()
+    assert main(["relight", str(run), "--envmap", str(env_path), "--out", str(out2), "--views", "0",
+                 "--cameras", str(knot_capture), "--quiet"]) == 2
     assert main(["relight", str(run), "--envmap", str(tmp_path / "missing.exr"), "--out", str(out)]) == 2
     assert main(["relight", str(run), "--envmap", str(env_path), "--out", str(out), "--views", "99"]) == 2
 
