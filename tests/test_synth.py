@@ -109,3 +109,23 @@ def test_other_scenes_render(scene, effect_capture):
     assert 0.05 < mask.mean() < 0.9
     assert np.isfinite(img).all() and img[mask].mean() > 0.02
     assert img[~binary_dilation(mask)].max() == 0.0  # black background (emitters hidden)
+
+
+def test_envmap_light_type(tmp_path):
+    """[light] type = "envmap" reads an EXR (relative to the scene file), resampled to width."""
+    from invrender.data.image_io import write_exr
+    from invrender.errors import InvRenderError
+    from invrender.synthetic.capture import environment_map
+    from invrender.synthetic.spec import load_scene_spec
+
+    env = np.zeros((16, 32, 3), np.float32)
+    env[:8] = [1.0, 0.5, 0.25]  # bright sky, dark ground
+    write_exr(tmp_path / "sky.exr", env)
+    (tmp_path / "s.toml").write_text('[object]\ntype = "blob"\n[light]\ntype = "envmap"\npath = "sky.exr"\nwidth = 64\n')
+    spec = load_scene_spec(tmp_path / "s.toml")
+    out = environment_map(spec)
+    assert out.shape == (32, 64, 3)
+    assert np.allclose(out[2, 10], [1.0, 0.5, 0.25], atol=1e-5) and np.allclose(out[-2, 10], 0.0, atol=1e-5)
+    spec.light.path = str(tmp_path / "missing.exr")
+    with pytest.raises(InvRenderError, match="no such file"):
+        environment_map(spec)
