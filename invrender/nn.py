@@ -146,6 +146,18 @@ class TangentMLP:
         return h_v, h_t
 
 
+def relu_mlp(dims: list[int], prefix: str, seed: int) -> TangentMLP:
+    """A ReLU :class:`TangentMLP` with layer widths *dims*, He-initialised from *seed*
+    (the appearance networks: neural renderer, SVBRDF)."""
+    mlp = TangentMLP(dims, (), 0.0, prefix, activation="relu")
+    rng = np.random.default_rng(seed)
+    for l in range(len(dims) - 1):
+        W, b = init_linear(rng, dims[l + 1], dims[l])
+        mlp.weights.append(W)
+        mlp.biases.append(b)
+    return mlp
+
+
 def first_rows(t, rows: int):
     """The first *rows* rows of a 2-D tensor."""
     ns = jit()

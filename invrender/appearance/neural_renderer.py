@@ -6,9 +6,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 
-from ..nn import TangentMLP, init_linear, positional_rows, row, rows_to_tensor
+from ..nn import concat_rows, positional_rows, relu_mlp, row, rows_to_tensor
 from ..variant import jit
 
 
@@ -37,12 +36,7 @@ class NeuralRenderer:
         self.feature_dim = feature_dim
         in_dim = 3 * (1 + 2 * cfg.position_frequencies) + 3 * (1 + 2 * cfg.view_frequencies) + 3 + feature_dim
         dims = [in_dim] + [cfg.hidden] * cfg.layers + [3]
-        self.mlp = TangentMLP(dims, (), 0.0, "renderer", activation="relu")
-        rng = np.random.default_rng(cfg.seed)
-        for l in range(len(dims) - 1):
-            W, b = init_linear(rng, dims[l + 1], dims[l])
-            self.mlp.weights.append(W)
-            self.mlp.biases.append(b)
+        self.mlp = relu_mlp(dims, "renderer", cfg.seed)
 
     def params(self) -> dict:
         return self.mlp.params()
@@ -60,7 +54,7 @@ class NeuralRenderer:
         rows += [normal[0], normal[1], normal[2]]
         inp = rows_to_tensor(rows, n)
         if self.feature_dim > 0:
-            inp = ns.TensorXf(dr.concat([inp.array, feature.array]), shape=(inp.shape[0] + self.feature_dim, n))
+            inp = concat_rows(inp, feature, 1.0)
         out, _ = self.mlp(inp, None, n)
         rgb = [1.0 / (1.0 + dr.exp(-row(out, c, n))) for c in range(3)]
         return ns.Array3f(*rgb)

@@ -5,9 +5,8 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-import numpy as np
 
-from ..nn import TangentMLP, init_linear, positional_rows, row, rows_to_tensor
+from ..nn import concat_rows, positional_rows, relu_mlp, row, rows_to_tensor
 from ..variant import jit
 from .brdf import BRDFParams
 
@@ -50,12 +49,7 @@ class SVBRDFNetwork:
         self.feature_dim = feature_dim if cfg.use_feature else 0
         in_dim = 3 * (1 + 2 * cfg.position_frequencies) + self.feature_dim
         dims = [in_dim] + [cfg.hidden] * cfg.layers + [self.OUTPUTS]
-        self.mlp = TangentMLP(dims, (), 0.0, "svbrdf", activation="relu")
-        rng = np.random.default_rng(cfg.seed)
-        for l in range(len(dims) - 1):
-            W, b = init_linear(rng, dims[l + 1], dims[l])
-            self.mlp.weights.append(W)
-            self.mlp.biases.append(b)
+        self.mlp = relu_mlp(dims, "svbrdf", cfg.seed)
 
     def params(self) -> dict:
         return self.mlp.params()
@@ -73,7 +67,7 @@ class SVBRDFNetwork:
         if self.feature_dim > 0:
             if feature is None:
                 raise ValueError("SVBRDFNetwork: the config uses the geometry feature z, but none was passed")
-            inp = ns.TensorXf(dr.concat([inp.array, feature.array]), shape=(inp.shape[0] + self.feature_dim, n))
+            inp = concat_rows(inp, feature, 1.0)
         out, _ = self.mlp(inp, None, n)
 
         def sig(r):
