@@ -5,7 +5,6 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-
 from ..nn import concat_rows, positional_rows, relu_mlp, row, rows_to_tensor
 from ..variant import jit
 from .brdf import BRDFParams
