@@ -8,6 +8,7 @@ Python API (the CLI is a thin layer over these):
 * :func:`evaluate` — Chamfer and held-out image metrics of a run (``invrender eval``);
 * :func:`fit_material`, :func:`fit_joint`, :func:`evaluate_material` — the material-and-light
   stage, the joint fine-tune and their metrics (``invrender fit --stage``);
+* :func:`diagnose` — the sim-to-real gap: where, which effect, how far (``invrender diagnose``);
 * :func:`relight`, :func:`transfer` — ``invrender relight / transfer``; files for other tools:
   ``from invrender.export.files import export`` (``invrender export``);
 * :func:`doctor` — check the Mitsuba/Dr.Jit installation.
@@ -34,11 +35,11 @@ def synth(scene, out, **kwargs):
 
 
 __all__ = ["load_dataset", "synth", "fit", "evaluate", "fit_material", "fit_joint", "evaluate_material",
-           "relight", "transfer", "doctor", "ViewSet", "load_scene_spec", "EFFECTS", "__version__"]
+           "relight", "transfer", "diagnose", "doctor", "ViewSet", "load_scene_spec", "EFFECTS", "__version__"]
 
 _LAZY = {
     "fit_material": "optim.material", "fit_joint": "optim.material", "evaluate_material": "optim.material",
-    "relight": "export.relight", "transfer": "export.transfer",
+    "relight": "export.relight", "transfer": "export.transfer", "diagnose": "diagnose.core",
 }
 
 

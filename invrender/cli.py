@@ -234,6 +234,42 @@ def export_cmd(
     print(f"exported {info['vertices']} vertices, {info['faces']} faces -> {', '.join(info['files'])}")
 
 
+@app.command("diagnose")
+def diagnose_cmd(
+    run: Path = typer.Argument(..., help="run directory with a material stage"),
+    dataset: Path = typer.Argument(..., help="the captures it was fitted to (or others with the same cameras frame)"),
+    out: Path = typer.Option(..., "--out", help="output directory: report.json, report.html, where/, residual/"),
+    effects: Optional[str] = typer.Option(None, "--effects", help="comma-separated candidate effects (default: all; "
+                                          "list: interreflection, shadowing, exposure, white_balance, tone_curve, "
+                                          "vignetting, defocus, noise, subsurface, anisotropy, near_light, pose_error)"),
+    budget_minutes: float = typer.Option(15.0, "--budget-minutes", help="wall-clock budget; effects not reached are skipped"),
+    quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
+    as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
+):
+    """Where the photos and the fitted model differ, which unmodelled effect explains it,
+    and how much of the gap modelling it closes on held-out views."""
+    from .diagnose import DiagnoseConfig, diagnose
+
+    _use_variant()
+    cfg = DiagnoseConfig(budget_minutes=budget_minutes)
+    if effects:
+        cfg.effects = tuple(e.strip() for e in effects.split(",") if e.strip())
+    rep = diagnose(run, dataset, out, cfg, quiet=quiet)
+    if as_json:
+        print(json.dumps(rep, indent=1))
+        return
+    g, v = rep["gap"], rep["verdict"]
+    print(f"gap: PSNR {g['psnr']:.2f} dB, L1 {g['l1']:.5f} (floor {g['floor_l1']:.5f})")
+    top = rep["where"]["regions"][:3]
+    print("where: " + ", ".join(f"{r['name']} ({100 * r['residual_share']:.0f}% of the residual on "
+                                f"{100 * r['area_share']:.0f}% of the pixels)" for r in top))
+    for r in rep["effects"][:4]:
+        if not r.get("skipped"):
+            print(f"  {r['name']:16s} gap closed {r['gap_closed']:+.2f}  signature {r['signature']:.3f}"
+                  f"{'' if r['supported'] else ' (not supported)'}")
+    print(f"verdict: {v['effect']} (gap closed {v['gap_closed']:.2f}, confidence {v['confidence']:.2f}) -> {out / 'report.html'}")
+
+
 @app.command("transfer")
 def transfer_cmd(
     run_a: Path = typer.Argument(..., help="run whose material (SVBRDF) to take"),

@@ -1,0 +1,248 @@
+"""The model's side of the comparison: every view of a fitted run rendered with the
+physical model (SVBRDF + SG light + traced shadows) into per-pixel buffers, beside the
+photos.
+
+Colour and G-buffer channels are taken at pixel centres; the silhouette coverage comes
+from 2 x 2 primary rays per pixel. The object's radiance at partly covered pixels whose
+centre misses is taken from the nearest covered pixel, and the model's image is the
+coverage-weighted blend of the object over a *background plate* made from the photo itself
+(the photo away from the object, filled inwards), since the model does not predict the
+background. Everything is linear radiance; arrays are ``[V, H, W, ...]`` over all views.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from ..variant import jit
+
+
+@dataclass
+class ModelBuffers:
+    """Photos and the fitted model's renders of every view (numpy, linear)."""
+
+    photo: np.ndarray
+    """``[V, H, W, 3]`` the captures (linear radiance)."""
+    mask: np.ndarray
+    """``[V, H, W]`` bool, the captures' object masks."""
+    radiance: np.ndarray
+    """``[V, H, W, 3]`` the model's object radiance (shadowed), filled over partly covered pixels."""
+    radiance_unshadowed: np.ndarray
+    """``[V, H, W, 3]`` the same without environment visibility (every lobe unoccluded)."""
+    diffuse: np.ndarray
+    """``[V, H, W, 3]`` diffuse part of ``radiance``."""
+    specular: np.ndarray
+    """``[V, H, W, 3]`` specular part of ``radiance``."""
+    coverage: np.ndarray
+    """``[V, H, W]`` fraction of 2 x 2 primary rays that hit the SDF."""
+    hit: np.ndarray
+    """``[V, H, W]`` bool, the pixel centre hits the SDF (G-buffer channels valid)."""
+    p_norm: np.ndarray
+    """``[V, H, W, 3]`` hit points, normalised coordinates (bounding sphere radius 1)."""
+    normal: np.ndarray
+    """``[V, H, W, 3]`` unit normals (normalised frame = world frame up to scale)."""
+    view_dir: np.ndarray
+    """``[V, H, W, 3]`` unit direction from the camera to the point."""
+    depth: np.ndarray
+    """``[V, H, W]`` distance along the ray, normalised units (0 at misses)."""
+    albedo: np.ndarray
+    """``[V, H, W, 3]`` fitted base colour."""
+    roughness: np.ndarray
+    """``[V, H, W]``."""
+    metallic: np.ndarray
+    """``[V, H, W]``."""
+    ambient_occlusion: np.ndarray
+    """``[V, H, W]`` cosine-weighted fraction of the hemisphere that sees the environment."""
+    background: np.ndarray
+    """``[V, H, W, 3]`` the background plate (photo away from the object, filled inwards)."""
+    view_ids: list[int]
+    """Dataset view index of each of the V views."""
+    train: list[int]
+    """Positions of the views the run was fitted on."""
+    held: list[int]
+    """Positions of the views held out of the fit."""
+    K: np.ndarray
+    """``[V, 3, 3]`` intrinsics."""
+    c2w: np.ndarray
+    """``[V, 4, 4]`` camera-to-world, normalised coordinates."""
+    hdr: bool = True
+    """The photos were read from float images (no 8-bit quantisation)."""
+    timings: dict = field(default_factory=dict)
+    """Seconds spent per part."""
+
+    @property
+    def n_views(self) -> int:
+        return int(self.photo.shape[0])
+
+    def composite(self, radiance: np.ndarray | None = None, coverage: np.ndarray | None = None) -> np.ndarray:
+        """``[V, H, W, 3]`` the model's image: object radiance blended over the background plate."""
+        rad = self.radiance if radiance is None else radiance
+        cov = (self.coverage if coverage is None else coverage)[..., None]
+        return cov * rad + (1.0 - cov) * self.background
+
+
+def _fill_nearest(values: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per view, copy each invalid pixel's value from the nearest valid pixel."""
+    from scipy import ndimage
+
+    out = values.copy()
+    for v in range(values.shape[0]):
+        if valid[v].all() or not valid[v].any():
+            continue
+        _, (iy, ix) = ndimage.distance_transform_edt(~valid[v], return_indices=True)
+        out[v] = values[v][iy, ix]
+    return out
+
+
+def background_plate(photo: np.ndarray, object_px: np.ndarray, margin_px: int = 2) -> np.ndarray:
+    """The photo with the object (dilated by *margin_px*) replaced by the nearest background
+    pixel: ``[V, H, W, 3]``."""
+    from scipy import ndimage
+
+    bg_valid = np.stack([~ndimage.binary_dilation(m, iterations=margin_px) for m in object_px])
+    return _fill_nearest(photo, bg_valid)
+
+
+def render_buffers(run: str | Path, dataset=None, quiet: bool = False, chunk: int = 1 << 14) -> ModelBuffers:
+    """Render every view of *dataset* (default: the run's) with the run's physical model."""
+    import drjit as dr
+    from tqdm import tqdm
+
+    from ..camera.pinhole import CameraRig
+    from ..geometry.trace import sphere_trace
+    from ..optim.material import load_material, run_views_and_geometry
+    from ..render.idr import render_rays
+    from ..render.sg_shading import shade_sg
+    from ..render.visibility import lobe_visibility, trace_visibility
+
+    ns = jit()
+    t0 = time.perf_counter()
+    cfg, vs, train, held, model = run_views_and_geometry(Path(run), dataset)
+    mc, phys = load_material(run, model)
+    t_load = time.perf_counter() - t0
+    n_v, (h, w) = vs.n_views, vs.resolution
+    shape3 = (n_v, h, w, 3)
+    bufs = {k: np.zeros(shape3, np.float32) for k in
+            ("radiance", "radiance_unshadowed", "diffuse", "specular", "p_norm", "normal", "view_dir", "albedo")}
+    bufs.update({k: np.zeros((n_v, h, w), np.float32) for k in
+                 ("coverage", "depth", "roughness", "metallic", "ambient_occlusion")})
+    hit_all = np.zeros((n_v, h, w), bool)
+    light = phys.light.light()
+    spec_level = phys.svbrdf.cfg.specular
+    cap: dict = {}
+
+    class Recorder:
+        """Appearance callback of :func:`render_rays` that keeps what the shading used."""
+
+        def __call__(self, x, normal, view_dir, feature):
+            p = phys.svbrdf(x, feature)
+            samples = trace_visibility(model.sdf, x, normal, mc.visibility)
+            m = mc.visibility.directions
+            vis = lobe_visibility(light, normal, samples, mc.visibility)
+            sh = shade_sg(light, p, normal, -view_dir, spec_level, visibility=vis if mc.shadows else None)
+            sh0 = shade_sg(light, p, normal, -view_dir, spec_level, visibility=None)
+            # cosine-weighted ambient occlusion from the same samples
+            from ..render.visibility import visibility_directions
+
+            dirs = ns.Array3f(visibility_directions(mc.visibility).T.astype(np.float32))
+            n_pts = dr.width(x)
+            elem = dr.arange(ns.UInt32, n_pts * m)
+            cosw = dr.maximum(dr.dot(dr.gather(ns.Array3f, normal, elem // m), dr.gather(ns.Array3f, dirs, elem % m)), 0.0)
+            ao = dr.block_sum(cosw * samples, m) / dr.maximum(dr.block_sum(cosw, m), 1e-8)
+            cap.update(p=p, sh=sh, sh0=sh0, ao=ao, x=x, normal=normal, view_dir=view_dir)
+            return sh.total
+
+    rec = Recorder()
+    t1 = time.perf_counter()
+    pix_all = np.arange(h * w)
+    sub = [(-0.25, -0.25), (0.25, -0.25), (-0.25, 0.25), (0.25, 0.25)]
+    with dr.suspend_grad():
+        for v in tqdm(range(n_v), desc="render model", disable=quiet, dynamic_ncols=True):
+            rig = CameraRig(vs.K[v][None], vs.c2w[v][None])
+            for s in range(0, h * w, chunk):
+                pix = pix_all[s:s + chunk]
+                col = (pix % w).astype(np.float32)
+                row = (pix // w).astype(np.float32)
+                view_idx = dr.zeros(ns.UInt32, len(pix))
+                o, d = rig.rays(view_idx, ns.Float(col), ns.Float(row))
+                out = render_rays(model.sdf, rec, o, d, cfg.trace)
+                hi = np.array(out.hit_index, np.int64)
+                yy, xx = pix[hi] // w, pix[hi] % w
+                hit_all[v, yy, xx] = True
+                sh, sh0, p = cap["sh"], cap["sh0"], cap["p"]
+
+                def put(name, value):
+                    arr = np.array(value, np.float32)
+                    bufs[name][v, yy, xx] = arr.T if arr.ndim == 2 else arr
+
+                put("radiance", sh.total)
+                put("radiance_unshadowed", sh0.total)
+                put("diffuse", sh.diffuse)
+                put("specular", sh.specular)
+                put("p_norm", cap["x"])
+                put("normal", cap["normal"])
+                put("view_dir", cap["view_dir"])
+                put("albedo", p.base_color)
+                put("roughness", p.roughness)
+                put("metallic", p.metallic)
+                put("ambient_occlusion", cap["ao"])
+                bufs["depth"][v, yy, xx] = np.array(out.t, np.float32)[hi]
+                cov = np.zeros(len(pix), np.float32)
+                for dx, dy in sub:
+                    o2, d2 = rig.rays(view_idx, ns.Float(col + dx), ns.Float(row + dy))
+                    cov += np.array(sphere_trace(model.sdf, o2, d2, cfg.trace).hit, np.float32) / len(sub)
+                bufs["coverage"][v].reshape(-1)[pix] = cov
+    t_render = time.perf_counter() - t1
+    covered = bufs["coverage"] > 0
+    for name in ("radiance", "radiance_unshadowed", "diffuse", "specular", "albedo", "normal", "p_norm", "view_dir"):
+        bufs[name] = _fill_nearest(bufs[name], hit_all)
+    for name in ("roughness", "metallic", "ambient_occlusion", "depth"):
+        bufs[name] = _fill_nearest(bufs[name][..., None], hit_all)[..., 0]
+    photo = vs.images.astype(np.float32)
+    masks = vs.masks.astype(bool)
+    background = background_plate(photo, masks | covered)
+    hdr = all(Path(q).suffix.lower() in (".exr", ".hdr", ".pfm") for q in vs.image_paths)
+    return ModelBuffers(photo=photo, mask=masks, hit=hit_all, background=background, view_ids=list(vs.view_ids),
+                        train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(), hdr=hdr,
+                        timings={"load": t_load, "render": t_render}, **bufs)
+
+
+def pixel_filtered(buf: ModelBuffers, sigma: float) -> ModelBuffers:
+    """The buffers with the radiance layers integrated over a Gaussian pixel footprint of
+    *sigma* pixels (a camera pixel and its optics are not point samples; Mitsuba's default
+    film filter is a Gaussian of 0.5 px): ``coverage' = G * coverage`` and
+    ``radiance' = G * (coverage radiance) / coverage'``, so ``coverage' radiance'`` is the
+    filtered object layer."""
+    import dataclasses
+
+    from scipy import ndimage
+
+    if sigma <= 0:
+        return buf
+    s3, s2 = (0, sigma, sigma, 0), (0, sigma, sigma)
+    cov = ndimage.gaussian_filter(buf.coverage, s2, mode="nearest")
+    out = {"coverage": cov}
+    for name in ("radiance", "radiance_unshadowed", "diffuse", "specular"):
+        layer = ndimage.gaussian_filter(getattr(buf, name) * buf.coverage[..., None], s3, mode="nearest")
+        out[name] = np.where(cov[..., None] > 1e-4, layer / np.maximum(cov[..., None], 1e-4), getattr(buf, name))
+    return dataclasses.replace(buf, **out)
+
+
+def with_photos(buf: ModelBuffers, vs) -> ModelBuffers:
+    """The same model renders against other captures *vs* (a ViewSet with the same cameras,
+    e.g. the same object under another effect): photos, masks and background plate swapped."""
+    import dataclasses
+
+    from ..errors import InvRenderError
+
+    if vs.n_views != buf.n_views or not np.allclose(vs.c2w, buf.c2w, atol=1e-6) or not np.allclose(vs.K, buf.K, atol=1e-4):
+        raise InvRenderError(f"{vs.root}: its cameras differ from the rendered ones; render the model for them")
+    photo = vs.images.astype(np.float32)
+    masks = vs.masks.astype(bool)
+    hdr = all(Path(q).suffix.lower() in (".exr", ".hdr", ".pfm") for q in vs.image_paths)
+    return dataclasses.replace(buf, photo=photo, mask=masks, hdr=hdr,
+                               background=background_plate(photo, masks | (buf.coverage > 0)))

@@ -1,0 +1,325 @@
+"""``invrender diagnose``: where the residual between the photos and a fitted run lies,
+which unmodelled effect causes it, and how far it shrinks once that effect is modelled.
+
+Pipeline (a progress bar per stage):
+
+1. render every view with the run's physical model (:mod:`.buffers`);
+2. *where*: residual maps (linear and sRGB), the breakdown by region and factor, the noise
+   floor (:mod:`.where`);
+3. *which*: every effect's signature, then its extension fitted and scored on held-out
+   pixels that took no part in fitting it (:mod:`.effects`);
+4. *how far*: gap closed = (L_base - L_with) / (L_base - L_floor) on those pixels, overall
+   and in the region where the gap is largest; the verdict is the effect with the largest
+   held-out shrink whose signature supports it, or ``none``.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+import numpy as np
+
+from ..errors import InvRenderError
+from .effects import EFFECT_NAMES, LIBRARY, Context, floor_variance
+from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
+
+
+@dataclass
+class DiagnoseConfig:
+    """Settings of ``invrender diagnose``."""
+
+    effects: tuple[str, ...] = tuple(EFFECT_NAMES)
+    """Candidate effects to test (names of :data:`invrender.diagnose.effects.EFFECT_NAMES`)."""
+    budget_minutes: float = 15.0
+    """Wall-clock budget: effects not reached in time are reported as skipped."""
+    nominal_noise: float = 0.07
+    """Relative noise (std / signal) a nominal capture may have: the floor is the measured
+    pixel-scale noise of the residual capped at ``nominal_shot x + (nominal_noise x)^2``;
+    noise beyond that cap is the ``noise`` effect. 8-bit quantisation is added for LDR photos."""
+    nominal_shot: float = 0.003
+    """Shot-like variance per unit linear radiance a nominal capture may have. With
+    ``nominal_noise`` it covers the Monte Carlo noise of a 64-spp path-traced capture
+    (measured on scenes/knot.toml: variance 0.0019-0.0055 x from dark to bright pixels)."""
+    min_gap_closed: float = 0.15
+    """The verdict's effect must close at least this fraction of the held-out gap."""
+    significance: float = 2.0
+    """... and shrink the held-out residual by this many standard errors (over 8 x 8 blocks)."""
+    parsimony: float = 0.85
+    """A nested simpler effect (exposure in white balance) wins if it closes this fraction of
+    what the richer one closes."""
+    pathtrace_spp: int = 32
+    """Samples per pixel of the Mitsuba layers (interreflection, anisotropy)."""
+    bounces: int = 3
+    """Extra bounces of the interreflection extension."""
+    pixel_filter_sigma: float = 0.5
+    """Gaussian pixel footprint (pixels) of the model's renders (see :func:`pixel_filtered`)."""
+    top_fraction: float = 0.1
+    """The gap's region for 'inside the region': the top fraction of held-out residual pixels."""
+
+
+def _git_hash() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
+                              cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip()
+    except Exception:  # noqa: BLE001 - no git: not a reason to fail a diagnosis
+        return ""
+
+
+def _psnr_srgb(photo: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
+    from ..data.image_io import linear_to_srgb
+
+    a = linear_to_srgb(np.clip(photo[mask], 0, 1))
+    b = linear_to_srgb(np.clip(pred[mask], 0, 1))
+    mse = float(((a - b) ** 2).mean())
+    return float(10 * np.log10(1.0 / max(mse, 1e-12)))
+
+
+def _block_means(err: np.ndarray, mask: np.ndarray, block: int = 8) -> np.ndarray:
+    """Mean of *err* ``[V, H, W]`` over each block x block tile's masked pixels."""
+    v, h, w = err.shape
+    hb, wb = h // block, w // block
+    e = (err * mask)[:, :hb * block, :wb * block].reshape(v, hb, block, wb, block).sum((2, 4))
+    n = mask[:, :hb * block, :wb * block].reshape(v, hb, block, wb, block).sum((2, 4))
+    return e[n > 0] / n[n > 0], n[n > 0]
+
+
+def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) -> dict:
+    """Held-out L1 / PSNR of a prediction (``noise``: a :class:`NoiseModel` that explains
+    part of the residual instead of changing the mean)."""
+    em = ctx.split.eval_mask()
+    photo, base = ctx.buf.photo, ctx.base
+    err0 = abs_residual(photo, base)
+    l1_0 = float(err0[em].mean())
+    mse0 = float(((photo - base)[em] ** 2).mean())
+    if noise is not None:
+        explained_abs = noise.expected_abs(base[em]).mean() - np.sqrt(2 / np.pi * floor_variance(ctx, base[em])).mean()
+        explained_var = noise.variance(base[em]).mean() - floor_variance(ctx, base[em]).mean()
+        l1_1 = float(l1_0 - max(explained_abs, 0.0))
+        mse1 = float(max(mse0 - max(explained_var, 0.0), 1e-12))
+        from ..data.image_io import linear_to_srgb
+
+        # PSNR in sRGB: scale the sRGB error by the linear MSE ratio
+        a, b = linear_to_srgb(np.clip(photo[em], 0, 1)), linear_to_srgb(np.clip(base[em], 0, 1))
+        mse_s = float(((a - b) ** 2).mean()) * mse1 / max(mse0, 1e-12)
+        psnr1 = float(10 * np.log10(1.0 / max(mse_s, 1e-12)))
+        region1 = None
+        se = 0.0
+    else:
+        err1 = abs_residual(photo, pred)
+        l1_1 = float(err1[em].mean())
+        psnr1 = _psnr_srgb(photo, pred, em)
+        d, n = _block_means(err0 - err1, em)
+        se = float(np.sqrt(np.average((d - np.average(d, weights=n)) ** 2, weights=n) / max(len(d) - 1, 1)))
+        region1 = float(err1[gap_region].mean()) if gap_region is not None and gap_region.any() else None
+    return {"l1_before": l1_0, "l1_after": l1_1, "heldout_psnr_before": _psnr_srgb(photo, base, em),
+            "heldout_psnr_after": psnr1, "shrink": l1_0 - l1_1, "shrink_se": se,
+            "region_l1_before": float(err0[gap_region].mean()) if gap_region is not None and gap_region.any() else None,
+            "region_l1_after": region1}
+
+
+def _verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
+    ok = [r for r in rows if r.get("supported") and not r.get("skipped") and r["gap_closed"] >= cfg.min_gap_closed
+          and r["shrink"] > cfg.significance * r["shrink_se"]]
+    if not ok:
+        best = rows[0] if rows else None
+        return {"effect": "none", "gap_closed": 0.0,
+                "confidence": float(1.0 - max(0.0, min(1.0, best["gap_closed"] / cfg.min_gap_closed))) if best else 1.0,
+                "reason": "no supported effect closes enough of the held-out gap beyond the noise floor"}
+    ok.sort(key=lambda r: -r["shrink"])
+    top = ok[0]
+    nested = LIBRARY[top["name"]].nests
+    if nested:
+        simple = next((r for r in ok if r["name"] == nested), None)
+        if simple is not None and simple["gap_closed"] >= cfg.parsimony * top["gap_closed"]:
+            top = simple
+    others = [r["gap_closed"] for r in ok if r is not top and r["name"] != LIBRARY[top["name"]].nests
+              and LIBRARY[r["name"]].nests != top["name"]]
+    second = max(others) if others else 0.0
+    g = float(np.clip(top["gap_closed"], 0.0, 1.0))
+    margin = float(np.clip((top["gap_closed"] - second) / max(top["gap_closed"], 1e-9), 0.0, 1.0))
+    return {"effect": top["name"], "gap_closed": float(top["gap_closed"]), "confidence": float(g * np.sqrt(margin)),
+            "runner_up_gap_closed": float(second)}
+
+
+def _write_maps(out: Path, ctx: Context, where: np.ndarray, quiet: bool) -> None:
+    from tqdm import tqdm
+
+    from ..data.image_io import linear_to_srgb, write_exr
+    from .report import heatmap_png
+
+    for sub in ("where", "residual"):
+        (out / sub).mkdir(parents=True, exist_ok=True)
+    res = ctx.residual
+    scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
+    rs = linear_to_srgb(np.clip(ctx.buf.photo, 0, 1)) - linear_to_srgb(np.clip(ctx.base, 0, 1))
+    for v in tqdm(range(ctx.buf.n_views), desc="write maps", disable=quiet, dynamic_ncols=True):
+        name = f"{ctx.buf.view_ids[v]:04d}"
+        write_exr(out / "where" / f"{name}.exr", {"Y": where[v]})
+        write_exr(out / "residual" / f"{name}.exr", {
+            "R": res[v, ..., 0], "G": res[v, ..., 1], "B": res[v, ..., 2],
+            "srgb.R": rs[v, ..., 0], "srgb.G": rs[v, ..., 1], "srgb.B": rs[v, ..., 2]})
+        heatmap_png(out / "where" / f"{name}.png", where[v], ctx.buf.photo[v], scale)
+        heatmap_png(out / "residual" / f"{name}.png", np.abs(res[v]).mean(-1), ctx.buf.photo[v], scale)
+
+
+def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: DiagnoseConfig | None = None,
+             quiet: bool = False, buffers=None, layers=None) -> dict:
+    """Diagnose the gap between *dataset* (default: the run's captures) and the fitted *run*;
+    writes ``OUT/report.json``, ``OUT/report.html``, ``OUT/where/NNNN.exr`` and
+    ``OUT/residual/NNNN.exr`` (+ PNG heatmaps). Returns the report. *buffers* / *layers*:
+    the model renders (:func:`render_buffers`, :func:`render_layers`) when already made."""
+    from .buffers import render_buffers
+
+    cfg = cfg or DiagnoseConfig()
+    unknown = [e for e in cfg.effects if e not in LIBRARY]
+    if unknown:
+        raise InvRenderError(f"--effects: unknown {', '.join(unknown)}; choose from {', '.join(EFFECT_NAMES)}")
+    run, out = Path(run), Path(out)
+    if not (run / "material_config.json").exists():
+        raise InvRenderError(f"{run}: diagnosis needs the physical model (material and light); run "
+                             f"`invrender fit DATASET --out {run} --stage material` first")
+    t0 = time.perf_counter()
+    deadline = t0 + cfg.budget_minutes * 60.0
+    out.mkdir(parents=True, exist_ok=True)
+    buf = buffers if buffers is not None else render_buffers(run, dataset, quiet=quiet)
+    t_render = time.perf_counter() - t0
+    mc = json.loads((run / "material_config.json").read_text())
+    need_pt = any(LIBRARY[e].needs == "pathtraced" for e in cfg.effects)
+    t_pt = 0.0
+    if need_pt and layers is None:
+        from .pathtraced import render_layers
+
+        t1 = time.perf_counter()
+        layers = render_layers(run, dataset, list(range(buf.n_views)), cfg.pathtrace_spp, cfg.bounces, quiet=quiet)
+        t_pt = time.perf_counter() - t1
+    report = analyse(buf, out, cfg, layers=layers, shadow_fn=_shadow_fn(run, dataset),
+                     shadows_modelled=bool(mc.get("shadows", True)), quiet=quiet, deadline=deadline,
+                     info={"run": str(run), "dataset": str(dataset) if dataset is not None else None},
+                     timings={"render_model": t_render, "pathtrace": t_pt})
+    return report
+
+
+def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
+            shadows_modelled: bool = True, quiet: bool = False, deadline: float | None = None,
+            info: dict | None = None, timings: dict | None = None) -> dict:
+    """The diagnosis of rendered :class:`ModelBuffers` *buf* (no run or Mitsuba needed for
+    the effects that use neither the path-traced *layers* nor *shadow_fn*): writes the maps,
+    ``report.json`` and ``report.html`` into *out* and returns the report."""
+    from tqdm import tqdm
+
+    from .buffers import pixel_filtered
+    from .report import write_html
+
+    cfg = cfg or DiagnoseConfig()
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    deadline = deadline if deadline is not None else t0 + cfg.budget_minutes * 60.0
+    buf = pixel_filtered(buf, cfg.pixel_filter_sigma)
+    split = make_split(buf)
+    ctx = Context(buf, split, cfg.nominal_noise, cfg.nominal_shot, layers=layers, shadow_fn=shadow_fn,
+                  shadows_modelled=shadows_modelled)
+
+    # ---- where
+    err = abs_residual(buf.photo, ctx.base)
+    region_masks = regions(buf, split.domain)
+    where_rows = breakdown(err, split.domain, region_masks)
+    em = split.eval_mask()
+    thr = np.quantile(err[em], 1.0 - cfg.top_fraction) if em.any() else np.inf
+    gap_region = em & (err >= thr)
+    floor_abs = float(np.sqrt(2 / np.pi * floor_variance(ctx, ctx.base[em])).mean()) if em.any() else 0.0
+
+    # ---- which / how far
+    rows, extensions = [], {}
+    for name in tqdm(list(cfg.effects), desc="effects", disable=quiet, dynamic_ncols=True):
+        eff = LIBRARY[name]
+        if time.perf_counter() > deadline or (eff.needs == "pathtraced" and layers is None):
+            why = "budget" if time.perf_counter() > deadline else "no path-traced layers"
+            rows.append({"name": name, "skipped": why, "signature": None, "supported": False,
+                         "gap_closed": 0.0, "shrink": 0.0, "shrink_se": 0.0})
+            continue
+        t1 = time.perf_counter()
+        sig = eff.signature(ctx)
+        ext = eff.extend(ctx)
+        sc = score(ctx, ext.prediction, ext.noise, gap_region)
+        denom = sc["l1_before"] - floor_abs
+        gap_closed = float(sc["shrink"] / denom) if denom > 1e-9 else 0.0
+        rg = None
+        if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
+            rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
+        rows.append({"name": name, "signature": sig.score, "supported": bool(sig.supported), "signature_stats": sig.stats,
+                     **sc, "gap_closed": gap_closed, "region_gap_closed": rg, "params": ext.params,
+                     "seconds": time.perf_counter() - t1})
+        extensions[name] = ext
+    rows.sort(key=lambda r: -r["shrink"])
+    verdict = _verdict(rows, cfg)
+
+    # ---- where map: the verdict's predicted change where it changes the image, else the residual
+    ext = extensions.get(verdict["effect"])
+    if ext is not None and ext.prediction is not None:
+        where = np.abs(ext.prediction - ctx.base).mean(-1)
+        where_source = f"|model with {verdict['effect']} - model|"
+    else:
+        where = err
+        where_source = "|photo - model|"
+    where = np.where(split.domain, where, 0.0).astype(np.float32)
+    _write_maps(out, ctx, where, quiet)
+
+    per_view = [float(err[v][split.domain[v]].mean()) for v in range(buf.n_views)]
+    dom = split.domain
+    report = {
+        **(info or {"run": None, "dataset": None}), "git": _git_hash(),
+        "config": asdict(cfg),
+        "gap": {"psnr": _psnr_srgb(buf.photo, ctx.base, dom), "l1": float(err[dom].mean()), "per_view_l1": per_view,
+                "heldout_l1": float(err[em].mean()) if em.any() else None, "floor_l1": floor_abs,
+                "view_ids": buf.view_ids, "heldout_views": [buf.view_ids[v] for v in split.held]},
+        "where": {"regions": where_rows, "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
+                  "map_source": where_source, "residual_maps": "residual/"},
+        "effects": rows,
+        "verdict": verdict,
+        "timings": {**(timings or {}), "analysis": time.perf_counter() - t0,
+                    "total": sum((timings or {}).values()) + time.perf_counter() - t0},
+    }
+    report = json.loads(json.dumps(report, default=_jsonable))
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    (out / "report.json").write_text(json.dumps(report, indent=1))
+    write_html(out / "report.html", report, ctx, where)
+    return report
+
+
+def _jsonable(o):
+    if isinstance(o, (np.floating, np.integer)):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, (np.bool_,)):
+        return bool(o)
+    raise TypeError(type(o))
+
+
+def _shadow_fn(run: Path, dataset):
+    """Occlusion test against the run's SDF for the near-light extension."""
+    from ..geometry.trace import sphere_trace
+    from ..optim.material import run_views_and_geometry
+    from ..variant import jit
+
+    cfg, _, _, _, model = run_views_and_geometry(run, dataset)
+    ns = jit()
+
+    def occluded(o: np.ndarray, d: np.ndarray, dist: np.ndarray) -> np.ndarray:
+        import drjit as dr
+
+        with dr.suspend_grad():
+            tr = sphere_trace(model.sdf, ns.Array3f(o.T.astype(np.float32)), ns.Array3f(d.T.astype(np.float32)), cfg.trace)
+            hit = np.array(tr.hit, bool)
+            t = np.array(tr.t, np.float32)
+        return hit & (t < dist)
+
+    return occluded
+
+
+__all__ = ["DiagnoseConfig", "diagnose", "luminance"]

@@ -1,0 +1,689 @@
+"""The effect library: for each unmodelled effect, (a) a signature statistic computed from
+the residual and (b) a model extension with its own fitted parameters.
+
+Every extension predicts the whole image of every view; parameters shared by all views are
+fitted on the training views, per-view parameters on each view's fit pixels (see
+:class:`invrender.diagnose.where.Split`). Extensions act on the model's *object layer*
+``O = coverage x radiance``; the image is ``O + (1 - coverage) x background``. Each also
+refits a per-channel gain of the object layer (the brief light/material refit: the
+albedo-light scale is the part of the material a new effect shifts first).
+
+Signatures are dimensionless where possible (correlations, fractions of explained
+residual) and each has a threshold above which the effect is *supported*; the thresholds
+are module constants with their reasoning beside them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Callable
+
+import numpy as np
+
+from .buffers import ModelBuffers
+from .where import NoiseModel, Split, fit_noise, image_radius, luminance, quantisation_variance
+
+EFFECT_NAMES = ["interreflection", "shadowing", "exposure", "white_balance", "tone_curve", "vignetting",
+                "defocus", "noise", "subsurface", "anisotropy", "near_light", "pose_error"]
+
+CORRELATION_SUPPORT = 0.15
+"""A residual-vs-predicted-change correlation above this supports an effect: with >= 10^4
+pixels, chance correlations are below 0.02, so 0.15 means the predicted pattern is really
+in the residual (and not only a coincidence of a few pixels)."""
+
+
+@dataclass
+class Context:
+    buf: ModelBuffers
+    split: Split
+    nominal_noise: float
+    """Relative noise (std / signal) a nominal capture may have (part of the floor)."""
+    nominal_shot: float
+    """Shot-like noise variance per unit radiance a nominal capture may have (part of the floor)."""
+    layers: object = None
+    """:class:`invrender.diagnose.pathtraced.PathTracedLayers` for all views, or None."""
+    shadow_fn: Callable | None = None
+    """``(p_norm [N, 3], dir [N, 3], dist [N]) -> bool [N]`` occluded; None: no shadow rays."""
+    shadows_modelled: bool = True
+    cache: dict = field(default_factory=dict)
+
+    @property
+    def cov(self):
+        return self.buf.coverage[..., None]
+
+    @property
+    def obj(self) -> np.ndarray:
+        """``[V, H, W, 3]`` the base object layer ``coverage x radiance``."""
+        if "obj" not in self.cache:
+            self.cache["obj"] = self.cov * self.buf.radiance
+        return self.cache["obj"]
+
+    def image(self, obj: np.ndarray, coverage: np.ndarray | None = None) -> np.ndarray:
+        cov = self.cov if coverage is None else coverage[..., None]
+        return obj + (1.0 - cov) * self.buf.background
+
+    @property
+    def base(self) -> np.ndarray:
+        if "base" not in self.cache:
+            self.cache["base"] = self.image(self.obj)
+        return self.cache["base"]
+
+    @property
+    def residual(self) -> np.ndarray:
+        """``[V, H, W, 3]`` photo - base (linear)."""
+        if "residual" not in self.cache:
+            self.cache["residual"] = self.buf.photo - self.base
+        return self.cache["residual"]
+
+    @property
+    def target_obj(self) -> np.ndarray:
+        """What the object layer should be: photo - (1 - coverage) x background."""
+        return self.buf.photo - (1.0 - self.cov) * self.buf.background
+
+
+@dataclass
+class Signature:
+    score: float
+    supported: bool
+    stats: dict = field(default_factory=dict)
+
+
+@dataclass
+class Extension:
+    prediction: np.ndarray | None
+    """``[V, H, W, 3]`` the model's image with the effect; None for ``noise`` (mean unchanged)."""
+    params: dict
+    noise: NoiseModel | None = None
+
+
+# ---------------------------------------------------------------- helpers
+
+def channel_gain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """Per-channel least-squares gain of y ~ g x over ``[N, 3]`` samples."""
+    return (x * y).sum(0) / np.maximum((x * x).sum(0), 1e-12)
+
+
+def refit_gain(ctx: Context, obj: np.ndarray, coverage=None) -> tuple[np.ndarray, np.ndarray]:
+    """Per-channel gain of an object layer on the training views -> (scaled obj, gain)."""
+    tm = ctx.split.train_mask()
+    cov = ctx.cov if coverage is None else coverage[..., None]
+    target = ctx.buf.photo - (1.0 - cov) * ctx.buf.background
+    g = channel_gain(obj[tm], target[tm])
+    return obj * g, g
+
+
+def corr(a: np.ndarray, b: np.ndarray) -> float:
+    a = a - a.mean()
+    b = b - b.mean()
+    den = np.sqrt((a * a).sum() * (b * b).sum())
+    return float((a * b).sum() / den) if den > 0 else 0.0
+
+
+def l2(ctx: Context, pred: np.ndarray, mask: np.ndarray) -> float:
+    return float(((ctx.buf.photo - pred)[mask] ** 2).mean())
+
+
+def _per_view_gains(ctx: Context, per_channel: bool) -> np.ndarray:
+    """``[V, 3]`` least-squares gains of each view's object layer (fit pixels)."""
+    t = ctx.target_obj
+    gains = np.ones((ctx.buf.n_views, 3))
+    for v in range(ctx.buf.n_views):
+        m = ctx.split.fit_pixels(v) & (ctx.buf.coverage[v] > 0)
+        x, y = ctx.obj[v][m], t[v][m]
+        if len(x) < 10:
+            continue
+        if per_channel:
+            gains[v] = channel_gain(x, y)
+        else:
+            gains[v] = float((x * y).sum() / max((x * x).sum(), 1e-12))
+    return gains
+
+
+def _interior(ctx: Context) -> np.ndarray:
+    from scipy import ndimage
+
+    return np.stack([ndimage.binary_erosion(m, iterations=2) for m in ctx.buf.hit]) & (ctx.buf.coverage >= 1.0)
+
+
+# ---------------------------------------------------------------- effects
+
+class Effect:
+    name: str = ""
+    needs: str = ""
+    """``pathtraced`` when the extension needs the Mitsuba layers."""
+    nests: str | None = None
+    """A simpler effect this one contains (white balance contains exposure)."""
+
+    def signature(self, ctx: Context) -> Signature:
+        raise NotImplementedError
+
+    def extend(self, ctx: Context) -> Extension:
+        raise NotImplementedError
+
+
+class Exposure(Effect):
+    name = "exposure"
+    GAIN_STD_STOPS = 0.05
+    """Per-view gains spreading more than 0.05 stops (3.5 %): beyond what a fitted model's
+    view-dependent error gives (measured on clean captures, docs/benchmarks.md)."""
+
+    def signature(self, ctx):
+        g = _per_view_gains(ctx, per_channel=False)[:, 0]
+        stops = np.log2(np.maximum(g, 1e-6))
+        s = float(np.std(stops))
+        return Signature(s, s > self.GAIN_STD_STOPS, {"per_view_stops_std": s, "per_view_stops": stops.round(4).tolist()})
+
+    def extend(self, ctx):
+        g = _per_view_gains(ctx, per_channel=False)
+        return Extension(ctx.image(ctx.obj * g[:, None, None, :1]), {"gain": g[:, 0].round(5).tolist()})
+
+
+class WhiteBalance(Effect):
+    name = "white_balance"
+    nests = "exposure"
+    CHROMA_STD = 0.03
+    """Per-view log chromaticity (log gain of a channel minus the mean log gain) varying by
+    more than 3 % between views."""
+
+    def signature(self, ctx):
+        g = np.log(np.maximum(_per_view_gains(ctx, per_channel=True), 1e-6))
+        chroma = g - g.mean(1, keepdims=True)
+        s = float(np.std(chroma - chroma.mean(0), axis=0).mean())
+        return Signature(s, s > self.CHROMA_STD, {"per_view_chroma_std": s})
+
+    def extend(self, ctx):
+        g = _per_view_gains(ctx, per_channel=True)
+        return Extension(ctx.image(ctx.obj * g[:, None, None, :]), {"rgb_gain": g.round(5).tolist()})
+
+
+class ToneCurve(Effect):
+    name = "tone_curve"
+    KNOTS = 8
+    NONLINEAR_GAIN = 0.05
+    """A monotone curve must explain 5 % more of the training residual than a plain gain."""
+
+    def _fit(self, ctx):
+        """Monotone piecewise-linear response in log radiance, log y = a + sum_j s_j seg_j(log x)
+        with segment slopes s_j >= 0 (non-negative least squares); knots at quantiles of the
+        training radiance, the end segments extended linearly."""
+        from scipy.optimize import nnls
+
+        if "tone" in ctx.cache:
+            return ctx.cache["tone"]
+        m = ctx.split.train_mask() & _interior(ctx)
+        lx = np.log(np.maximum(ctx.buf.radiance[m], 1e-4)).reshape(-1)
+        ly = np.log(np.maximum(ctx.buf.photo[m], 1e-4)).reshape(-1)
+        knots = np.quantile(lx, np.linspace(0, 1, self.KNOTS + 1))
+
+        def basis(l):
+            cols = [np.minimum(l, knots[1]) - knots[0]]
+            cols += [np.clip(l - knots[j], 0.0, knots[j + 1] - knots[j]) for j in range(1, self.KNOTS - 1)]
+            cols += [np.maximum(l - knots[self.KNOTS - 1], 0.0)]
+            return np.stack(cols, -1)
+
+        sub = np.random.default_rng(0).choice(len(lx), min(len(lx), 60000), replace=False)
+        Bm = basis(lx[sub])
+        A = np.concatenate([np.ones((len(sub), 1)), -np.ones((len(sub), 1)), Bm], 1)
+        coef, _ = nnls(A, ly[sub], maxiter=5000)
+        a, slopes = coef[0] - coef[1], coef[2:]
+
+        def curve(v):
+            return np.exp(a + basis(np.log(np.maximum(v, 1e-4))) @ slopes)
+
+        ctx.cache["tone"] = (curve, knots, slopes, a)
+        return ctx.cache["tone"]
+
+    def signature(self, ctx):
+        curve, *_ = self._fit(ctx)
+        m = ctx.split.train_mask() & _interior(ctx)
+        x, y = ctx.buf.radiance[m], ctx.buf.photo[m]
+        g = float((x * y).sum() / max((x * x).sum(), 1e-12))
+        e_gain = ((y - g * x) ** 2).mean()
+        e_curve = ((y - curve(x)) ** 2).mean()
+        s = float(1.0 - e_curve / max(e_gain, 1e-12))
+        return Signature(s, s > self.NONLINEAR_GAIN, {"explained_beyond_gain": s})
+
+    def extend(self, ctx):
+        curve, knots, w, a = self._fit(ctx)
+        rad = curve(ctx.buf.radiance)
+        return Extension(ctx.image(ctx.cov * rad), {"log_knots": knots.round(4).tolist(),
+                                                    "log_slopes": w.round(4).tolist(), "log_offset": float(a),
+                                                    "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0"})
+
+
+class Vignetting(Effect):
+    name = "vignetting"
+    FALLOFF = 0.03
+    """The fitted radial gain must fall by more than 3 % across the object's radial range."""
+
+    def _fit(self, ctx):
+        if "vig" in ctx.cache:
+            return ctx.cache["vig"]
+        h, w = ctx.buf.photo.shape[1:3]
+        r2 = np.broadcast_to(image_radius(h, w) ** 2, ctx.buf.coverage.shape)
+        m = ctx.split.train_mask() & (ctx.buf.coverage > 0)
+        x = ctx.obj[m]
+        y = ctx.target_obj[m]
+        rr = r2[m][:, None]
+        # y = x (g_c + a r^2 + b r^4): linear in (g_c, a, b)
+        cols = [np.where(np.arange(3)[None, :] == c, x, 0.0).reshape(-1) for c in range(3)]
+        cols += [(x * rr).reshape(-1), (x * rr * rr).reshape(-1)]
+        A = np.stack(cols, -1)
+        coef, *_ = np.linalg.lstsq(A, y.reshape(-1), rcond=None)
+        g, a, b = coef[:3], coef[3] / coef[:3].mean(), coef[4] / coef[:3].mean()
+        rmax = float(np.sqrt(r2[m].max())) if m.any() else 1.0
+        ctx.cache["vig"] = (g, a, b, r2, rmax)
+        return ctx.cache["vig"]
+
+    def signature(self, ctx):
+        g, a, b, r2, rmax = self._fit(ctx)
+        fall = float(abs(a * rmax**2 + b * rmax**4))
+        return Signature(fall, fall > self.FALLOFF, {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall})
+
+    def extend(self, ctx):
+        g, a, b, r2, _ = self._fit(ctx)
+        gain = (1.0 + a * r2 + b * r2 * r2)[..., None] * g
+        return Extension(ctx.image(ctx.obj * gain), {"rgb_gain": g.round(5).tolist(), "a_r2": float(a), "b_r4": float(b),
+                                                     "model": "(1 + a r^2 + b r^4), r = 1 at the corners"})
+
+
+class Noise(Effect):
+    name = "noise"
+    RATIO = 1.15
+    """Noise std 15 % above the nominal capture's at the median intensity."""
+
+    def signature(self, ctx):
+        nm = measured_noise(ctx)
+        x = float(np.median(ctx.base[ctx.buf.hit]))
+        nominal = nominal_variance(ctx, np.array([x]))[0]
+        ratio = float(np.sqrt(nm.variance(np.array([x]))[0] / max(nominal, 1e-12)))
+        return Signature(ratio, ratio > self.RATIO and nm.shot > 0,
+                         {"std_ratio_to_nominal": ratio, "read_variance": nm.read, "shot_variance_per_unit": nm.shot,
+                          "median_intensity": x})
+
+    def extend(self, ctx):
+        nm = measured_noise(ctx)
+        return Extension(None, {"read_variance": nm.read, "shot_variance_per_unit": nm.shot,
+                                "model": "var = read + shot x"}, noise=nm)
+
+
+def measured_noise(ctx: Context) -> NoiseModel:
+    """The noise of the training residual at the pixel scale (see :func:`fit_noise`)."""
+    if "noise" not in ctx.cache:
+        ctx.cache["noise"] = fit_noise(ctx.residual, ctx.base, ctx.split.train_mask() & ctx.buf.hit)
+    return ctx.cache["noise"]
+
+
+def nominal_variance(ctx: Context, x: np.ndarray) -> np.ndarray:
+    """Noise variance a nominal capture may have at linear radiance x: shot-like
+    ``nominal_shot x`` plus relative ``(nominal_noise x)^2``."""
+    x = np.maximum(x, 0.0)
+    return ctx.nominal_shot * x + (ctx.nominal_noise * x) ** 2
+
+
+def floor_variance(ctx: Context, x: np.ndarray) -> np.ndarray:
+    """The floor's noise variance at x: the measured noise, capped at the nominal capture's
+    (noise beyond that is the ``noise`` effect), plus 8-bit quantisation for LDR photos."""
+    var = np.minimum(measured_noise(ctx).variance(x), nominal_variance(ctx, x))
+    if not ctx.buf.hdr:
+        var = var + quantisation_variance(x)
+    return var
+
+
+class PoseError(Effect):
+    name = "pose_error"
+    SHIFT_PX = 0.35
+    """Median per-view image motion above 0.35 px."""
+
+    def _fit(self, ctx):
+        """Per view, an affine warp (about the image centre) of the object layer and its
+        coverage, least squares on the view's fit pixels: for small camera rotations the
+        image moves by a near-affine map (a homography), so this is camera refinement with
+        the geometry held fixed."""
+        from scipy import ndimage
+        from scipy.optimize import least_squares
+
+        if "pose" in ctx.cache:
+            return ctx.cache["pose"]
+        buf = ctx.buf
+        n_v, h, w = buf.coverage.shape
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        cy, cx = (h - 1) / 2, (w - 1) / 2
+        sc = max(h, w) / 2
+        obj_w = np.empty_like(ctx.obj)
+        cov_w = np.empty_like(buf.coverage)
+        params, shifts = [], []
+
+        def warp(v, p):
+            a = p[2:].reshape(2, 2) / sc + np.eye(2)
+            X, Y = xx - cx, yy - cy
+            sx = a[0, 0] * X + a[0, 1] * Y + cx + p[0]
+            sy = a[1, 0] * X + a[1, 1] * Y + cy + p[1]
+            coords = np.stack([sy, sx])
+            o = np.stack([ndimage.map_coordinates(ctx.obj[v, ..., c], coords, order=1, mode="nearest") for c in range(3)], -1)
+            c = ndimage.map_coordinates(buf.coverage[v], coords, order=1, mode="nearest")
+            return o, c, np.hypot(sx - xx, sy - yy)
+
+        for v in range(n_v):
+            m = ctx.split.fit_pixels(v)
+
+            def resid(p):
+                o, c, _ = warp(v, p)
+                img = o + (1.0 - c)[..., None] * buf.background[v]
+                return (img - buf.photo[v])[m].reshape(-1)
+
+            sol = least_squares(resid, np.zeros(6), diff_step=1e-3, max_nfev=60, x_scale=np.ones(6))
+            o, c, disp = warp(v, sol.x)
+            obj_w[v], cov_w[v] = o, c
+            params.append(sol.x.round(4).tolist())
+            shifts.append(float(np.median(disp[buf.coverage[v] > 0])) if (buf.coverage[v] > 0).any() else 0.0)
+        ctx.cache["pose"] = (obj_w, cov_w, params, np.array(shifts))
+        return ctx.cache["pose"]
+
+    def signature(self, ctx):
+        _, _, _, shifts = self._fit(ctx)
+        s = float(np.median(shifts))
+        return Signature(s, s > self.SHIFT_PX, {"median_shift_px": s, "per_view_shift_px": shifts.round(3).tolist()})
+
+    def extend(self, ctx):
+        obj_w, cov_w, params, shifts = self._fit(ctx)
+        return Extension(ctx.image(obj_w, cov_w), {"affine_px": params, "per_view_shift_px": shifts.round(3).tolist()})
+
+
+def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
+    from scipy import ndimage
+
+    if sigma <= 0:
+        return img
+    s = (0, sigma, sigma) + ((0,) if img.ndim == 4 else ())
+    return ndimage.gaussian_filter(img, s, mode="nearest")
+
+
+class Defocus(Effect):
+    name = "defocus"
+    SIGMAS = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0)
+
+    def _stack(self, ctx):
+        if "blur_stack" not in ctx.cache:
+            ctx.cache["blur_stack"] = [(_blur(ctx.obj, s), _blur(ctx.buf.coverage, s)) for s in self.SIGMAS]
+        return ctx.cache["blur_stack"]
+
+    def _fit(self, ctx):
+        """Thin-lens blur: sigma(x) = s0 + s1 |1 - z_f / z| (circle of confusion of a lens
+        focused at z_f, the view's median object depth), applied to the object layer and its
+        coverage (a blurred foreground over the background), by interpolation in a stack of
+        Gaussian blurs; (s0, s1) by grid search on the training views."""
+        if "defocus" in ctx.cache:
+            return ctx.cache["defocus"]
+        stack = self._stack(ctx)
+        buf = ctx.buf
+        zf = np.array([np.median(buf.depth[v][buf.hit[v]]) if buf.hit[v].any() else 1.0 for v in range(buf.n_views)])
+        coc = np.abs(1.0 - zf[:, None, None] / np.maximum(buf.depth, 1e-3))
+        sig = np.array(self.SIGMAS)
+        tm = ctx.split.train_mask()
+
+        def predict(s0, s1):
+            smap = np.clip(s0 + s1 * coc, 0, sig[-1])
+            i = np.clip(np.searchsorted(sig, smap) - 1, 0, len(sig) - 2)
+            t = (smap - sig[i]) / (sig[i + 1] - sig[i])
+            obj = np.zeros_like(ctx.obj)
+            cov = np.zeros_like(buf.coverage)
+            for k in range(len(sig) - 1):
+                sel = i == k
+                if not sel.any():
+                    continue
+                wk = np.where(sel, 1.0 - t, 0.0)
+                wk1 = np.where(sel, t, 0.0)
+                obj += wk[..., None] * stack[k][0] + wk1[..., None] * stack[k + 1][0]
+                cov += wk * stack[k][1] + wk1 * stack[k + 1][1]
+            return obj, cov
+
+        best = None
+        for s0 in (0.0, 0.5, 1.0, 1.5, 2.0, 3.0):
+            for s1 in (0.0, 4.0, 8.0, 16.0):
+                obj, cov = predict(s0, s1)
+                e = l2(ctx, ctx.image(obj, cov), tm)
+                if best is None or e < best[0]:
+                    best = (e, s0, s1, obj, cov)
+        ctx.cache["defocus"] = best
+        return best
+
+    def signature(self, ctx):
+        # the residual against what a 1-px blur changes, in the silhouette band and within 4 px of it
+        from .where import silhouette_distance
+
+        ob, cb = self._stack(ctx)[2]
+        change = luminance(ctx.image(ob, cb) - ctx.base)
+        band = ctx.split.train_mask() & (silhouette_distance(ctx.buf.mask) <= 3.0)
+        c = corr(luminance(ctx.residual)[band], change[band]) if band.any() else 0.0
+        return Signature(c, c > CORRELATION_SUPPORT, {"silhouette_correlation_with_blur": c})
+
+    def extend(self, ctx):
+        e, s0, s1, obj, cov = self._fit(ctx)
+        obj, g = refit_gain(ctx, obj, cov)
+        return Extension(ctx.image(obj, cov), {"sigma0_px": s0, "sigma_coc_px": s1, "rgb_gain": g.round(4).tolist(),
+                                               "model": "sigma = sigma0 + sigma_coc |1 - z_focus / z|"})
+
+
+class Subsurface(Effect):
+    name = "subsurface"
+    SIGMAS = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)
+
+    def _smooth(self, ctx, sigma):
+        """Normalised convolution of the radiance within the object: light diffusing under
+        the surface, not across the silhouette."""
+        key = f"sss{sigma}"
+        if key not in ctx.cache:
+            hit = ctx.buf.hit.astype(np.float32)
+            num = _blur(ctx.buf.radiance * hit[..., None], sigma)
+            den = _blur(hit, sigma)[..., None]
+            inside = (ctx.buf.hit[..., None]) & (den > 1e-3)
+            ctx.cache[key] = np.where(inside, num / np.maximum(den, 1e-3), ctx.buf.radiance)
+        return ctx.cache[key]
+
+    def signature(self, ctx):
+        m = ctx.split.train_mask() & _interior(ctx)
+        change = luminance(self._smooth(ctx, 2.0) - ctx.buf.radiance)
+        c = corr(luminance(ctx.residual)[m], change[m]) if m.any() else 0.0
+        return Signature(c, c > CORRELATION_SUPPORT, {"interior_correlation_with_diffusion": c})
+
+    def extend(self, ctx):
+        """Diffusion approximation in screen space: radiance = (1 - w) R + w (G_sigma * R)
+        inside the object, (sigma, w) fitted on the training views."""
+        tm = ctx.split.train_mask() & (ctx.buf.coverage > 0)
+        best = None
+        for s in self.SIGMAS:
+            d = ctx.cov * (self._smooth(ctx, s) - ctx.buf.radiance)
+            r = ctx.target_obj - ctx.obj
+            w = float(np.clip((d[tm] * r[tm]).sum() / max((d[tm] ** 2).sum(), 1e-12), 0.0, 1.0))
+            e = float(((r - w * d)[tm] ** 2).mean())
+            if best is None or e < best[0]:
+                best = (e, s, w, ctx.obj + w * d)
+        _, s, w, obj = best
+        obj, g = refit_gain(ctx, obj)
+        return Extension(ctx.image(obj), {"sigma_px": s, "weight": w, "rgb_gain": g.round(4).tolist()})
+
+
+class Interreflection(Effect):
+    name = "interreflection"
+    needs = "pathtraced"
+
+    def signature(self, ctx):
+        m = ctx.split.train_mask() & _interior(ctx)
+        ind = luminance(ctx.layers.full - ctx.layers.direct)
+        c = corr(luminance(ctx.residual)[m], ind[m]) if m.any() else 0.0
+        cav = (1.0 - ctx.buf.ambient_occlusion) * luminance(ctx.buf.albedo)
+        c_cav = corr(luminance(ctx.residual)[m], cav[m]) if m.any() else 0.0
+        return Signature(c, c > CORRELATION_SUPPORT, {"correlation_with_indirect": c,
+                                                      "correlation_with_cavity_x_albedo": c_cav})
+
+    def extend(self, ctx):
+        """Object layer + alpha x (path traced with more bounces - direct), alpha >= 0 and a
+        gain per channel, least squares on the training views."""
+        ind = ctx.layers.full - ctx.layers.direct
+        tm = ctx.split.train_mask() & (ctx.buf.coverage > 0)
+        t = ctx.target_obj
+        coef = np.zeros((3, 2))
+        for c in range(3):
+            A = np.stack([ctx.obj[..., c][tm], ind[..., c][tm]], -1)
+            sol, *_ = np.linalg.lstsq(A, t[..., c][tm], rcond=None)
+            if sol[1] < 0:
+                sol = np.array([channel_gain(A[:, :1], t[..., c][tm][:, None])[0], 0.0])
+            coef[c] = sol
+        obj = ctx.obj * coef[:, 0] + ind * coef[:, 1]
+        return Extension(ctx.image(obj), {"rgb_gain": coef[:, 0].round(4).tolist(),
+                                          "indirect_weight": coef[:, 1].round(4).tolist(),
+                                          "bounces": "see pathtraced layers"})
+
+
+class Anisotropy(Effect):
+    name = "anisotropy"
+    needs = "pathtraced"
+
+    def signature(self, ctx):
+        m = ctx.split.train_mask() & _interior(ctx)
+        res = luminance(ctx.residual)[m]
+        cs = [corr(res, luminance(ctx.layers.anisotropic[i] - ctx.layers.direct)[m]) if m.any() else 0.0
+              for i in range(3)]
+        c = float(max(cs))
+        return Signature(c, c > CORRELATION_SUPPORT, {"correlation_per_axis": [round(x, 4) for x in cs]})
+
+    def extend(self, ctx):
+        """Object layer + beta x (anisotropic - isotropic direct light), per principal axis of
+        the tangent field; the axis and beta >= 0 by least squares on the training views."""
+        tm = ctx.split.train_mask() & (ctx.buf.coverage > 0)
+        r = ctx.target_obj - ctx.obj
+        best = None
+        for i in range(3):
+            d = ctx.layers.anisotropic[i] - ctx.layers.direct
+            beta = float(max(0.0, (d[tm] * r[tm]).sum() / max((d[tm] ** 2).sum(), 1e-12)))
+            e = float(((r - beta * d)[tm] ** 2).mean())
+            if best is None or e < best[0]:
+                best = (e, i, beta, ctx.obj + beta * d)
+        _, i, beta, obj = best
+        obj, g = refit_gain(ctx, obj)
+        return Extension(ctx.image(obj), {"axis_world": ctx.layers.axes[i].round(4).tolist(), "weight": beta,
+                                          "rgb_gain": g.round(4).tolist()})
+
+
+class Shadowing(Effect):
+    name = "shadowing"
+
+    def signature(self, ctx):
+        m = ctx.split.train_mask() & _interior(ctx)
+        if ctx.shadows_modelled:
+            change = luminance(ctx.buf.radiance_unshadowed - ctx.buf.radiance)
+        else:
+            change = luminance(ctx.buf.radiance - ctx.buf.radiance_unshadowed)
+        c = corr(luminance(ctx.residual)[m], change[m]) if m.any() else 0.0
+        supported = (not ctx.shadows_modelled) and c > CORRELATION_SUPPORT
+        return Signature(c, supported, {"already_modelled": ctx.shadows_modelled,
+                                        "correlation_with_shadow_change": c})
+
+    def extend(self, ctx):
+        """The base model already traces shadow rays when ``shadows_modelled``; otherwise the
+        extension is the shadowed radiance (visibility traced against the SDF)."""
+        if ctx.shadows_modelled:
+            return Extension(ctx.base, {"already_modelled": True})
+        obj, g = refit_gain(ctx, ctx.cov * ctx.buf.radiance)
+        return Extension(ctx.image(obj), {"rgb_gain": g.round(4).tolist()})
+
+
+class NearLight(Effect):
+    name = "near_light"
+    EXPLAINED = 0.05
+    """The fitted point light must explain 5 % of the training residual's energy."""
+
+    def _shading(self, ctx, pos, m, shadows=False):
+        """``[N, 3]`` radiance from a unit-intensity point light at *pos* (normalised
+        coordinates) at the pixels *m*: the fitted BRDF, inverse-square falloff."""
+        import drjit as dr
+
+        from ..appearance.brdf import BRDFParams, eval_cos
+        from ..variant import jit
+
+        ns = jit()
+        b = ctx.buf
+        x = b.p_norm[m]
+        to_l = pos[None, :] - x
+        d2 = (to_l**2).sum(-1)
+        wo = to_l / np.sqrt(d2)[:, None]
+
+        def a3(a):
+            return ns.Array3f(np.ascontiguousarray(a.T, np.float32))
+
+        p = BRDFParams(base_color=a3(b.albedo[m]), roughness=ns.Float(b.roughness[m].astype(np.float32)),
+                       metallic=ns.Float(b.metallic[m].astype(np.float32)))
+        with dr.suspend_grad():
+            f = np.array(eval_cos(p, a3(b.normal[m]), a3(-b.view_dir[m]), a3(wo)), np.float32).T
+        out = f / d2[:, None]
+        if shadows and ctx.shadow_fn is not None:
+            occluded = ctx.shadow_fn(x + 0.01 * b.normal[m], wo, np.sqrt(d2))
+            out = out * (~occluded)[:, None]
+        return out
+
+    def _fit(self, ctx):
+        from scipy.optimize import minimize
+
+        from ..light.sg import fibonacci_sphere
+
+        if "near" in ctx.cache:
+            return ctx.cache["near"]
+        b = ctx.buf
+        tm = ctx.split.train_mask() & b.hit
+        idx = np.flatnonzero(tm.reshape(-1))
+        sub = np.random.default_rng(0).choice(idx, min(len(idx), 30000), replace=False)
+        ms = np.zeros(tm.size, bool)
+        ms[sub] = True
+        ms = ms.reshape(tm.shape)
+        obj, t = ctx.obj[ms], ctx.target_obj[ms]
+        cov = b.coverage[ms][:, None]
+
+        def solve(pos, shadows=False):
+            s = cov * self._shading(ctx, pos, ms, shadows)
+            coef = np.zeros((3, 2))
+            err = 0.0
+            for c in range(3):
+                A = np.stack([obj[:, c], s[:, c]], -1)
+                sol, *_ = np.linalg.lstsq(A, t[:, c], rcond=None)
+                if sol[1] < 0:
+                    sol = np.array([channel_gain(obj[:, c:c + 1], t[:, c:c + 1])[0], 0.0])
+                coef[c] = sol
+                err += float(((A @ sol - t[:, c]) ** 2).mean())
+            return err, coef
+
+        cands = [r * d for r in (1.3, 1.8, 2.6, 4.0) for d in fibonacci_sphere(48)]
+        scored = sorted(((solve(c)[0], i) for i, c in enumerate(cands)))
+        best = None
+        for _, i in scored[:3]:
+            res = minimize(lambda p: solve(p)[0], cands[i], method="Nelder-Mead",
+                           options={"maxfev": 60, "xatol": 1e-3, "fatol": 1e-9})
+            if best is None or res.fun < best[0]:
+                best = (res.fun, res.x)
+        pos = best[1]
+        e_light, coef = solve(pos, shadows=True)
+        e_gain = sum(float(((channel_gain(obj[:, c:c + 1], t[:, c:c + 1])[0] * obj[:, c] - t[:, c]) ** 2).mean())
+                     for c in range(3))
+        ctx.cache["near"] = (pos, coef, 1.0 - e_light / max(e_gain, 1e-12))
+        return ctx.cache["near"]
+
+    def signature(self, ctx):
+        pos, coef, explained = self._fit(ctx)
+        return Signature(float(explained), explained > self.EXPLAINED,
+                         {"explained_beyond_gain": float(explained), "distance_from_centre": float(np.linalg.norm(pos))})
+
+    def extend(self, ctx):
+        pos, coef, _ = self._fit(ctx)
+        b = ctx.buf
+        s = np.zeros_like(ctx.obj)
+        s[b.hit] = self._shading(ctx, pos, b.hit, shadows=True)
+        obj = ctx.obj * coef[:, 0] + ctx.cov * s * coef[:, 1]
+        return Extension(ctx.image(obj), {"position_norm": pos.round(4).tolist(),
+                                          "intensity_rgb": coef[:, 1].round(5).tolist(),
+                                          "rgb_gain": coef[:, 0].round(4).tolist()})
+
+
+LIBRARY: dict[str, Effect] = {e.name: e for e in [
+    Interreflection(), Shadowing(), Exposure(), WhiteBalance(), ToneCurve(), Vignetting(), Defocus(), Noise(),
+    Subsurface(), Anisotropy(), NearLight(), PoseError()]}
+assert list(LIBRARY) == EFFECT_NAMES

@@ -1,0 +1,117 @@
+"""The diagnosis as pictures: heatmap PNGs over the photos and a self-contained HTML report
+(images inline as base64 PNG, no external files or scripts)."""
+
+from __future__ import annotations
+
+import base64
+import html
+import io
+from pathlib import Path
+
+import numpy as np
+
+_INFERNO = np.array([[0, 0, 4], [40, 11, 84], [101, 21, 110], [159, 42, 99], [212, 72, 66],
+                     [245, 125, 21], [250, 193, 39], [252, 255, 164]], np.float32) / 255.0
+"""Eight samples of matplotlib's 'inferno' colour map (perceptually uniform), interpolated."""
+
+
+def colormap(t: np.ndarray) -> np.ndarray:
+    t = np.clip(t, 0.0, 1.0) * (len(_INFERNO) - 1)
+    i = np.minimum(t.astype(int), len(_INFERNO) - 2)
+    f = (t - i)[..., None]
+    return _INFERNO[i] * (1 - f) + _INFERNO[i + 1] * f
+
+
+def heatmap_rgb(values: np.ndarray, photo_linear: np.ndarray, scale: float) -> np.ndarray:
+    """sRGB ``[H, W, 3]`` in [0, 1]: *values* / *scale* in 'inferno', blended over the grey photo."""
+    from ..data.image_io import linear_to_srgb
+
+    grey = linear_to_srgb(np.clip(photo_linear, 0, 1)).mean(-1, keepdims=True)
+    t = np.clip(values / max(scale, 1e-12), 0, 1)[..., None]
+    alpha = np.clip(t * 1.5, 0, 1) * 0.85
+    return (1 - alpha) * grey * 0.8 + alpha * colormap(t[..., 0])
+
+
+def heatmap_png(path: Path, values: np.ndarray, photo_linear: np.ndarray, scale: float) -> None:
+    from ..data.image_io import write_png
+
+    write_png(path, encoded=heatmap_rgb(values, photo_linear, scale))
+
+
+def _png_b64(encoded: np.ndarray) -> str:
+    import imageio.v3 as iio
+
+    buf = io.BytesIO()
+    iio.imwrite(buf, (np.clip(encoded, 0, 1) * 255 + 0.5).astype(np.uint8), extension=".png")
+    return base64.b64encode(buf.getvalue()).decode("ascii")
+
+
+def _img(encoded: np.ndarray, title: str) -> str:
+    return (f'<figure><img src="data:image/png;base64,{_png_b64(encoded)}" width="{2 * encoded.shape[1]}">'
+            f"<figcaption>{html.escape(title)}</figcaption></figure>")
+
+
+def _fmt(x, nd=4) -> str:
+    if x is None:
+        return "–"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, (int, np.integer)):
+        return str(x)
+    if isinstance(x, float):
+        return f"{x:.{nd}g}"
+    return html.escape(str(x))
+
+
+def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
+    from ..data.image_io import linear_to_srgb
+
+    buf = ctx.buf
+    gap, verdict = report["gap"], report["verdict"]
+    parts = ["<!doctype html><html><head><meta charset='utf-8'><title>invrender diagnosis</title><style>",
+             "body{font-family:sans-serif;margin:2em;max-width:1200px}table{border-collapse:collapse;margin:1em 0}"
+             "td,th{border:1px solid #ccc;padding:3px 8px;text-align:right}th{background:#eee}td:first-child{text-align:left}"
+             "figure{display:inline-block;margin:4px}figcaption{font-size:80%;text-align:center}"
+             ".bar{background:#d6604d;height:10px;display:inline-block}.bar2{background:#999;height:10px;display:inline-block}"
+             "</style></head><body>",
+             "<h1>Sim-to-real gap diagnosis</h1>",
+             f"<p>run <code>{html.escape(str(report.get('run')))}</code>, captures <code>{html.escape(str(report.get('dataset')))}</code>"
+             f", git {html.escape(report.get('git', '')[:10])}</p>",
+             f"<h2>Verdict: {html.escape(verdict['effect'])}</h2>",
+             f"<p>gap closed on held-out pixels {_fmt(verdict['gap_closed'], 3)}, confidence {_fmt(verdict['confidence'], 3)}."
+             f" Gap: PSNR {gap['psnr']:.2f} dB, L1 {gap['l1']:.5f} (noise floor {gap['floor_l1']:.5f}).</p>",
+             "<h2>Where</h2><p>Share of the residual against share of the pixels (red: residual, grey: area), "
+             "ranked by concentration.</p><table><tr><th>region</th><th>residual share</th><th>area share</th>"
+             "<th>concentration</th><th></th></tr>"]
+    for r in report["where"]["regions"]:
+        parts.append(f"<tr><td>{html.escape(r['name'])}</td><td>{r['residual_share']:.3f}</td><td>{r['area_share']:.3f}</td>"
+                     f"<td>{r['concentration']:.2f}</td><td style='text-align:left'>"
+                     f"<span class='bar' style='width:{200 * r['residual_share']:.0f}px'></span><br>"
+                     f"<span class='bar2' style='width:{200 * r['area_share']:.0f}px'></span></td></tr>")
+    parts.append("</table><h2>Which, and how far</h2><p>Sorted by held-out shrink of the L1 residual. "
+                 "Gap closed = (L_base - L_with) / (L_base - L_floor).</p><table><tr><th>effect</th><th>signature</th>"
+                 "<th>supported</th><th>L1 before</th><th>L1 after</th><th>PSNR before</th><th>PSNR after</th>"
+                 "<th>gap closed</th><th>in gap region</th></tr>")
+    for r in report["effects"]:
+        if r.get("skipped"):
+            parts.append(f"<tr><td>{html.escape(r['name'])}</td><td colspan=8>skipped ({html.escape(r['skipped'])})</td></tr>")
+            continue
+        parts.append("<tr>" + "".join(f"<td>{_fmt(x)}</td>" for x in [
+            r["name"], r["signature"], r["supported"], r["l1_before"], r["l1_after"], r["heldout_psnr_before"],
+            r["heldout_psnr_after"], r["gap_closed"], r.get("region_gap_closed")]) + "</tr>")
+    parts.append("</table><h2>Views</h2><p>photo · model · |residual| · where (same colour scale)</p>")
+    err = np.abs(buf.photo - ctx.base).mean(-1)
+    scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
+    worst = list(np.argsort([-float(err[v][ctx.split.domain[v]].mean()) for v in range(buf.n_views)])[:2])
+    for v in list(dict.fromkeys(list(ctx.split.held) + worst)):
+        tag = "held out" if v in ctx.split.held else "worst"
+        parts.append(f"<div><b>view {buf.view_ids[v]}</b> ({tag})<br>")
+        parts.append(_img(linear_to_srgb(np.clip(buf.photo[v], 0, 1)), "photo"))
+        parts.append(_img(linear_to_srgb(np.clip(ctx.base[v], 0, 1)), "model"))
+        parts.append(_img(heatmap_rgb(err[v], buf.photo[v], scale), "|photo - model|"))
+        parts.append(_img(heatmap_rgb(where[v], buf.photo[v], scale), "where"))
+        parts.append("</div>")
+    t = report["timings"]
+    parts.append("<p>Timings: " + ", ".join(f"{html.escape(k.replace('_', ' '))} {v:.0f} s" for k, v in t.items())
+                 + ".</p></body></html>")
+    path.write_text("".join(parts))

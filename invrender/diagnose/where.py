@@ -1,0 +1,240 @@
+"""Where the gap lies: residual maps, the analysis domain and its held-out split, region
+breakdowns and the noise floor."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .buffers import ModelBuffers
+
+BLOCK_PX = 8
+"""Side of the checkerboard blocks that split a held-out view into fit and eval pixels."""
+
+
+def luminance(rgb: np.ndarray) -> np.ndarray:
+    """Rec. 709 luminance of linear RGB ``[..., 3]``."""
+    return rgb @ np.array([0.2126, 0.7152, 0.0722], np.float32)
+
+
+@dataclass
+class Split:
+    """Which pixels fit an extension's parameters and which score it.
+
+    Global parameters (a tone curve, a vignetting polynomial, a point light) are fitted on
+    the run's training views and scored on its held-out views. Per-view parameters (gains,
+    pose) of a held-out view are fitted on the view's *fit* checkerboard blocks and scored
+    on its *eval* blocks, as NeRF-W scores appearance codes on the half of an image they
+    were not optimised on. Every extension is scored on the same pixels: the eval blocks of
+    the held-out views."""
+
+    domain: np.ndarray
+    """``[V, H, W]`` bool: the object and a margin around it (the only pixels the model predicts)."""
+    fit_block: np.ndarray
+    """``[H, W]`` bool: the checkerboard half used to fit per-view parameters of held-out views."""
+    train: list[int]
+    held: list[int]
+
+    def fit_pixels(self, v: int) -> np.ndarray:
+        return self.domain[v] & (self.fit_block if v in self.held else True)
+
+    def eval_pixels(self, v: int) -> np.ndarray:
+        return self.domain[v] & ~self.fit_block
+
+    def eval_mask(self) -> np.ndarray:
+        """``[V, H, W]``: eval pixels of the held-out views, False elsewhere."""
+        out = np.zeros_like(self.domain)
+        for v in self.held:
+            out[v] = self.eval_pixels(v)
+        return out
+
+    def train_mask(self) -> np.ndarray:
+        out = np.zeros_like(self.domain)
+        for v in self.train:
+            out[v] = self.domain[v]
+        return out
+
+    def fit_mask(self, views) -> np.ndarray:
+        out = np.zeros_like(self.domain)
+        for v in views:
+            out[v] = self.fit_pixels(v)
+        return out
+
+
+def make_split(buf: ModelBuffers, margin_px: int = 3) -> Split:
+    from scipy import ndimage
+
+    obj = buf.mask | (buf.coverage > 0)
+    domain = np.stack([ndimage.binary_dilation(m, iterations=margin_px) for m in obj])
+    h, w = domain.shape[1:]
+    yy, xx = np.mgrid[0:h, 0:w]
+    fit_block = ((yy // BLOCK_PX + xx // BLOCK_PX) % 2) == 0
+    held = list(buf.held) if buf.held else [buf.train[-1]]
+    train = [v for v in buf.train if v not in held]
+    return Split(domain, fit_block, train, held)
+
+
+def abs_residual(photo: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """``[..., ]`` channel-mean absolute difference (linear)."""
+    return np.abs(photo - pred).mean(-1)
+
+
+def silhouette_distance(mask: np.ndarray) -> np.ndarray:
+    """``[V, H, W]`` distance in pixels to the nearest mask edge (both sides)."""
+    from scipy import ndimage
+
+    out = np.zeros(mask.shape, np.float32)
+    for v in range(len(mask)):
+        inside = ndimage.distance_transform_edt(mask[v])
+        outside = ndimage.distance_transform_edt(~mask[v])
+        out[v] = np.where(mask[v], inside, outside)
+    return out
+
+
+def image_radius(h: int, w: int) -> np.ndarray:
+    """``[H, W]`` distance from the image centre, 1 at the corners."""
+    y = (np.arange(h) + 0.5 - h / 2) / (h / 2)
+    x = (np.arange(w) + 0.5 - w / 2) / (w / 2)
+    return np.sqrt((x[None, :] ** 2 + y[:, None] ** 2) / 2.0)
+
+
+def material_clusters(buf: ModelBuffers, k: int = 3, seed: int = 0) -> np.ndarray:
+    """``[V, H, W]`` int: k-means cluster of the fitted albedo and roughness at hits (-1 elsewhere)."""
+    from scipy.cluster.vq import kmeans2
+
+    feats = np.concatenate([buf.albedo, buf.roughness[..., None]], -1)[buf.hit]
+    labels = -np.ones(buf.hit.shape, np.int64)
+    if len(feats) < k:
+        return labels
+    if float(feats.std(0).max()) < 1e-3:  # one material
+        labels[buf.hit] = 0
+        return labels
+    import warnings
+
+    rng = np.random.default_rng(seed)
+    sample = feats[rng.choice(len(feats), min(len(feats), 20000), replace=False)]
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # an empty cluster on near-uniform materials is harmless
+        centres, _ = kmeans2(sample.astype(np.float64), k, seed=seed, minit="++")
+    d = ((feats[:, None, :] - centres[None]) ** 2).sum(-1)
+    labels[buf.hit] = d.argmin(1)
+    return labels
+
+
+def regions(buf: ModelBuffers, domain: np.ndarray) -> dict[str, np.ndarray]:
+    """Named boolean masks ``[V, H, W]`` (within *domain*) of the region breakdown."""
+    h, w = buf.photo.shape[1:3]
+    hit = buf.hit & domain
+    sil = silhouette_distance(buf.mask)
+    n_dot_v = np.abs((buf.normal * buf.view_dir).sum(-1))
+    lum = luminance(buf.radiance)
+    spec_share = luminance(buf.specular) / np.maximum(lum, 1e-6)
+    shadow = luminance(buf.radiance) / np.maximum(luminance(buf.radiance_unshadowed), 1e-6)
+    rad = np.broadcast_to(image_radius(h, w), domain.shape)
+    lum_hits = lum[hit]
+    lo, hi = (np.quantile(lum_hits, [0.2, 0.8]) if lum_hits.size else (0.0, 0.0))
+    out = {
+        "silhouette_band": domain & (sil <= 2.0),
+        "interior": hit & (sil > 2.0),
+        "cavities": hit & (buf.ambient_occlusion < 0.6),
+        "grazing": hit & (n_dot_v < 0.3),
+        "highlights": hit & (spec_share > 0.3),
+        "shadowed": hit & (shadow < 0.7),
+        "lit": hit & (shadow >= 0.95),
+        "image_outer": domain & (rad > 0.5),
+        "image_centre": domain & (rad <= 0.5),
+        "bright": hit & (lum >= hi),
+        "dark": hit & (lum <= lo),
+    }
+    clusters = material_clusters(buf)
+    for c in range(int(clusters.max()) + 1):
+        out[f"material_{c}"] = hit & (clusters == c)
+    return out
+
+
+def breakdown(err: np.ndarray, domain: np.ndarray, masks: dict[str, np.ndarray]) -> list[dict]:
+    """Each region's share of the total residual against its share of pixels, ranked by
+    the ratio of the two (how concentrated the gap is there)."""
+    total = float(err[domain].sum())
+    n = int(domain.sum())
+    rows = []
+    for name, m in masks.items():
+        m = m & domain
+        area = float(m.sum()) / max(n, 1)
+        share = float(err[m].sum()) / max(total, 1e-12)
+        rows.append({"name": name, "residual_share": share, "area_share": area,
+                     "concentration": share / area if area > 0 else 0.0,
+                     "mean_abs_residual": float(err[m].mean()) if m.any() else 0.0})
+    rows.sort(key=lambda r: -r["concentration"])
+    return rows
+
+
+def per_channel_breakdown(photo, pred, domain) -> list[dict]:
+    d = np.abs(photo - pred)[domain]
+    tot = d.sum()
+    return [{"name": f"channel_{c}", "residual_share": float(d[:, i].sum() / max(tot, 1e-12)), "area_share": 1 / 3}
+            for i, c in enumerate("RGB")]
+
+
+IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
+"""Immerkaer's (1996) noise-estimation kernel: zero response to locally planar signals;
+``sum(K^2) = 36``."""
+
+
+@dataclass
+class NoiseModel:
+    """Heteroscedastic per-channel noise ``var(x) = read + shot * x`` of linear radiance x."""
+
+    read: float
+    shot: float
+    n_pixels: int
+
+    def variance(self, x: np.ndarray) -> np.ndarray:
+        return np.maximum(self.read + self.shot * np.maximum(x, 0.0), 0.0)
+
+    def expected_abs(self, x: np.ndarray) -> np.ndarray:
+        """E|n| of a zero-mean Gaussian with that variance."""
+        return np.sqrt(2.0 / np.pi * self.variance(x))
+
+
+def fit_noise(residual: np.ndarray, intensity: np.ndarray, valid: np.ndarray, bins: int = 12) -> NoiseModel:
+    """Fit :class:`NoiseModel` to the pixel-scale part of *residual* (``[V, H, W, 3]``):
+    Immerkaer's high-pass removes what is smooth at the pixel scale (a model error that
+    varies over several pixels), so what is left is noise. Per intensity bin, a robust
+    variance (median of squares / 0.455, the chi-square median); then least squares of
+    variance on intensity."""
+    from scipy import ndimage
+
+    hp = np.stack([np.stack([ndimage.convolve(residual[v, ..., c], IMMERKAER, mode="nearest")
+                             for c in range(3)], -1) for v in range(len(residual))])
+    ok = np.stack([ndimage.binary_erosion(m, iterations=2) for m in valid])
+    sq = (hp[ok] ** 2 / 36.0).reshape(-1)
+    x = intensity[ok].reshape(-1)
+    if sq.size < 100:
+        return NoiseModel(0.0, 0.0, int(sq.size))
+    edges = np.quantile(x, np.linspace(0, 1, bins + 1))
+    xs, vs, ws = [], [], []
+    for i in range(bins):
+        sel = (x >= edges[i]) & (x <= edges[i + 1])
+        if sel.sum() < 30:
+            continue
+        xs.append(np.median(x[sel]))
+        vs.append(np.median(sq[sel]) / 0.4549)
+        ws.append(sel.sum())
+    A = np.stack([np.ones(len(xs)), np.array(xs)], -1)
+    W = np.sqrt(np.array(ws, np.float64))
+    coef, *_ = np.linalg.lstsq(A * W[:, None], np.array(vs) * W, rcond=None)
+    read, shot = float(coef[0]), float(coef[1])
+    if shot < 0:  # no intensity dependence: constant variance
+        read, shot = float(np.average(vs, weights=ws)), 0.0
+    return NoiseModel(max(read, 0.0), shot, int(sq.size))
+
+
+def quantisation_variance(x_linear: np.ndarray) -> np.ndarray:
+    """Variance of 8-bit sRGB quantisation expressed in linear radiance at *x_linear*."""
+    from ..data.image_io import linear_to_srgb, srgb_to_linear
+
+    e = linear_to_srgb(np.clip(x_linear, 0.0, 1.0))
+    step = srgb_to_linear(np.clip(e + 0.5 / 255, 0, 1)) - srgb_to_linear(np.clip(e - 0.5 / 255, 0, 1))
+    return step**2 / 12.0

@@ -1,0 +1,203 @@
+"""Validate `invrender diagnose` on captures whose effect it is not told.
+
+    python scripts/validate_diagnosis.py [--scenes knot] [--effects all] [--strengths 0.5,1]
+        [--seeds 1] [--clean 2] [--mode full|shared] [--fit-iters N] [--out runs/validate]
+        [--benchmarks docs/benchmarks.md]
+
+For every scene, effect and strength multiplier (x the effect's default strength) a
+capture is made with `invrender synth` (seed varied per case), plus `--clean` captures with
+no effect. Then
+
+* `--mode full` (the protocol of the issue): every case is fitted with the default `fit`
+  (geometry + material; `--fit-iters` shortens the geometry stage) and diagnosed;
+* `--mode shared` (fast): the scene is fitted once, on its first clean capture, and every
+  case is diagnosed against that fit. The detectors and extensions see the effect at full
+  size, where a fit to the affected photos would have absorbed part of it, so this is an
+  easier test than `full`; it is labelled as such in the output.
+
+Prints and writes (OUT/results.json, OUT/summary.md, and with --benchmarks the section
+between `<!-- validate_diagnosis:begin -->` and `<!-- validate_diagnosis:end -->` of that
+file): the confusion matrix, top-1 / top-2 accuracy, per-effect accuracy, localisation IoU
+(top 10 % of `where/` against top 10 % of |gt/effect|) and the gap closed for the true
+effect.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+import invrender  # noqa: F401  (libLLVM before drjit)
+from invrender import synth
+from invrender.data import load_dataset
+from invrender.data.image_io import read_exr
+from invrender.diagnose.buffers import render_buffers, with_photos
+from invrender.diagnose.core import DiagnoseConfig, diagnose
+from invrender.diagnose.pathtraced import render_layers
+from invrender.synthetic.effects import EFFECTS
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def top_iou(a: np.ndarray, b: np.ndarray, frac: float = 0.1) -> float:
+    ta = a >= np.quantile(a, 1 - frac)
+    tb = b >= np.quantile(b, 1 - frac)
+    return float((ta & tb).sum() / max((ta | tb).sum(), 1))
+
+
+def localisation(diag_dir: Path, case_dir: Path, view_ids) -> float | None:
+    ious = []
+    for vid in view_ids:
+        gt = case_dir / "gt" / "effect" / f"{vid:04d}.exr"
+        if not gt.exists():
+            return None
+        g = np.abs(read_exr(gt)).mean(-1)
+        if g.max() <= 0:
+            return None
+        w = read_exr(diag_dir / "where" / f"{vid:04d}.exr", names=("Y",))[..., 0]
+        ious.append(top_iou(w, g))
+    return float(np.mean(ious))
+
+
+def fit_case(case: Path, run: Path, fit_iters: int | None) -> None:
+    from invrender.optim.trainer import fit
+
+    if (run / "material_config.json").exists():
+        return
+    shutil.rmtree(run, ignore_errors=True)
+    fit(str(case), str(run), quiet=True, iters_override=fit_iters)
+    from invrender.optim.material import fit_material
+
+    fit_material(run, quiet=True)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--scenes", default="knot")
+    ap.add_argument("--effects", default="all")
+    ap.add_argument("--strengths", default="0.5,1")
+    ap.add_argument("--seeds", type=int, default=1, help="captures per (scene, effect, strength)")
+    ap.add_argument("--clean", type=int, default=2)
+    ap.add_argument("--mode", choices=["full", "shared"], default="full")
+    ap.add_argument("--fit-iters", type=int, default=None)
+    ap.add_argument("--shared-run", default=None, help="--mode shared: an existing run fitted on a clean capture "
+                    "of the (single) scene with the same cameras, instead of fitting one")
+    ap.add_argument("--out", default="runs/validate")
+    ap.add_argument("--benchmarks", default=None)
+    args = ap.parse_args()
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    effects = list(EFFECTS) if args.effects == "all" else args.effects.split(",")
+    strengths = [float(s) for s in args.strengths.split(",")]
+    cases = []
+    for scene in args.scenes.split(","):
+        for k in range(args.clean):
+            cases.append((scene, "none", 0.0, 100 + k))
+        for e in effects:
+            for s in strengths:
+                for k in range(args.seeds):
+                    cases.append((scene, e, s, 1 + k + 10 * strengths.index(s)))
+    results = []
+    t_all = time.perf_counter()
+    shared_cache: dict = {}
+    for scene, effect, mult, seed in cases:
+        name = f"{scene}-{effect}-{mult:g}-s{seed}" if effect != "none" else f"{scene}-clean-s{seed}"
+        case = out / "cases" / name
+        if not (case / "gt" / "scene.json").exists():
+            eff = [f"{effect}={mult * EFFECTS[effect].default_strength:g}"] if effect != "none" else None
+            synth(str(ROOT / "scenes" / f"{scene}.toml"), str(case), effects=eff, seed=seed, quiet=True, overwrite=True)
+        t0 = time.perf_counter()
+        kw = {}
+        if args.mode == "full":
+            run = out / "fits" / name
+            fit_case(case, run, args.fit_iters)
+        else:
+            if args.shared_run:
+                run = Path(args.shared_run)
+            else:
+                run = out / "fits" / f"{scene}-shared"
+                fit_case(out / "cases" / f"{scene}-clean-s100", run, args.fit_iters)
+            vs = load_dataset(str(case))
+            key = (str(run), vs.c2w.tobytes())
+            if key not in shared_cache:
+                shared_cache.clear()
+                buf = render_buffers(run, str(case), quiet=True)
+                shared_cache[key] = (buf, render_layers(run, str(case), list(range(buf.n_views)),
+                                                        DiagnoseConfig.pathtrace_spp, DiagnoseConfig.bounces))
+            buf, layers = shared_cache[key]
+            kw = {"buffers": with_photos(buf, vs), "layers": layers}
+        t_fit = time.perf_counter() - t0
+        diag = out / "diagnoses" / name
+        t1 = time.perf_counter()
+        rep = diagnose(run, str(case), diag, quiet=True, **kw)
+        t_diag = time.perf_counter() - t1
+        ranked = [r["name"] for r in rep["effects"] if r.get("supported") and r["gap_closed"] > 0]
+        predicted = rep["verdict"]["effect"]
+        true_row = next((r for r in rep["effects"] if r["name"] == effect), None)
+        loc = localisation(diag, case, rep["gap"]["heldout_views"]) if effect != "none" else None
+        res = {"case": name, "scene": scene, "effect": effect, "strength_multiplier": mult, "seed": seed,
+               "predicted": predicted, "top2": ranked[:2] if predicted != "none" else ["none"],
+               "confidence": rep["verdict"]["confidence"],
+               "gap_closed_true": true_row["gap_closed"] if true_row else None,
+               "gap_closed_verdict": rep["verdict"]["gap_closed"], "localisation_iou": loc,
+               "gap_psnr": rep["gap"]["psnr"], "seconds_fit": t_fit, "seconds_diagnose": t_diag}
+        results.append(res)
+        print(f"{name:34s} -> {predicted:16s} (gap closed true {res['gap_closed_true'] if res['gap_closed_true'] is not None else float('nan'):.2f}, "
+              f"IoU {loc if loc is not None else float('nan'):.2f}, {t_diag:.0f} s)", flush=True)
+        (out / "results.json").write_text(json.dumps({"mode": args.mode, "results": results}, indent=1))
+    summary = summarise(results, args.mode, time.perf_counter() - t_all, args)
+    (out / "summary.md").write_text(summary)
+    print(summary)
+    if args.benchmarks:
+        path = Path(args.benchmarks)
+        text = path.read_text()
+        begin, end = "<!-- validate_diagnosis:begin -->", "<!-- validate_diagnosis:end -->"
+        block = f"{begin}\n{summary}\n{end}"
+        if begin in text and end in text:
+            text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
+        else:
+            text = text.rstrip() + "\n\n" + block + "\n"
+        path.write_text(text)
+
+
+def summarise(results: list[dict], mode: str, seconds: float, args) -> str:
+    names = sorted({r["effect"] for r in results} | {r["predicted"] for r in results}, key=lambda n: (n == "none", n))
+    lines = [f"Mode `{mode}`"
+             + (" (one fit per scene on its clean capture: easier than fitting every case)" if mode == "shared" else "")
+             + f"; {len(results)} cases; {seconds / 60:.1f} min; command: `python scripts/validate_diagnosis.py "
+             f"--scenes {args.scenes} --effects {args.effects} --strengths {args.strengths} --seeds {args.seeds} "
+             f"--clean {args.clean} --mode {mode}" + (f" --fit-iters {args.fit_iters}" if args.fit_iters else "")
+             + (f" --shared-run {args.shared_run}" if args.shared_run else "") + "`", ""]
+    top1 = np.mean([r["predicted"] == r["effect"] for r in results])
+    top2 = np.mean([r["effect"] in r["top2"] or r["predicted"] == r["effect"] for r in results])
+    lines.append(f"Top-1 accuracy {top1:.2f}, top-2 {top2:.2f}.")
+    lines.append("")
+    lines.append("| true \\ predicted | " + " | ".join(names) + " |")
+    lines.append("|---" * (len(names) + 1) + "|")
+    for t in names:
+        rows = [r for r in results if r["effect"] == t]
+        if not rows:
+            continue
+        lines.append(f"| {t} | " + " | ".join(str(sum(r["predicted"] == p for r in rows)) for p in names) + " |")
+    lines.append("")
+    lines.append("| effect | cases | top-1 | localisation IoU | gap closed (true effect, held-out) |")
+    lines.append("|---|---|---|---|---|")
+    for t in names:
+        rows = [r for r in results if r["effect"] == t]
+        if not rows:
+            continue
+        loc = [r["localisation_iou"] for r in rows if r["localisation_iou"] is not None]
+        gc = [r["gap_closed_true"] for r in rows if r["gap_closed_true"] is not None]
+        lines.append(f"| {t} | {len(rows)} | {np.mean([r['predicted'] == t for r in rows]):.2f} | "
+                     f"{np.mean(loc) if loc else float('nan'):.2f} | {np.mean(gc) if gc else float('nan'):.2f} |")
+    lines.append("")
+    lines.append(f"Mean diagnosis time {np.mean([r['seconds_diagnose'] for r in results]):.0f} s per case.")
+    return "\n".join(lines)
+
+
+if __name__ == "__main__":
+    main()

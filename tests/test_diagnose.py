@@ -1,0 +1,205 @@
+"""Sim-to-real diagnosis: the noise estimator, each image-space extension recovering an
+effect injected into a model's own render, ``none`` on a clean capture, and the command on
+a fitted run."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+
+def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0):
+    """A lit sphere-like disc in front of a background: model buffers with exact G-buffers."""
+    from invrender.diagnose.buffers import ModelBuffers
+
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    c = size / 2
+    r = np.hypot(xx - c, yy - c) / (0.36 * size)
+    cov1 = np.clip((1.0 - r) * 0.36 * size + 0.5, 0, 1).astype(np.float32)
+    cov = np.broadcast_to(cov1, (n_views, size, size)).copy()
+    hit = cov > 0.5
+    nz = np.sqrt(np.clip(1 - r**2, 0, 1))
+    normal = np.stack([(xx - c) / (0.36 * size), (yy - c) / (0.36 * size), -nz], -1) * (r < 1)[..., None]
+    normal = np.broadcast_to(normal, (n_views, size, size, 3)).astype(np.float32).copy()
+    shading = []
+    for v in range(n_views):
+        ang = 2 * np.pi * v / n_views
+        light = np.array([np.cos(ang), -0.6, -np.sin(ang) - 0.5])
+        light /= np.linalg.norm(light)
+        diff = np.clip(-(normal[v] @ -light), 0, None) * 0.6 + 0.15
+        stripes = 0.5 + 0.4 * np.sin((xx + 3 * v) / 3.0)
+        albedo = np.stack([0.3 + 0.5 * stripes, 0.4 * np.ones_like(stripes), 0.7 - 0.4 * stripes], -1)
+        shading.append(albedo * diff[..., None])
+    radiance = (np.stack(shading) * hit[..., None]).astype(np.float32)
+    bg = (0.2 + 0.1 * np.sin(xx / 5.0)[..., None] * np.array([1.0, 0.8, 0.6]))
+    background = np.broadcast_to(bg, (n_views, size, size, 3)).astype(np.float32).copy()
+    view_dir = np.broadcast_to(np.array([0, 0, 1.0], np.float32), (n_views, size, size, 3)).copy()
+    zeros = np.zeros((n_views, size, size), np.float32)
+    buf = ModelBuffers(
+        photo=np.zeros_like(radiance), mask=cov >= 0.5, radiance=radiance, radiance_unshadowed=radiance,
+        diffuse=radiance, specular=np.zeros_like(radiance), coverage=cov, hit=hit,
+        p_norm=np.concatenate([(xx - c)[..., None] / size, (yy - c)[..., None] / size, np.zeros((size, size, 1))], -1)[None]
+        .repeat(n_views, 0).astype(np.float32),
+        normal=normal, view_dir=view_dir, depth=zeros + 2.0, albedo=np.full_like(radiance, 0.5), roughness=zeros + 0.5,
+        metallic=zeros, ambient_occlusion=zeros + 1.0, background=background, view_ids=list(range(n_views)),
+        train=[1, 2, 3, 5], held=[0, 4], K=np.tile(np.eye(3), (n_views, 1, 1)), c2w=np.tile(np.eye(4), (n_views, 1, 1)),
+        hdr=True)
+    photo = buf.composite()
+    photo = photo + rng.normal(size=photo.shape).astype(np.float32) * 0.005 * np.sqrt(photo)
+    import dataclasses
+
+    return dataclasses.replace(buf, photo=np.maximum(photo, 0)), rng
+
+
+IMAGE_EFFECTS = ("exposure", "white_balance", "tone_curve", "vignetting", "noise", "pose_error", "defocus", "subsurface")
+
+
+def inject(buf, rng, effect: str):
+    """The photos with *effect* applied to the model's own image (and 0.5 % noise)."""
+    from scipy import ndimage
+
+    from invrender.synthetic.effects import tone_curve, vignetting_map
+
+    clean = buf.composite()
+    obj = buf.coverage[..., None] * buf.radiance
+    v_ = buf.n_views
+    if effect == "exposure":
+        img = clean * (2.0 ** rng.uniform(-0.5, 0.5, v_))[:, None, None, None]
+    elif effect == "white_balance":
+        img = clean * np.exp(rng.uniform(-0.25, 0.25, (v_, 1, 1, 3)))
+    elif effect == "tone_curve":
+        img = tone_curve(clean, 1.5)
+    elif effect == "vignetting":
+        img = clean * vignetting_map(*clean.shape[1:3], 1.5)[None, ..., None]
+    elif effect == "noise":
+        img = clean + rng.normal(size=clean.shape) * np.sqrt(0.006 * clean)
+    elif effect == "pose_error":
+        img = np.stack([ndimage.shift(obj[v], (1.2, -0.9, 0), order=1, mode="nearest")
+                        + (1 - ndimage.shift(buf.coverage[v], (1.2, -0.9), order=1, mode="nearest"))[..., None]
+                        * buf.background[v] for v in range(v_)])
+    elif effect == "defocus":
+        o = ndimage.gaussian_filter(obj, (0, 1.5, 1.5, 0))
+        cv = ndimage.gaussian_filter(buf.coverage, (0, 1.5, 1.5))
+        img = o + (1 - cv[..., None]) * buf.background
+    elif effect == "subsurface":
+        h = buf.hit.astype(np.float32)
+        sm = ndimage.gaussian_filter(buf.radiance * h[..., None], (0, 2.5, 2.5, 0)) / np.maximum(
+            ndimage.gaussian_filter(h, (0, 2.5, 2.5))[..., None], 1e-3)
+        img = buf.composite(0.3 * buf.radiance + 0.7 * np.where(h[..., None] > 0, sm, buf.radiance))
+    else:
+        img = clean
+    img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
+    return with_photo(buf, img)
+
+
+def with_photo(buf, img):
+    """*buf* against photos *img*, with the background plate made from them (as the loaders do)."""
+    import dataclasses
+
+    from invrender.diagnose.buffers import background_plate
+
+    img = np.maximum(img, 0).astype(np.float32)
+    return dataclasses.replace(buf, photo=img, background=background_plate(img, buf.mask | (buf.coverage > 0)))
+
+
+def _cfg():
+    from invrender.diagnose import DiagnoseConfig
+
+    return DiagnoseConfig(effects=tuple(e for e in DiagnoseConfig().effects if e not in ("interreflection", "anisotropy")),
+                          pixel_filter_sigma=0.0)
+
+
+def test_noise_estimate_recovers_read_and_shot():
+    from invrender.diagnose.where import fit_noise
+
+    rng = np.random.default_rng(1)
+    x = np.broadcast_to(np.linspace(0.05, 0.8, 64)[None, None, :, None], (4, 64, 64, 3)).astype(np.float32)
+    noise = rng.normal(size=x.shape) * np.sqrt(2e-4 + 0.004 * x)
+    nm = fit_noise(noise + 0.3 * np.sin(np.arange(64) / 9.0)[None, :, None, None], x, np.ones(x.shape[:3], bool))
+    assert nm.read == pytest.approx(2e-4, rel=0.3)
+    assert nm.shot == pytest.approx(0.004, rel=0.15)
+
+
+@pytest.mark.parametrize("effect", IMAGE_EFFECTS)
+def test_injected_effect_is_found(effect, tmp_path):
+    """Each image-space effect, applied to the model's own image, is named, closes most of
+    the held-out gap and is localised where it changes the image."""
+    from invrender.diagnose.core import analyse
+
+    buf, rng = fake_buffers()
+    rep = analyse(inject(buf, rng, effect), tmp_path, _cfg(), quiet=True)
+    assert rep["verdict"]["effect"] == effect, [(r["name"], round(r["gap_closed"], 3), r["supported"]) for r in rep["effects"]]
+    row = next(r for r in rep["effects"] if r["name"] == effect)
+    assert row["gap_closed"] > 0.6
+    assert row["heldout_psnr_after"] > row["heldout_psnr_before"]
+    shrinks = [r["shrink"] for r in rep["effects"] if not r.get("skipped")]
+    assert shrinks == sorted(shrinks, reverse=True)
+
+
+def test_clean_capture_answers_none_and_report_schema(tmp_path):
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose.core import analyse
+
+    buf, _ = fake_buffers()
+    rep = analyse(buf, tmp_path, _cfg(), quiet=True)
+    assert rep["verdict"]["effect"] == "none"
+    on_disk = json.loads((tmp_path / "report.json").read_text())
+    assert set(on_disk) >= {"gap", "where", "effects", "verdict"}
+    assert set(on_disk["gap"]) >= {"psnr", "l1", "per_view_l1"} and len(on_disk["gap"]["per_view_l1"]) == buf.n_views
+    assert all(set(r) >= {"name", "residual_share", "area_share"} for r in on_disk["where"]["regions"])
+    shares = {r["name"]: r for r in on_disk["where"]["regions"]}
+    assert shares["silhouette_band"]["area_share"] + shares["interior"]["area_share"] <= 1.0 + 1e-6
+    for r in on_disk["effects"]:
+        if not r.get("skipped"):
+            assert set(r) >= {"name", "signature", "l1_before", "l1_after", "heldout_psnr_before",
+                              "heldout_psnr_after", "gap_closed", "params"}
+    assert [r["name"] for r in on_disk["effects"] if r.get("skipped")] == []  # pathtraced ones not requested
+    html = (tmp_path / "report.html").read_text()
+    assert "data:image/png;base64," in html and "<table>" in html
+    for v in range(buf.n_views):
+        w = read_exr(tmp_path / "where" / f"{v:04d}.exr", names=("Y",))
+        assert w.shape == (48, 48, 1) and (w >= 0).all()
+        assert (tmp_path / "residual" / f"{v:04d}.png").exists()
+
+
+def test_where_ranks_the_region_that_holds_the_gap(tmp_path):
+    """A residual confined to the silhouette band makes the band the most concentrated region."""
+    from invrender.diagnose.core import analyse
+    from invrender.diagnose.where import silhouette_distance
+
+    buf, _ = fake_buffers()
+    band = (silhouette_distance(buf.mask) <= 1.0)[..., None]
+    buf = with_photo(buf, buf.photo + 0.2 * band)
+    rep = analyse(buf, tmp_path, _cfg(), quiet=True)
+    ranked = [r["name"] for r in rep["where"]["regions"]]
+    band = rep["where"]["regions"][ranked.index("silhouette_band")]
+    assert band["residual_share"] > 2 * band["area_share"]
+    assert ranked.index("silhouette_band") < ranked.index("interior") and ranked.index("silhouette_band") <= 1
+
+
+def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_path):
+    """End to end on the tiny fitted blob: photos with strong per-view exposure are diagnosed
+    as ``exposure``; every output file is written."""
+    import shutil
+
+    from invrender.cli import main
+    from invrender.data.image_io import read_exr, write_exr
+
+    run, _ = blob_material_run
+    data = tmp_path / "exposed"
+    shutil.copytree(blob_capture, data)
+    gains = 2.0 ** np.random.default_rng(3).uniform(-0.8, 0.8, 16)
+    for i, p in enumerate(sorted((data / "image_hdr").glob("*.exr"))):
+        write_exr(p, read_exr(p) * gains[i])
+    out = tmp_path / "diag"
+    assert main(["diagnose", str(run), str(data), "--out", str(out), "--quiet",
+                 "--effects", "exposure,white_balance,vignetting,interreflection,pose_error"]) == 0
+    rep = json.loads((out / "report.json").read_text())
+    assert rep["verdict"]["effect"] == "exposure"
+    row = next(r for r in rep["effects"] if r["name"] == "exposure")
+    assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
+    assert next(r for r in rep["effects"] if r["name"] == "interreflection").get("skipped") is None
+    assert len(list((out / "where").glob("*.exr"))) == 16 and (out / "report.html").exists()
