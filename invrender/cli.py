@@ -308,7 +308,7 @@ def main(argv: list[str] | None = None) -> int:
         if isinstance(e, click.exceptions.ClickException):
             e.show()
             return e.exit_code
-        if isinstance(e, click.exceptions.Abort):
+        if isinstance(e, getattr(click.exceptions, "Abort", ())):
             return 1
         raise
     return 0

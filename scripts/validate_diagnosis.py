@@ -16,8 +16,8 @@ no effect. Then
   easier test than `full`; it is labelled as such in the output.
 
 Prints and writes (OUT/results.json, OUT/summary.md, and with --benchmarks the section
-between `<!-- validate_diagnosis:begin -->` and `<!-- validate_diagnosis:end -->` of that
-file): the confusion matrix, top-1 / top-2 accuracy, per-effect accuracy, localisation IoU
+between `<!-- validate_diagnosis:MODE:begin -->` and `<!-- validate_diagnosis:MODE:end -->` of that
+file, one section per mode): the confusion matrix, top-1 / top-2 accuracy, per-effect accuracy, localisation IoU
 (top 10 % of `where/` against top 10 % of |gt/effect|) and the gap closed for the true
 effect.
 """
@@ -63,16 +63,17 @@ def localisation(diag_dir: Path, case_dir: Path, view_ids) -> float | None:
     return float(np.mean(ious))
 
 
-def fit_case(case: Path, run: Path, fit_iters: int | None) -> None:
+def fit_case(case: Path, run: Path, fit_iters: int | None, material_iters: int | None) -> None:
+    """The default `invrender fit` (geometry, then material and light), iterations optionally shortened."""
+    from invrender.optim.material import MaterialFitConfig, fit_material
     from invrender.optim.trainer import fit
 
     if (run / "material_config.json").exists():
         return
     shutil.rmtree(run, ignore_errors=True)
     fit(str(case), str(run), quiet=True, iters_override=fit_iters)
-    from invrender.optim.material import fit_material
-
-    fit_material(run, quiet=True)
+    mc = MaterialFitConfig() if material_iters is None else MaterialFitConfig(iters=material_iters)
+    fit_material(run, mc=mc, quiet=True)
 
 
 def main() -> None:
@@ -83,7 +84,8 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=1, help="captures per (scene, effect, strength)")
     ap.add_argument("--clean", type=int, default=2)
     ap.add_argument("--mode", choices=["full", "shared"], default="full")
-    ap.add_argument("--fit-iters", type=int, default=None)
+    ap.add_argument("--fit-iters", type=int, default=None, help="geometry steps (default: the fit's own)")
+    ap.add_argument("--material-iters", type=int, default=None, help="material-stage steps (default: the fit's own)")
     ap.add_argument("--shared-run", default=None, help="--mode shared: an existing run fitted on a clean capture "
                     "of the (single) scene with the same cameras, instead of fitting one")
     ap.add_argument("--out", default="runs/validate")
@@ -114,13 +116,13 @@ def main() -> None:
         kw = {}
         if args.mode == "full":
             run = out / "fits" / name
-            fit_case(case, run, args.fit_iters)
+            fit_case(case, run, args.fit_iters, args.material_iters)
         else:
             if args.shared_run:
                 run = Path(args.shared_run)
             else:
                 run = out / "fits" / f"{scene}-shared"
-                fit_case(out / "cases" / f"{scene}-clean-s100", run, args.fit_iters)
+                fit_case(out / "cases" / f"{scene}-clean-s100", run, args.fit_iters, args.material_iters)
             vs = load_dataset(str(case))
             key = (str(run), vs.c2w.tobytes())
             if key not in shared_cache:
@@ -155,7 +157,7 @@ def main() -> None:
     if args.benchmarks:
         path = Path(args.benchmarks)
         text = path.read_text()
-        begin, end = "<!-- validate_diagnosis:begin -->", "<!-- validate_diagnosis:end -->"
+        begin, end = f"<!-- validate_diagnosis:{args.mode}:begin -->", f"<!-- validate_diagnosis:{args.mode}:end -->"
         block = f"{begin}\n{summary}\n{end}"
         if begin in text and end in text:
             text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
@@ -171,6 +173,7 @@ def summarise(results: list[dict], mode: str, seconds: float, args) -> str:
              + f"; {len(results)} cases; {seconds / 60:.1f} min; command: `python scripts/validate_diagnosis.py "
              f"--scenes {args.scenes} --effects {args.effects} --strengths {args.strengths} --seeds {args.seeds} "
              f"--clean {args.clean} --mode {mode}" + (f" --fit-iters {args.fit_iters}" if args.fit_iters else "")
+             + (f" --material-iters {args.material_iters}" if args.material_iters else "")
              + (f" --shared-run {args.shared_run}" if args.shared_run else "") + "`", ""]
     top1 = np.mean([r["predicted"] == r["effect"] for r in results])
     top2 = np.mean([r["effect"] in r["top2"] or r["predicted"] == r["effect"] for r in results])

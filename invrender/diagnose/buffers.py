@@ -197,6 +197,16 @@ def render_buffers(run: str | Path, dataset=None, quiet: bool = False, chunk: in
                     cov += np.array(sphere_trace(model.sdf, o2, d2, cfg.trace).hit, np.float32) / len(sub)
                 bufs["coverage"][v].reshape(-1)[pix] = cov
     t_render = time.perf_counter() - t1
+    bad = np.zeros(hit_all.shape, bool)
+    for arr in bufs.values():
+        bad |= ~np.isfinite(arr).reshape(*hit_all.shape, -1).all(-1)
+    if bad.any():  # a shading failure must not poison the least-squares fits downstream
+        import warnings
+
+        warnings.warn(f"{int(bad.sum())} pixels of the model's renders are not finite; treated as misses")
+        hit_all &= ~bad
+        for arr in bufs.values():
+            arr[bad] = 0.0
     covered = bufs["coverage"] > 0
     for name in ("radiance", "radiance_unshadowed", "diffuse", "specular", "albedo", "normal", "p_norm", "view_dir"):
         bufs[name] = _fill_nearest(bufs[name], hit_all)

@@ -44,7 +44,7 @@ class DiagnoseConfig:
     """Shot-like variance per unit linear radiance a nominal capture may have. With
     ``nominal_noise`` it covers the Monte Carlo noise of a 64-spp path-traced capture
     (measured on scenes/knot.toml: variance 0.0019-0.0055 x from dark to bright pixels)."""
-    min_gap_closed: float = 0.15
+    min_gap_closed: float = 0.1
     """The verdict's effect must close at least this fraction of the held-out gap."""
     significance: float = 2.0
     """... and shrink the held-out residual by this many standard errors (over 8 x 8 blocks)."""

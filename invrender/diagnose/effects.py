@@ -98,9 +98,33 @@ class Extension:
 
 # ---------------------------------------------------------------- helpers
 
+def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = ()) -> np.ndarray:
+    """Least absolute deviations ``argmin_x sum |A x - y|`` by iteratively reweighted least
+    squares: the fits minimise the residual the diagnosis scores (L1), so a few badly
+    modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0 (by
+    refitting without them when negative)."""
+    A = np.asarray(A, np.float64)
+    y = np.asarray(y, np.float64)
+    if len(y) == 0:
+        return np.zeros(A.shape[1])
+    eps = 1e-4 * max(float(np.abs(y).mean()), 1e-8)
+    w = np.ones(len(y))
+    x = np.zeros(A.shape[1])
+    for _ in range(iters):
+        sw = np.sqrt(w)[:, None]
+        x, *_ = np.linalg.lstsq(A * sw, y * sw[:, 0], rcond=None)
+        for j in nonneg:
+            if x[j] < 0:
+                keep = [k for k in range(A.shape[1]) if k != j]
+                x = np.zeros(A.shape[1])
+                x[keep], *_ = np.linalg.lstsq(A[:, keep] * sw, y * sw[:, 0], rcond=None)
+        w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
+    return x
+
+
 def channel_gain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Per-channel least-squares gain of y ~ g x over ``[N, 3]`` samples."""
-    return (x * y).sum(0) / np.maximum((x * x).sum(0), 1e-12)
+    """Per-channel L1 gain of y ~ g x over ``[N, 3]`` samples."""
+    return np.array([l1_lstsq(x[:, c:c + 1], y[:, c])[0] for c in range(x.shape[1])])
 
 
 def refit_gain(ctx: Context, obj: np.ndarray, coverage=None) -> tuple[np.ndarray, np.ndarray]:
@@ -119,12 +143,12 @@ def corr(a: np.ndarray, b: np.ndarray) -> float:
     return float((a * b).sum() / den) if den > 0 else 0.0
 
 
-def l2(ctx: Context, pred: np.ndarray, mask: np.ndarray) -> float:
-    return float(((ctx.buf.photo - pred)[mask] ** 2).mean())
+def l1(ctx: Context, pred: np.ndarray, mask: np.ndarray) -> float:
+    return float(np.abs(ctx.buf.photo - pred)[mask].mean())
 
 
 def _per_view_gains(ctx: Context, per_channel: bool) -> np.ndarray:
-    """``[V, 3]`` least-squares gains of each view's object layer (fit pixels)."""
+    """``[V, 3]`` L1 gains of each view's object layer (fit pixels)."""
     t = ctx.target_obj
     gains = np.ones((ctx.buf.n_views, 3))
     for v in range(ctx.buf.n_views):
@@ -135,7 +159,7 @@ def _per_view_gains(ctx: Context, per_channel: bool) -> np.ndarray:
         if per_channel:
             gains[v] = channel_gain(x, y)
         else:
-            gains[v] = float((x * y).sum() / max((x * x).sum(), 1e-12))
+            gains[v] = float(l1_lstsq(x.reshape(-1, 1), y.reshape(-1))[0])
     return gains
 
 
@@ -199,8 +223,8 @@ class WhiteBalance(Effect):
 class ToneCurve(Effect):
     name = "tone_curve"
     KNOTS = 8
-    NONLINEAR_GAIN = 0.05
-    """A monotone curve must explain 5 % more of the training residual than a plain gain."""
+    NONLINEAR_GAIN = 0.03
+    """A monotone curve must leave 3 % less training L1 residual than a plain gain."""
 
     def _fit(self, ctx):
         """Monotone piecewise-linear response in log radiance, log y = a + sum_j s_j seg_j(log x)
@@ -237,9 +261,9 @@ class ToneCurve(Effect):
         curve, *_ = self._fit(ctx)
         m = ctx.split.train_mask() & _interior(ctx)
         x, y = ctx.buf.radiance[m], ctx.buf.photo[m]
-        g = float((x * y).sum() / max((x * x).sum(), 1e-12))
-        e_gain = ((y - g * x) ** 2).mean()
-        e_curve = ((y - curve(x)) ** 2).mean()
+        g = channel_gain(x.reshape(-1, 1)[::7], y.reshape(-1)[::7, None])[0]
+        e_gain = np.abs(y - g * x).mean()
+        e_curve = np.abs(y - curve(x)).mean()
         s = float(1.0 - e_curve / max(e_gain, 1e-12))
         return Signature(s, s > self.NONLINEAR_GAIN, {"explained_beyond_gain": s})
 
@@ -269,7 +293,8 @@ class Vignetting(Effect):
         cols = [np.where(np.arange(3)[None, :] == c, x, 0.0).reshape(-1) for c in range(3)]
         cols += [(x * rr).reshape(-1), (x * rr * rr).reshape(-1)]
         A = np.stack(cols, -1)
-        coef, *_ = np.linalg.lstsq(A, y.reshape(-1), rcond=None)
+        sub = np.random.default_rng(0).choice(len(A), min(len(A), 200000), replace=False)
+        coef = l1_lstsq(A[sub], y.reshape(-1)[sub])
         g, a, b = coef[:3], coef[3] / coef[:3].mean(), coef[4] / coef[:3].mean()
         rmax = float(np.sqrt(r2[m].max())) if m.any() else 1.0
         ctx.cache["vig"] = (g, a, b, r2, rmax)
@@ -289,8 +314,9 @@ class Vignetting(Effect):
 
 class Noise(Effect):
     name = "noise"
-    RATIO = 1.15
-    """Noise std 15 % above the nominal capture's at the median intensity."""
+    RATIO = 1.25
+    """Noise std 25 % above the nominal capture's at the median intensity (the model error
+    left in the pixel-scale residual of clean 64-spp captures gives 1.11-1.17)."""
 
     def signature(self, ctx):
         nm = measured_noise(ctx)
@@ -442,7 +468,7 @@ class Defocus(Effect):
         for s0 in (0.0, 0.5, 1.0, 1.5, 2.0, 3.0):
             for s1 in (0.0, 4.0, 8.0, 16.0):
                 obj, cov = predict(s0, s1)
-                e = l2(ctx, ctx.image(obj, cov), tm)
+                e = l1(ctx, ctx.image(obj, cov), tm)
                 if best is None or e < best[0]:
                     best = (e, s0, s1, obj, cov)
         ctx.cache["defocus"] = best
@@ -495,8 +521,8 @@ class Subsurface(Effect):
         for s in self.SIGMAS:
             d = ctx.cov * (self._smooth(ctx, s) - ctx.buf.radiance)
             r = ctx.target_obj - ctx.obj
-            w = float(np.clip((d[tm] * r[tm]).sum() / max((d[tm] ** 2).sum(), 1e-12), 0.0, 1.0))
-            e = float(((r - w * d)[tm] ** 2).mean())
+            w = float(np.clip(l1_lstsq(d[tm].reshape(-1, 1), r[tm].reshape(-1))[0], 0.0, 1.0))
+            e = float(np.abs(r - w * d)[tm].mean())
             if best is None or e < best[0]:
                 best = (e, s, w, ctx.obj + w * d)
         _, s, w, obj = best
@@ -526,10 +552,7 @@ class Interreflection(Effect):
         coef = np.zeros((3, 2))
         for c in range(3):
             A = np.stack([ctx.obj[..., c][tm], ind[..., c][tm]], -1)
-            sol, *_ = np.linalg.lstsq(A, t[..., c][tm], rcond=None)
-            if sol[1] < 0:
-                sol = np.array([channel_gain(A[:, :1], t[..., c][tm][:, None])[0], 0.0])
-            coef[c] = sol
+            coef[c] = l1_lstsq(A, t[..., c][tm], nonneg=(1,))
         obj = ctx.obj * coef[:, 0] + ind * coef[:, 1]
         return Extension(ctx.image(obj), {"rgb_gain": coef[:, 0].round(4).tolist(),
                                           "indirect_weight": coef[:, 1].round(4).tolist(),
@@ -556,8 +579,8 @@ class Anisotropy(Effect):
         best = None
         for i in range(3):
             d = ctx.layers.anisotropic[i] - ctx.layers.direct
-            beta = float(max(0.0, (d[tm] * r[tm]).sum() / max((d[tm] ** 2).sum(), 1e-12)))
-            e = float(((r - beta * d)[tm] ** 2).mean())
+            beta = float(max(0.0, l1_lstsq(d[tm].reshape(-1, 1), r[tm].reshape(-1))[0]))
+            e = float(np.abs(r - beta * d)[tm].mean())
             if best is None or e < best[0]:
                 best = (e, i, beta, ctx.obj + beta * d)
         _, i, beta, obj = best
@@ -591,8 +614,8 @@ class Shadowing(Effect):
 
 class NearLight(Effect):
     name = "near_light"
-    EXPLAINED = 0.05
-    """The fitted point light must explain 5 % of the training residual's energy."""
+    EXPLAINED = 0.03
+    """The fitted point light must leave 3 % less training L1 residual than a plain gain."""
 
     def _shading(self, ctx, pos, m, shadows=False):
         """``[N, 3]`` radiance from a unit-intensity point light at *pos* (normalised
@@ -645,11 +668,8 @@ class NearLight(Effect):
             err = 0.0
             for c in range(3):
                 A = np.stack([obj[:, c], s[:, c]], -1)
-                sol, *_ = np.linalg.lstsq(A, t[:, c], rcond=None)
-                if sol[1] < 0:
-                    sol = np.array([channel_gain(obj[:, c:c + 1], t[:, c:c + 1])[0], 0.0])
-                coef[c] = sol
-                err += float(((A @ sol - t[:, c]) ** 2).mean())
+                coef[c] = l1_lstsq(A, t[:, c], iters=4, nonneg=(1,))
+                err += float(np.abs(A @ coef[c] - t[:, c]).mean())
             return err, coef
 
         cands = [r * d for r in (1.3, 1.8, 2.6, 4.0) for d in fibonacci_sphere(48)]
@@ -662,8 +682,8 @@ class NearLight(Effect):
                 best = (res.fun, res.x)
         pos = best[1]
         e_light, coef = solve(pos, shadows=True)
-        e_gain = sum(float(((channel_gain(obj[:, c:c + 1], t[:, c:c + 1])[0] * obj[:, c] - t[:, c]) ** 2).mean())
-                     for c in range(3))
+        g = channel_gain(obj, t)
+        e_gain = sum(float(np.abs(g[c] * obj[:, c] - t[:, c]).mean()) for c in range(3))
         ctx.cache["near"] = (pos, coef, 1.0 - e_light / max(e_gain, 1e-12))
         return ctx.cache["near"]
 

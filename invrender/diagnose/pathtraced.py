@@ -57,7 +57,8 @@ def render_layers(run, dataset, positions: list[int], spp: int = 32, bounces: in
     from tqdm import tqdm
 
     from ..data.image_io import read_exr
-    from ..export.asset import bake_asset, load_fitted
+    from ..export.asset import bake_asset
+    from ..optim.material import load_material, run_views_and_geometry
     from ..render.scene import attributed_mesh, perspective_sensor, principled_attribute_bsdf, world_c2w
     from ..variant import set_variant
 
@@ -67,7 +68,8 @@ def render_layers(run, dataset, positions: list[int], spp: int = 32, bounces: in
     if not env_path.exists():
         raise InvRenderError(f"{env_path}: missing; the material stage writes it (`invrender fit ... --stage material`)")
     mi = set_variant()
-    _, model, phys, vs = load_fitted(run, dataset)
+    _, vs, _, _, model = run_views_and_geometry(run, dataset)  # the views resampled as fitted
+    _, phys = load_material(run, model)
     asset = bake_asset(model, phys, vs, mesh_resolution)
     env = read_exr(env_path)[..., :3]
     emitter = {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env, np.float32))}

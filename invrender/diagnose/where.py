@@ -155,7 +155,8 @@ def regions(buf: ModelBuffers, domain: np.ndarray) -> dict[str, np.ndarray]:
 
 def breakdown(err: np.ndarray, domain: np.ndarray, masks: dict[str, np.ndarray]) -> list[dict]:
     """Each region's share of the total residual against its share of pixels, ranked by
-    the ratio of the two (how concentrated the gap is there)."""
+    the ratio of the two (how concentrated the gap is there); regions under 1 % of the
+    pixels are ranked after the others (their ratio is noise)."""
     total = float(err[domain].sum())
     n = int(domain.sum())
     rows = []
@@ -166,7 +167,7 @@ def breakdown(err: np.ndarray, domain: np.ndarray, masks: dict[str, np.ndarray])
         rows.append({"name": name, "residual_share": share, "area_share": area,
                      "concentration": share / area if area > 0 else 0.0,
                      "mean_abs_residual": float(err[m].mean()) if m.any() else 0.0})
-    rows.sort(key=lambda r: -r["concentration"])
+    rows.sort(key=lambda r: (r["area_share"] < 0.01, -r["concentration"]))
     return rows
 
 

@@ -128,7 +128,11 @@ def shade_sg(light: SGLight, p: BRDFParams, normal, view, specular: float = 0.5,
         a_m = vec / dr.maximum(s_m, 1e-8)
         # integral of the product lobe over the upper hemisphere
         cos_mn = dr.dot(a_m, n)
-        prod = amp * (d_amp * dr.exp(s_m - d_sharp - sharp) * hemisphere_integral(cos_mn, s_m))
+        # s_m - d_sharp - sharp without cancellation (d_sharp reaches 1e8 for sharp
+        # highlights at grazing angles, where the float32 difference loses every digit):
+        # (d + s)^2 - |d a_d + s a|^2 = 2 d s (1 - a_d . a)
+        expo = -2.0 * d_sharp * sharp * dr.maximum(1.0 - dr.dot(d_axis, axis), 0.0) / (d_sharp + sharp + s_m)
+        prod = amp * (d_amp * dr.exp(expo) * hemisphere_integral(cos_mn, s_m))
         w_o = dr.normalize(a_m + dr.maximum(0.02 - cos_mn, 0.0) * n)  # its axis, lifted above the horizon
         cos_o = dr.dot(n, w_o)
         h = dr.normalize(v + w_o)
