@@ -35,7 +35,7 @@ import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender import synth
 from invrender.data import load_dataset
 from invrender.data.image_io import read_exr
-from invrender.diagnose.buffers import render_buffers, with_photos
+from invrender.diagnose.buffers import load_fitted_run, render_buffers, with_photos
 from invrender.diagnose.core import DiagnoseConfig, diagnose
 from invrender.diagnose.pathtraced import render_layers
 from invrender.synthetic.effects import EFFECTS
@@ -127,8 +127,9 @@ def main() -> None:
             key = (str(run), vs.c2w.tobytes())
             if key not in shared_cache:
                 shared_cache.clear()
-                buf = render_buffers(run, str(case), quiet=True)
-                shared_cache[key] = (buf, render_layers(run, str(case), list(range(buf.n_views)),
+                fitted = load_fitted_run(run, str(case))
+                buf = render_buffers(fitted, quiet=True)
+                shared_cache[key] = (buf, render_layers(fitted, list(range(buf.n_views)),
                                                         DiagnoseConfig.pathtrace_spp, DiagnoseConfig.bounces))
             buf, layers = shared_cache[key]
             kw = {"buffers": with_photos(buf, vs), "layers": layers}

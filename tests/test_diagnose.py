@@ -123,6 +123,24 @@ def test_noise_estimate_recovers_read_and_shot():
     assert nm.shot == pytest.approx(0.004, rel=0.15)
 
 
+def test_noise_estimate_ignores_structure_that_is_not_white():
+    """Texture the model misses (here band-limited, 2-3 px) is not counted as noise: alone it
+    gives almost none, added to white noise it leaves the estimate close to the noise."""
+    from scipy import ndimage
+
+    from invrender.diagnose.where import fit_noise
+
+    rng = np.random.default_rng(2)
+    x = np.broadcast_to(np.linspace(0.05, 0.8, 64)[None, None, :, None], (4, 64, 64, 3)).astype(np.float32)
+    texture = ndimage.gaussian_filter(rng.normal(size=x.shape), (0, 1.2, 1.2, 0)) * 0.2
+    ones = np.ones(x.shape[:3], bool)
+    alone = fit_noise(texture, x, ones)
+    assert np.sqrt(alone.variance(np.array([0.4]))[0]) < 0.2 * texture.std()
+    noise = rng.normal(size=x.shape) * np.sqrt(0.004 * x)
+    both = fit_noise(noise + texture, x, ones)
+    assert both.variance(np.array([0.4]))[0] == pytest.approx(0.004 * 0.4, rel=0.3)
+
+
 @pytest.mark.parametrize("effect", IMAGE_EFFECTS)
 def test_injected_effect_is_found(effect, tmp_path):
     """Each image-space effect, applied to the model's own image, is named, closes most of

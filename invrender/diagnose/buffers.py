@@ -107,23 +107,48 @@ def background_plate(photo: np.ndarray, object_px: np.ndarray, margin_px: int = 
     return _fill_nearest(photo, bg_valid)
 
 
-def render_buffers(run: str | Path, dataset=None, quiet: bool = False, chunk: int = 1 << 14) -> ModelBuffers:
-    """Render every view of *dataset* (default: the run's) with the run's physical model."""
+@dataclass
+class FittedRun:
+    """A run's model, loaded once for every part of the diagnosis."""
+
+    run: Path
+    cfg: object
+    """The run's ``RunConfig``."""
+    vs: object
+    """The captures, resampled as the run was fitted."""
+    train: list[int]
+    held: list[int]
+    model: object
+    """Geometry (``Model``)."""
+    material: object
+    """``MaterialFitConfig`` of the material stage."""
+    phys: object
+    """``PhysicalRenderer`` (SVBRDF + SG light)."""
+
+
+def load_fitted_run(run: str | Path, dataset=None) -> FittedRun:
+    """Load *run* and the captures *dataset* (default: the run's) once."""
+    from ..optim.material import load_material, run_views_and_geometry
+
+    cfg, vs, train, held, model = run_views_and_geometry(Path(run), dataset)
+    mc, phys = load_material(run, model)
+    return FittedRun(Path(run), cfg, vs, list(train), list(held), model, mc, phys)
+
+
+def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14) -> ModelBuffers:
+    """Render every view of the captures with the run's physical model."""
     import drjit as dr
     from tqdm import tqdm
 
     from ..camera.pinhole import CameraRig
     from ..geometry.trace import sphere_trace
-    from ..optim.material import load_material, run_views_and_geometry
     from ..render.idr import render_rays
     from ..render.sg_shading import shade_sg
     from ..render.visibility import lobe_visibility, trace_visibility
 
     ns = jit()
-    t0 = time.perf_counter()
-    cfg, vs, train, held, model = run_views_and_geometry(Path(run), dataset)
-    mc, phys = load_material(run, model)
-    t_load = time.perf_counter() - t0
+    cfg, vs, train, held, model = fitted.cfg, fitted.vs, fitted.train, fitted.held, fitted.model
+    mc, phys = fitted.material, fitted.phys
     n_v, (h, w) = vs.n_views, vs.resolution
     shape3 = (n_v, h, w, 3)
     bufs = {k: np.zeros(shape3, np.float32) for k in
@@ -218,7 +243,7 @@ def render_buffers(run: str | Path, dataset=None, quiet: bool = False, chunk: in
     hdr = all(Path(q).suffix.lower() in (".exr", ".hdr", ".pfm") for q in vs.image_paths)
     return ModelBuffers(photo=photo, mask=masks, hit=hit_all, background=background, view_ids=list(vs.view_ids),
                         train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(), hdr=hdr,
-                        timings={"load": t_load, "render": t_render}, **bufs)
+                        timings={"render": t_render}, **bufs)
 
 
 def pixel_filtered(buf: ModelBuffers, sigma: float) -> ModelBuffers:

@@ -172,7 +172,7 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     writes ``OUT/report.json``, ``OUT/report.html``, ``OUT/where/NNNN.exr`` and
     ``OUT/residual/NNNN.exr`` (+ PNG heatmaps). Returns the report. *buffers* / *layers*:
     the model renders (:func:`render_buffers`, :func:`render_layers`) when already made."""
-    from .buffers import render_buffers
+    from .buffers import load_fitted_run, render_buffers
 
     cfg = cfg or DiagnoseConfig()
     unknown = [e for e in cfg.effects if e not in LIBRARY]
@@ -185,19 +185,19 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     t0 = time.perf_counter()
     deadline = t0 + cfg.budget_minutes * 60.0
     out.mkdir(parents=True, exist_ok=True)
-    buf = buffers if buffers is not None else render_buffers(run, dataset, quiet=quiet)
+    fitted = load_fitted_run(run, dataset)
+    buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet)
     t_render = time.perf_counter() - t0
-    mc = json.loads((run / "material_config.json").read_text())
     need_pt = any(LIBRARY[e].needs == "pathtraced" for e in cfg.effects)
     t_pt = 0.0
     if need_pt and layers is None:
         from .pathtraced import render_layers
 
         t1 = time.perf_counter()
-        layers = render_layers(run, dataset, list(range(buf.n_views)), cfg.pathtrace_spp, cfg.bounces, quiet=quiet)
+        layers = render_layers(fitted, list(range(buf.n_views)), cfg.pathtrace_spp, cfg.bounces, quiet=quiet)
         t_pt = time.perf_counter() - t1
-    report = analyse(buf, out, cfg, layers=layers, shadow_fn=_shadow_fn(run, dataset),
-                     shadows_modelled=bool(mc.get("shadows", True)), quiet=quiet, deadline=deadline,
+    report = analyse(buf, out, cfg, layers=layers, shadow_fn=_shadow_fn(fitted),
+                     shadows_modelled=bool(fitted.material.shadows), quiet=quiet, deadline=deadline,
                      info={"run": str(run), "dataset": str(dataset) if dataset is not None else None},
                      timings={"render_model": t_render, "pathtrace": t_pt})
     return report
@@ -301,13 +301,12 @@ def _jsonable(o):
     raise TypeError(type(o))
 
 
-def _shadow_fn(run: Path, dataset):
+def _shadow_fn(fitted):
     """Occlusion test against the run's SDF for the near-light extension."""
     from ..geometry.trace import sphere_trace
-    from ..optim.material import run_views_and_geometry
     from ..variant import jit
 
-    cfg, _, _, _, model = run_views_and_geometry(run, dataset)
+    cfg, model = fitted.cfg, fitted.model
     ns = jit()
 
     def occluded(o: np.ndarray, d: np.ndarray, dist: np.ndarray) -> np.ndarray:

@@ -50,27 +50,23 @@ def cylindrical_uv(vertices: np.ndarray, axis: np.ndarray) -> np.ndarray:
     return np.stack([u, v], -1).astype(np.float32)
 
 
-def render_layers(run, dataset, positions: list[int], spp: int = 32, bounces: int = 3,
+def render_layers(fitted, positions: list[int], spp: int = 32, bounces: int = 3,
                   anisotropic: float = 0.8, mesh_resolution: int = 192, quiet: bool = True) -> PathTracedLayers:
-    from pathlib import Path
-
+    """The layers for the views *positions* of a :class:`invrender.diagnose.buffers.FittedRun`."""
     from tqdm import tqdm
 
     from ..data.image_io import read_exr
     from ..export.asset import bake_asset
-    from ..optim.material import load_material, run_views_and_geometry
     from ..render.scene import attributed_mesh, perspective_sensor, principled_attribute_bsdf, world_c2w
     from ..variant import set_variant
 
     t0 = time.perf_counter()
-    run = Path(run)
-    env_path = run / "envmap.exr"
+    env_path = fitted.run / "envmap.exr"
     if not env_path.exists():
         raise InvRenderError(f"{env_path}: missing; the material stage writes it (`invrender fit ... --stage material`)")
     mi = set_variant()
-    _, vs, _, _, model = run_views_and_geometry(run, dataset)  # the views resampled as fitted
-    _, phys = load_material(run, model)
-    asset = bake_asset(model, phys, vs, mesh_resolution)
+    vs = fitted.vs
+    asset = bake_asset(fitted.model, fitted.phys, vs, mesh_resolution)
     env = read_exr(env_path)[..., :3]
     emitter = {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env, np.float32))}
     centred = asset.vertices - asset.vertices.mean(0)

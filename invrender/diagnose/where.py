@@ -199,37 +199,71 @@ class NoiseModel:
         return np.sqrt(2.0 / np.pi * self.variance(x))
 
 
-def fit_noise(residual: np.ndarray, intensity: np.ndarray, valid: np.ndarray, bins: int = 12) -> NoiseModel:
-    """Fit :class:`NoiseModel` to the pixel-scale part of *residual* (``[V, H, W, 3]``):
-    Immerkaer's high-pass removes what is smooth at the pixel scale (a model error that
-    varies over several pixels), so what is left is noise. Per intensity bin, a robust
-    variance (median of squares / 0.455, the chi-square median); then least squares of
-    variance on intensity."""
+def _highpass_variance(residual: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per valid pixel and channel, Immerkaer's local noise-variance estimate ``(K * r)^2 / 36``."""
     from scipy import ndimage
 
     hp = np.stack([np.stack([ndimage.convolve(residual[v, ..., c], IMMERKAER, mode="nearest")
-                             for c in range(3)], -1) for v in range(len(residual))])
-    ok = np.stack([ndimage.binary_erosion(m, iterations=2) for m in valid])
-    sq = (hp[ok] ** 2 / 36.0).reshape(-1)
-    x = intensity[ok].reshape(-1)
-    if sq.size < 100:
-        return NoiseModel(0.0, 0.0, int(sq.size))
-    edges = np.quantile(x, np.linspace(0, 1, bins + 1))
+                             for c in range(residual.shape[-1])], -1) for v in range(len(residual))])
+    return hp[valid] ** 2 / 36.0
+
+
+def _binned(x: np.ndarray, sq: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     xs, vs, ws = [], [], []
-    for i in range(bins):
+    for i in range(len(edges) - 1):
         sel = (x >= edges[i]) & (x <= edges[i + 1])
         if sel.sum() < 30:
+            xs.append(np.nan), vs.append(np.nan), ws.append(0)
             continue
         xs.append(np.median(x[sel]))
         vs.append(np.median(sq[sel]) / 0.4549)
         ws.append(sel.sum())
-    A = np.stack([np.ones(len(xs)), np.array(xs)], -1)
-    W = np.sqrt(np.array(ws, np.float64))
-    coef, *_ = np.linalg.lstsq(A * W[:, None], np.array(vs) * W, rcond=None)
+    return np.array(xs), np.array(vs), np.array(ws, np.float64)
+
+
+def fit_noise(residual: np.ndarray, intensity: np.ndarray, valid: np.ndarray, bins: int = 12) -> NoiseModel:
+    """Fit :class:`NoiseModel` to the *white* part of *residual* (``[V, H, W, 3]``).
+
+    Immerkaer's high-pass removes what is smooth at the pixel scale; a robust variance per
+    intensity bin (median of squares / 0.455, the chi-square median) gives ``v1``. The same
+    on the residual averaged over 2 x 2 blocks gives ``v2``. White noise of variance s^2
+    gives ``v1 = s^2``, ``v2 = s^2 / 4``; structure the model misses (texture, reflections it
+    cannot represent) does not shrink under the averaging, so with ``v1 = s^2 + S`` and
+    ``v2 = s^2 / 4 + S``, ``s^2 = 4 (v1 - v2) / 3`` (structure that grows at the coarser scale
+    only lowers the estimate). Then least squares of variance on intensity."""
+    from scipy import ndimage
+
+    ok = np.stack([ndimage.binary_erosion(m, iterations=2) for m in valid])
+    sq1 = _highpass_variance(residual, ok).reshape(-1)
+    x1 = intensity[ok].reshape(-1)
+    if sq1.size < 100:
+        return NoiseModel(0.0, 0.0, int(sq1.size))
+    v, h, w = residual.shape[:3]
+    h2, w2 = h // 2, w // 2
+
+    def down(a):
+        a = a[:, :2 * h2, :2 * w2]
+        return a.reshape(v, h2, 2, w2, 2, *a.shape[3:]).mean((2, 4))
+
+    ok2 = down(ok.astype(np.float32)) >= 1.0
+    ok2 = np.stack([ndimage.binary_erosion(m, iterations=1) for m in ok2])
+    sq2 = _highpass_variance(down(residual), ok2).reshape(-1)
+    x2 = down(intensity)[ok2].reshape(-1)
+    edges = np.quantile(x1, np.linspace(0, 1, bins + 1))
+    xs, v1, ws = _binned(x1, sq1, edges)
+    _, v2, ws2 = _binned(x2, sq2, edges) if sq2.size >= 100 else (None, np.full(bins, np.nan), np.zeros(bins))
+    white = np.where(ws2 > 0, np.maximum(4.0 * (v1 - v2) / 3.0, 0.0), v1)
+    keep = (ws > 0) & np.isfinite(white)
+    if keep.sum() < 2:
+        return NoiseModel(float(np.nanmean(white)) if keep.any() else 0.0, 0.0, int(sq1.size))
+    xs, white, ws = xs[keep], white[keep], ws[keep]
+    A = np.stack([np.ones(len(xs)), xs], -1)
+    W = np.sqrt(ws)
+    coef, *_ = np.linalg.lstsq(A * W[:, None], white * W, rcond=None)
     read, shot = float(coef[0]), float(coef[1])
     if shot < 0:  # no intensity dependence: constant variance
-        read, shot = float(np.average(vs, weights=ws)), 0.0
-    return NoiseModel(max(read, 0.0), shot, int(sq.size))
+        read, shot = float(np.average(white, weights=ws)), 0.0
+    return NoiseModel(max(read, 0.0), shot, int(sq1.size))
 
 
 def quantisation_variance(x_linear: np.ndarray) -> np.ndarray:
