@@ -78,8 +78,8 @@ def _psnr_srgb(photo: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
     return float(10 * np.log10(1.0 / max(mse, 1e-12)))
 
 
-def _block_means(err: np.ndarray, mask: np.ndarray, block: int = 8) -> np.ndarray:
-    """Mean of *err* ``[V, H, W]`` over each block x block tile's masked pixels."""
+def _block_means(err: np.ndarray, mask: np.ndarray, block: int = 8) -> tuple[np.ndarray, np.ndarray]:
+    """(mean of *err* ``[V, H, W]``, pixel count) over each block x block tile with masked pixels."""
     v, h, w = err.shape
     hb, wb = h // block, w // block
     e = (err * mask)[:, :hb * block, :wb * block].reshape(v, hb, block, wb, block).sum((2, 4))
