@@ -237,13 +237,18 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14)
         bufs[name] = _fill_nearest(bufs[name], hit_all)
     for name in ("roughness", "metallic", "ambient_occlusion", "depth"):
         bufs[name] = _fill_nearest(bufs[name][..., None], hit_all)[..., 0]
+    return ModelBuffers(**_photo_fields(vs, covered), hit=hit_all, view_ids=list(vs.view_ids),
+                        train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(),
+                        timings={"render": t_render}, **bufs)
+
+
+def _photo_fields(vs, covered: np.ndarray) -> dict:
+    """The capture side of :class:`ModelBuffers`: photos, masks, whether they are float
+    images, and the background plate around the object (mask or model *covered*)."""
     photo = vs.images.astype(np.float32)
     masks = vs.masks.astype(bool)
-    background = background_plate(photo, masks | covered)
-    hdr = all(Path(q).suffix.lower() in (".exr", ".hdr", ".pfm") for q in vs.image_paths)
-    return ModelBuffers(photo=photo, mask=masks, hit=hit_all, background=background, view_ids=list(vs.view_ids),
-                        train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(), hdr=hdr,
-                        timings={"render": t_render}, **bufs)
+    return {"photo": photo, "mask": masks, "background": background_plate(photo, masks | covered),
+            "hdr": all(Path(q).suffix.lower() in (".exr", ".hdr", ".pfm") for q in vs.image_paths)}
 
 
 def pixel_filtered(buf: ModelBuffers, sigma: float) -> ModelBuffers:
@@ -276,8 +281,4 @@ def with_photos(buf: ModelBuffers, vs) -> ModelBuffers:
 
     if vs.n_views != buf.n_views or not np.allclose(vs.c2w, buf.c2w, atol=1e-6) or not np.allclose(vs.K, buf.K, atol=1e-4):
         raise InvRenderError(f"{vs.root}: its cameras differ from the rendered ones; render the model for them")
-    photo = vs.images.astype(np.float32)
-    masks = vs.masks.astype(bool)
-    hdr = all(Path(q).suffix.lower() in (".exr", ".hdr", ".pfm") for q in vs.image_paths)
-    return dataclasses.replace(buf, photo=photo, mask=masks, hdr=hdr,
-                               background=background_plate(photo, masks | (buf.coverage > 0)))
+    return dataclasses.replace(buf, **_photo_fields(vs, buf.coverage > 0))

@@ -164,9 +164,13 @@ def _per_view_gains(ctx: Context, per_channel: bool) -> np.ndarray:
 
 
 def _interior(ctx: Context) -> np.ndarray:
+    """``[V, H, W]``: fully covered hits at least 2 px inside the hit region (computed once)."""
     from scipy import ndimage
 
-    return np.stack([ndimage.binary_erosion(m, iterations=2) for m in ctx.buf.hit]) & (ctx.buf.coverage >= 1.0)
+    if "interior" not in ctx.cache:
+        ctx.cache["interior"] = (np.stack([ndimage.binary_erosion(m, iterations=2) for m in ctx.buf.hit])
+                                 & (ctx.buf.coverage >= 1.0))
+    return ctx.cache["interior"]
 
 
 # ---------------------------------------------------------------- effects
