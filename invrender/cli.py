@@ -166,6 +166,8 @@ def eval_cmd(
     run: Path = typer.Argument(..., help="run directory of `invrender fit`"),
     dataset: Path = typer.Argument(..., help="the dataset (with gt/ for geometry metrics)"),
     spp: int = typer.Option(4, "--spp", help="rays per pixel of the held-out renders: 1, 4, 9 or 16 (stratified)"),
+    edge_spp: int = typer.Option(64, "--edge-spp", help="rays per pixel again on silhouette pixels (where the --spp "
+                                 "rays disagree on the hit), a square; 0: off"),
     as_json: bool = typer.Option(False, "--json", help="print the full result as JSON"),
 ):
     """Chamfer-L1 against gt/mesh.ply, and PSNR/SSIM/IoU/normal error on held-out views;
@@ -174,8 +176,8 @@ def eval_cmd(
     from .optim.material import evaluate_material
 
     _use_variant()
-    r = evaluate(run, dataset, spp=spp)
-    mat = evaluate_material(run, dataset, spp=spp) if (Path(run) / "material_config.json").exists() else None
+    r = evaluate(run, dataset, spp=spp, edge_spp=edge_spp)
+    mat = evaluate_material(run, dataset, spp=spp, edge_spp=edge_spp) if (Path(run) / "material_config.json").exists() else None
     if as_json:
         print(json.dumps({**r, "material": mat} if mat else r, indent=1))
         return

@@ -15,21 +15,67 @@ import numpy as np
 
 from .variant import jit
 
+_OPAQUE: dict = {}
+
+
+def opaque_scalar(dtype, value):
+    """``dr.opaque(dtype, value)``, cached: a scalar that enters kernels as a parameter, not
+    a literal (so kernels do not depend on it). Each new opaque value costs a kernel launch
+    (a memset), and the tracer asks for the same few sizes dozens of times per step."""
+    import drjit as dr
+
+    key = (dtype, value)
+    hit = _OPAQUE.get(key)
+    if hit is None:
+        if len(_OPAQUE) > 4096:
+            _OPAQUE.clear()
+        hit = _OPAQUE[key] = dr.opaque(dtype, value)
+    return hit
+
+
+def concat_flat(arrays):
+    """Concatenation of flat Dr.Jit arrays (of one type) whose kernels do not depend on the
+    sizes.
+
+    ``dr.concat`` scatters each piece at its offset, and the offset enters the kernel as a
+    literal: every new batch size then compiles a new kernel (in a fit: hundreds of
+    kernel-cache misses, 20-100 ms each, and the tracer's shrinking wavefront misses on
+    every iteration). Here the pieces are evaluated together (one kernel, however many
+    pieces), then each lane gathers from its piece with offsets passed as opaque values.
+    Differentiable (gathers)."""
+    import drjit as dr
+
+    ns = jit()
+    arrays = list(arrays)
+    if len(arrays) == 1:
+        return arrays[0]
+    dr.eval(*arrays)
+    sizes = [dr.width(a) for a in arrays]
+    k = dr.arange(ns.UInt32, sum(sizes))
+    out, start = None, 0
+    for a, size in zip(arrays, sizes):
+        if size == 0:
+            continue
+        lo = opaque_scalar(ns.UInt32, start)
+        inside = (k >= lo) & (k < opaque_scalar(ns.UInt32, start + size))
+        piece = dr.gather(type(a), a, k - lo, inside)
+        out = piece if out is None else dr.select(inside, piece, out)
+        start += size
+    return out
+
+
 def rows_to_tensor(rows, n: int):
     """List of K Float arrays of size n -> TensorXf [K, n]."""
     ns = jit()
-    import drjit as dr
 
-    return ns.TensorXf(dr.concat(list(rows)), shape=(len(rows), n))
+    return ns.TensorXf(concat_flat(rows), shape=(len(rows), n))
 
 
 def tangent_rows_to_tensor(rows, n: int):
     """List of K triples of Float arrays -> TensorXf [K, 3, n]."""
     ns = jit()
-    import drjit as dr
-
     flat = [c for triple in rows for c in triple]
-    return ns.TensorXf(dr.concat(flat), shape=(len(rows), 3, n))
+    return ns.TensorXf(concat_flat(flat), shape=(len(rows), 3, n))
 
 
 def positional_rows(v, frequencies: int) -> list:
@@ -77,7 +123,7 @@ def slice_flat(flat, start: int, count: int):
     ns = jit()
     idx = dr.arange(ns.UInt32, count)
     if start:
-        idx = idx + dr.opaque(ns.UInt32, start)
+        idx = idx + opaque_scalar(ns.UInt32, start)
     return dr.gather(ns.Float, flat, idx)
 
 
@@ -130,7 +176,7 @@ class TangentMLP:
                 W_t = first_rows(W, tangent_rows)
             if i == last and value_rows is not None:
                 W, b = first_rows(W, value_rows), first_rows(b, value_rows)
-            z_v = W @ h_v + b
+            z_v = add_bias(W @ h_v, b, n)
             z_t = None
             if h_t is not None:
                 c_in = h_t.shape[0]
@@ -140,10 +186,38 @@ class TangentMLP:
                 a_v, slope = softplus(z_v, self.beta) if self.activation == "softplus" else relu(z_v)
                 h_v = a_v
                 if z_t is not None:
-                    h_t = z_t * ns.TensorXf(slope.array, shape=(slope.shape[0], 1, n))
+                    h_t = scale_tangent(z_t, slope, n)
             else:
                 h_v, h_t = z_v, z_t
         return h_v, h_t
+
+
+def add_bias(z, b, n: int):
+    """``z + b`` for z TensorXf [C, N] and a bias [C, 1].
+
+    Tensor broadcasting would put N into the kernel as a literal (one compile per batch
+    size); here the bias is gathered with N passed as an opaque value."""
+    import drjit as dr
+
+    ns = jit()
+    rows = z.shape[0]
+    k = dr.arange(ns.UInt32, rows * n)
+    bias = dr.gather(ns.Float, b.array, k // opaque_scalar(ns.UInt32, n))
+    return ns.TensorXf(z.array + bias, shape=z.shape)
+
+
+def scale_tangent(t, s, n: int):
+    """``t * s[:, None, :]`` for a tangent TensorXf [C, 3, N] and s [C, N], with N opaque
+    (see :func:`add_bias`)."""
+    import drjit as dr
+
+    ns = jit()
+    rows = t.shape[0]
+    k = dr.arange(ns.UInt32, rows * 3 * n)
+    n_op = opaque_scalar(ns.UInt32, n)
+    point = k % n_op
+    channel = k // (3 * n_op)
+    return ns.TensorXf(t.array * dr.gather(ns.Float, s.array, channel * n_op + point), shape=t.shape)
 
 
 def relu_mlp(dims: list[int], prefix: str, seed: int) -> TangentMLP:
@@ -168,11 +242,9 @@ def first_rows(t, rows: int):
 
 def concat_rows(a, b, scale: float):
     """Row-wise concatenation of two tensors with equal trailing shape, times *scale*."""
-    import drjit as dr
-
     ns = jit()
     shape = (a.shape[0] + b.shape[0],) + tuple(a.shape[1:])
-    return ns.TensorXf(dr.concat([a.array, b.array]) * scale, shape=shape)
+    return ns.TensorXf(concat_flat([a.array, b.array]) * scale, shape=shape)
 
 
 # ------------------------------------------------------------------ optimiser

@@ -26,7 +26,8 @@ def idr() -> RunConfig:
     rate. Slow on a CPU (see docs/benchmarks.md): meant as the reference, not the default."""
     cfg = RunConfig()
     cfg.sdf = SDFConfig.idr()
-    cfg.renderer = dataclasses.replace(cfg.renderer, hidden=256, layers=4, position_frequencies=0)
+    cfg.renderer = dataclasses.replace(cfg.renderer, hidden=256, layers=4, position_frequencies=0,
+                                       reflection_frequencies=0)
     cfg.fit = dataclasses.replace(cfg.fit, lr=5e-4, batch_rays=1024, iters=2000)
     return cfg
 

@@ -229,8 +229,24 @@ def set_variant(variant: str | None = None):
         raise EnvironmentSetupError(f"variant {variant} needs libLLVM >= {MIN_LLVM_MAJOR}; " + INSTALL_HINT)
     if mi.variant() != variant:
         mi.set_variant(variant)
+    if "variant" not in _STATE:
+        _configure_drjit()
     _STATE["variant"] = variant
     return mi
+
+
+def _configure_drjit() -> None:
+    """Process-wide Dr.Jit settings that keep compiled kernels independent of batch sizes.
+
+    On the LLVM backend, a scatter-add into an array of up to ``dr.expand_threshold()``
+    elements (1M by default) -- which is what the reverse-mode derivative of every gather
+    is -- is compiled in "expand" mode, with the target's size as a literal in the kernel.
+    Batch sizes (hits, active rays) change every step, so each step compiled new kernels:
+    0.45 s/step instead of 0.1 s in the default fit (docs/benchmarks.md). Threshold 0 selects
+    the packet-local atomic mode, whose kernels do not depend on sizes."""
+    import drjit as dr
+
+    dr.set_expand_threshold(0)
 
 
 def llvm_library() -> LLVMLibrary | None:

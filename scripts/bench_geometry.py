@@ -11,10 +11,12 @@ process per fit (so "cold" includes JIT compilation with an empty kernel cache):
 * wall time of the fit with an empty Dr.Jit kernel cache (cold) and, with ``--warm``, again
   with the cache filled by the first run, and the first step's time in both (= compile cost);
 * peak resident memory;
-* rays per second: primal (trace + shade a full 128x128 view, no gradients) and training
+* rays per second: primal (trace + shade a full 128x128 view, no gradients; median of 6 warm
+  calls, timed to the end of the kernels with ``dr.sync_thread``) and training
   (rays of a step / step time, with gradients, backward and Adam);
 * Chamfer-L1 (bounding-radius units and scene units), normal error and held-out PSNR/SSIM
-  from ``invrender eval``.
+  from ``invrender eval`` (4 rays per pixel, 64 on silhouette pixels; PSNR also without
+  the silhouette refinement).
 """
 
 from __future__ import annotations
@@ -42,7 +44,8 @@ cfg = preset(args["preset"])
 cfg.fit = dataclasses.replace(cfg.fit, iters=args["iters"], preview_every=0, checkpoint_every=10**9)
 m = fit(args["dataset"], args["out"], cfg, quiet=True)
 fit_wall = time.perf_counter() - t0
-r = evaluate(args["out"], args["dataset"], spp=4)
+r0 = evaluate(args["out"], args["dataset"], spp=4, edge_spp=0)
+r = evaluate(args["out"], args["dataset"], spp=4)  # + 64 rays on silhouette pixels (the default)
 # primal speed: trace + shade one full held-out view, twice (the second is warm)
 import numpy as np, drjit as dr
 from invrender import load_dataset
@@ -54,11 +57,15 @@ model.rig = CameraRig(vs.K[[0]], vs.c2w[[0]])
 h, w = vs.resolution
 times, trace_times = [], []
 ns = invrender.variant.jit()
-for _ in range(3):
+pix = np.arange(h * w)
+for _ in range(7):
     t = time.perf_counter(); model.render_view(0, h, w, chunk=h * w); times.append(time.perf_counter() - t)
-    pix = np.arange(h * w)
     o, d = model.rig.rays(dr.zeros(ns.UInt32, h * w), ns.Float((pix % w).astype(np.float32)), ns.Float((pix // w).astype(np.float32)))
-    t = time.perf_counter(); tr = sphere_trace(model.sdf, o, d, cfg.trace); dr.eval(tr.t); trace_times.append(time.perf_counter() - t)
+    dr.eval(o, d); dr.sync_thread()
+    # Dr.Jit launches kernels asynchronously: wait for them, or the clock stops early
+    t = time.perf_counter(); tr = sphere_trace(model.sdf, o, d, cfg.trace); dr.eval(tr.t, tr.hit, tr.x); dr.sync_thread()
+    trace_times.append(time.perf_counter() - t)
+trace_times = sorted(trace_times[1:])  # the first call compiles
 hist = m["history"]
 steady = [b["elapsed_s"] - a["elapsed_s"] for a, b in zip(hist, hist[1:])]
 steps_per_log = cfg.fit.log_every
@@ -66,9 +73,11 @@ step_s = (sorted(steady)[len(steady) // 2] / steps_per_log) if steady else float
 out = {
     "fit_wall_s": fit_wall, "fit_seconds": m["fit_seconds"], "first_step_s": m["first_step_seconds"],
     "median_step_s": step_s, "train_rays_per_s": cfg.fit.batch_rays / step_s if steady else None,
-    "primal_render_rays_per_s": h * w / min(times), "trace_rays_per_s": h * w / min(trace_times),
+    "primal_render_rays_per_s": h * w / sorted(times[1:])[len(times[1:]) // 2],
+    "trace_rays_per_s": h * w / trace_times[len(trace_times) // 2], "trace_rays_per_s_best": h * w / trace_times[0],
     "peak_rss_gb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 2**20,
     **{k: r.get(k) for k in ["chamfer_l1_radius", "chamfer_l1_world", "normal_error_deg", "psnr", "psnr_masked", "ssim", "mask_iou"]},
+    "psnr_no_edge_spp": r0.get("psnr"), "psnr_masked_no_edge_spp": r0.get("psnr_masked"),
 }
 print("RESULT " + json.dumps(out))
 """

@@ -90,9 +90,24 @@ def main() -> None:
                     "of the (single) scene with the same cameras, instead of fitting one")
     ap.add_argument("--out", default="runs/validate")
     ap.add_argument("--benchmarks", default=None)
+    ap.add_argument("--rescore", action="store_true",
+                    help="recompute the verdicts of the reports already in --out/diagnoses with the current "
+                         "verdict rule (no synthesis, fitting or analysis) and summarise them")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.rescore:
+        stored = json.loads((out / "results.json").read_text())
+        results = [rescore(res, out / "diagnoses" / res["case"] / "report.json") for res in stored["results"]]
+        (out / "results.json").write_text(json.dumps({"mode": stored["mode"], "results": results}, indent=1))
+        note = (f"verdicts re-scored from the stored reports with the current rule "
+                f"(`python scripts/validate_diagnosis.py --out {args.out} --rescore`)")
+        summary = summarise(results, stored["mode"], None, args, rescored=note)
+        (out / "summary.md").write_text(summary)
+        print(summary)
+        if args.benchmarks:
+            write_benchmarks(Path(args.benchmarks), stored["mode"], summary)
+        return
     effects = list(EFFECTS) if args.effects == "all" else args.effects.split(",")
     strengths = [float(s) for s in args.strengths.split(",")]
     cases = []
@@ -156,26 +171,45 @@ def main() -> None:
     (out / "summary.md").write_text(summary)
     print(summary)
     if args.benchmarks:
-        path = Path(args.benchmarks)
-        text = path.read_text()
-        begin, end = f"<!-- validate_diagnosis:{args.mode}:begin -->", f"<!-- validate_diagnosis:{args.mode}:end -->"
-        block = f"{begin}\n{summary}\n{end}"
-        if begin in text and end in text:
-            text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
-        else:
-            text = text.rstrip() + "\n\n" + block + "\n"
-        path.write_text(text)
+        write_benchmarks(Path(args.benchmarks), args.mode, summary)
 
 
-def summarise(results: list[dict], mode: str, seconds: float, args) -> str:
+def write_benchmarks(path: Path, mode: str, summary: str) -> None:
+    """Put *summary* between this mode's markers in *path* (appended if absent)."""
+    text = path.read_text()
+    begin, end = f"<!-- validate_diagnosis:{mode}:begin -->", f"<!-- validate_diagnosis:{mode}:end -->"
+    block = f"{begin}\n{summary}\n{end}"
+    if begin in text and end in text:
+        text = text[:text.index(begin)] + block + text[text.index(end) + len(end):]
+    else:
+        text = text.rstrip() + "\n\n" + block + "\n"
+    path.write_text(text)
+
+
+def rescore(res: dict, report: Path) -> dict:
+    """A stored case result with its verdict recomputed from the report's effect rows."""
+    from invrender.diagnose.core import verdict
+
+    rep = json.loads(report.read_text())
+    v = verdict(rep["effects"], DiagnoseConfig())
+    ranked = [r["name"] for r in rep["effects"] if r.get("supported") and r["gap_closed"] > 0]
+    return {**res, "predicted": v["effect"], "top2": ranked[:2] if v["effect"] != "none" else ["none"],
+            "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"]}
+
+
+def summarise(results: list[dict], mode: str, seconds: float | None, args, rescored: str | None = None) -> str:
     names = sorted({r["effect"] for r in results} | {r["predicted"] for r in results}, key=lambda n: (n == "none", n))
-    lines = [f"Mode `{mode}`"
-             + (" (one fit per scene on its clean capture: easier than fitting every case)" if mode == "shared" else "")
-             + f"; {len(results)} cases; {seconds / 60:.1f} min; command: `python scripts/validate_diagnosis.py "
-             f"--scenes {args.scenes} --effects {args.effects} --strengths {args.strengths} --seeds {args.seeds} "
-             f"--clean {args.clean} --mode {mode}" + (f" --fit-iters {args.fit_iters}" if args.fit_iters else "")
-             + (f" --material-iters {args.material_iters}" if args.material_iters else "")
-             + (f" --shared-run {args.shared_run}" if args.shared_run else "") + "`", ""]
+    head = f"Mode `{mode}`" + (" (one fit per scene on its clean capture: easier than fitting every case)"
+                               if mode == "shared" else "") + f"; {len(results)} cases; "
+    if rescored:
+        head += rescored
+    else:
+        head += (f"{seconds / 60:.1f} min; command: `python scripts/validate_diagnosis.py "
+                 f"--scenes {args.scenes} --effects {args.effects} --strengths {args.strengths} --seeds {args.seeds} "
+                 f"--clean {args.clean} --mode {mode}" + (f" --fit-iters {args.fit_iters}" if args.fit_iters else "")
+                 + (f" --material-iters {args.material_iters}" if args.material_iters else "")
+                 + (f" --shared-run {args.shared_run}" if args.shared_run else "") + "`")
+    lines = [head, ""]
     top1 = np.mean([r["predicted"] == r["effect"] for r in results])
     top2 = np.mean([r["effect"] in r["top2"] or r["predicted"] == r["effect"] for r in results])
     lines.append(f"Top-1 accuracy {top1:.2f}, top-2 {top2:.2f}.")

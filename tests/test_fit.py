@@ -86,3 +86,48 @@ def test_cli_fit_and_eval(blob_capture, tmp_path, capsys):
     assert main(["fit", str(blob_capture), "--out", str(run), "--preset", "tiny", "--quiet"]) == 2
     assert main(["fit", "--out", str(tmp_path / "nothing"), "--resume"]) == 2
     assert "config.json not found" in capsys.readouterr().err
+
+
+def test_edge_supersampling_refines_only_silhouette_pixels(blob_capture, blob_run):
+    """``edge_spp`` re-renders the silhouette band with more rays: the interior and the
+    background are untouched, and the silhouette coverage comes closer to a dense render."""
+    from scipy.ndimage import maximum_filter, minimum_filter
+
+    from invrender import load_dataset
+    from invrender.optim.evaluate import load_run
+
+    run, _, _ = blob_run
+    vs = load_dataset(blob_capture)
+    _, model = load_run(run, vs)
+    h, w = vs.resolution
+    base = model.render_camera(vs.K[0], vs.c2w[0], h, w, spp=4)
+    edge = model.render_camera(vs.K[0], vs.c2w[0], h, w, spp=4, edge_spp=16)
+    dense = model.render_camera(vs.K[0], vs.c2w[0], h, w, spp=16)
+    cov = base["hit"]
+    band = ((cov > 0) & (cov < 1)) | (maximum_filter(cov, 3) != minimum_filter(cov, 3))
+    assert 10 < band.sum() < 0.5 * h * w
+    assert np.array_equal(edge["rgb_srgb"][~band], base["rgb_srgb"][~band])
+    assert np.allclose(edge["hit"][band] * 16, np.round(edge["hit"][band] * 16), atol=1e-4)
+    # same stratified 4x4 grid as the dense render on the band, so the same coverage there
+    assert np.abs(edge["hit"][band] - dense["hit"][band]).max() < 1e-5
+    assert np.abs(base["hit"] - dense["hit"]).sum() > np.abs(edge["hit"] - dense["hit"]).sum()
+
+
+def test_run_configs_written_before_a_model_field_load_with_the_old_model():
+    """A run's config.json without ``renderer.reflection_frequencies`` predates it: it loads
+    with 0, so its checkpoint's renderer weights keep their shape; new configs keep theirs."""
+    from invrender.appearance.neural_renderer import NeuralRenderer
+    from invrender.optim.trainer import RunConfig
+
+    d = RunConfig().to_dict()
+    assert d["renderer"]["reflection_frequencies"] > 0
+    assert RunConfig.from_dict(d).renderer.reflection_frequencies == d["renderer"]["reflection_frequencies"]
+    old = {k: dict(v) for k, v in d.items()}
+    del old["renderer"]["reflection_frequencies"]
+    cfg = RunConfig.from_dict(old)
+    assert cfg.renderer.reflection_frequencies == 0
+    assert "reflection_frequencies" not in old["renderer"]  # the caller's dict is not modified
+    # the input width differs by the reflected direction's encoding and n.v
+    new_in = NeuralRenderer(RunConfig().renderer, 16).mlp.weights[0].shape[1]
+    old_in = NeuralRenderer(cfg.renderer, 16).mlp.weights[0].shape[1]
+    assert new_in - old_in == 3 * (1 + 2 * d["renderer"]["reflection_frequencies"]) + 1

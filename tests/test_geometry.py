@@ -97,22 +97,35 @@ def test_sphere_tracing_matches_analytic_sphere_and_box():
     assert np.abs(t - tmin)[hit & hit_ref].max() < 1e-4
 
 
-def test_min_sdf_point_on_misses():
-    """Rays that miss return the point of minimal SDF along them (for the mask loss)."""
+@pytest.mark.parametrize("mode", ["iterates", "samples"])
+def test_min_sdf_point_on_misses(mode):
+    """Rays that miss return the point of minimal SDF along them (for the mask loss).
+
+    ``samples`` (IDR's uniform search) is exact to the sample spacing. ``iterates`` (the
+    tracer's own points, the default) errs by O(f*^2): sphere-tracing steps shrink near the
+    closest approach. That is what the mask loss sigmoid(-alpha f) needs, since only rays
+    with f* of order 1 / alpha feel it."""
     ns = _ns()
     o, d = _rays(2000, spread=0.95)
     sph = SphereSDF((0.0, 0.0, 0.0), 0.3)
     res = sphere_trace(sph, ns.Array3f(o.T.astype(np.float32)), ns.Array3f(d.T.astype(np.float32)),
-                       TraceConfig(n_samples=128))
+                       TraceConfig(n_samples=128, min_sdf=mode), with_min_sdf=True)
     miss = ~np.array(res.hit) & np.array(res.in_sphere)
+    assert miss.sum() > 500
     x = np.array(res.x).T[miss]
     # analytic closest approach of each missing ray to the centre (inside the unit sphere)
     t_star = -(o[miss] * d[miss]).sum(1)
     p_star = o[miss] + t_star[:, None] * d[miss]
     f_star = np.linalg.norm(p_star, axis=1) - 0.3
     f_found = np.linalg.norm(x, axis=1) - 0.3
-    chord = 2.0 / 127  # sample spacing bound along the chord
-    assert np.all(f_found >= f_star - 1e-5) and np.all(f_found - f_star < chord)
+    assert np.all(f_found >= f_star - 1e-5)
+    if mode == "samples":
+        chord = 2.0 / 127  # sample spacing bound along the chord
+        assert np.all(f_found - f_star < chord)
+    else:
+        assert np.all(f_found - f_star < 2.0 * f_star**2 + 1e-4)
+        near = f_star < 0.01  # the rays a mask loss with alpha >= 100 acts on
+        assert near.sum() > 5 and np.all(f_found[near] - f_star[near] < 2e-4)
 
 
 def _analytic_hits(o, d, c, r):

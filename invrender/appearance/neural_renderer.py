@@ -23,17 +23,26 @@ class NeuralRendererConfig:
     position_frequencies: int = 6
     """Positional-encoding frequencies of the position (IDR: 0, raw x only). Spatially
     varying albedo is much easier to represent with them."""
+    reflection_frequencies: int = 4
+    """Positional-encoding frequencies of the view direction reflected about the normal,
+    plus a row n . v (0: off, as IDR). A highlight sits at a fixed reflected direction, so
+    the network interpolates it between training views instead of learning the reflection
+    from (n, v) itself (the reparameterisation of Ref-NeRF, Verbin et al. 2022). Runs
+    written before this field existed load with 0."""
     seed: int = 1
     """Seed of the weight initialisation."""
 
 
 class NeuralRenderer:
-    """MLP over ``[PE(x), PE(v), n, z]`` -> sRGB colour (sigmoid), ReLU hidden layers."""
+    """MLP over ``[PE(x), PE(v), n, PE(r), n.v, z]`` -> sRGB colour (sigmoid), ReLU hidden
+    layers; ``r`` is the view direction reflected about the normal (when enabled)."""
 
     def __init__(self, cfg: NeuralRendererConfig, feature_dim: int):
         self.cfg = cfg
         self.feature_dim = feature_dim
         in_dim = 3 * (1 + 2 * cfg.position_frequencies) + 3 * (1 + 2 * cfg.view_frequencies) + 3 + feature_dim
+        if cfg.reflection_frequencies > 0:
+            in_dim += 3 * (1 + 2 * cfg.reflection_frequencies) + 1
         dims = [in_dim] + [cfg.hidden] * cfg.layers + [3]
         self.mlp = relu_mlp(dims, "renderer", cfg.seed)
 
@@ -51,6 +60,10 @@ class NeuralRenderer:
         n = dr.width(x)
         rows = positional_rows(x, self.cfg.position_frequencies) + positional_rows(view_dir, self.cfg.view_frequencies)
         rows += [normal[0], normal[1], normal[2]]
+        if self.cfg.reflection_frequencies > 0:
+            d_dot_n = dr.dot(view_dir, normal)  # view_dir points from the camera to the surface
+            reflected = view_dir - 2.0 * d_dot_n * normal
+            rows += positional_rows(reflected, self.cfg.reflection_frequencies) + [-d_dot_n]
         inp = rows_to_tensor(rows, n)
         if self.feature_dim > 0:
             inp = concat_rows(inp, feature, 1.0)

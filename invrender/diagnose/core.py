@@ -121,7 +121,9 @@ def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) ->
             "region_l1_after": region1}
 
 
-def _verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
+def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
+    """The report's ``verdict`` from its ``effects`` rows (a pure function of them: stored
+    reports can be re-scored, ``scripts/validate_diagnosis.py --rescore``)."""
     ok = [r for r in rows if r.get("supported") and not r.get("skipped") and r["gap_closed"] >= cfg.min_gap_closed
           and r["shrink"] > cfg.significance * r["shrink_se"]]
     if not ok:
@@ -129,6 +131,12 @@ def _verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
         return {"effect": "none", "gap_closed": 0.0,
                 "confidence": float(1.0 - max(0.0, min(1.0, best["gap_closed"] / cfg.min_gap_closed))) if best else 1.0,
                 "reason": "no supported effect closes enough of the held-out gap beyond the noise floor"}
+    # noise is the explanation of last resort: an unmodelled effect that changes the mean
+    # (a near light's Monte Carlo noise, a blur) also adds variance the noise model absorbs,
+    # while extra noise alone cannot make a mean-changing model fit better
+    structured = [r for r in ok if r["name"] != "noise"]
+    if structured:
+        ok = structured
     ok.sort(key=lambda r: -r["shrink"])
     top = ok[0]
     nested = LIBRARY[top["name"]].nests
@@ -256,13 +264,13 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
                      "seconds": time.perf_counter() - t1})
         extensions[name] = ext
     rows.sort(key=lambda r: -r["shrink"])
-    verdict = _verdict(rows, cfg)
+    decision = verdict(rows, cfg)
 
     # ---- where map: the verdict's predicted change where it changes the image, else the residual
-    ext = extensions.get(verdict["effect"])
+    ext = extensions.get(decision["effect"])
     if ext is not None and ext.prediction is not None:
         where = np.abs(ext.prediction - ctx.base).mean(-1)
-        where_source = f"|model with {verdict['effect']} - model|"
+        where_source = f"|model with {decision['effect']} - model|"
     else:
         where = err
         where_source = "|photo - model|"
@@ -280,7 +288,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         "where": {"regions": where_rows, "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
                   "map_source": where_source, "residual_maps": "residual/"},
         "effects": rows,
-        "verdict": verdict,
+        "verdict": decision,
         "timings": {**(timings or {}), "analysis": time.perf_counter() - t0,
                     "total": sum((timings or {}).values()) + time.perf_counter() - t0},
     }

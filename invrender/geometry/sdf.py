@@ -29,7 +29,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..nn import TangentMLP, concat_rows, row, rows_to_tensor, slice_flat, tangent_rows_to_tensor
+from ..nn import TangentMLP, concat_flat, concat_rows, opaque_scalar, row, rows_to_tensor, slice_flat, tangent_rows_to_tensor
 from ..variant import jit
 
 
@@ -130,10 +130,13 @@ class HashGridEncoding:
     """Multi-resolution hash grid (Mueller et al. 2022) over [-1, 1]^3, trilinear, with
     analytic derivatives of the interpolation weights. Table: Float [levels * size * F].
 
-    All levels and the 8 cell corners are evaluated in one vectorised pass over
-    ``levels x N x 8`` lanes (then ``dr.block_sum`` over the corners), so building the
-    computation costs a few dozen Python-side operations, whatever the number of levels:
-    the sphere tracer calls this dozens of times per step."""
+    All levels are evaluated in one vectorised pass over ``levels x N`` lanes; the 8 cell
+    corners are unrolled in Python and summed in registers, with the F features of a table
+    entry fetched in one packet gather. Building the computation costs about a hundred
+    Python-side operations whatever the number of levels (the sphere tracer calls this dozens
+    of times per step), and nothing wider than ``levels x N`` is ever stored: the earlier
+    ``levels x N x 8`` layout with ``dr.block_sum`` over the corners was 9x slower (primal)
+    and 4.6x slower (forward + backward), see docs/benchmarks.md."""
 
     def __init__(self, cfg: SDFConfig, rng: np.random.Generator):
         ns = jit()
@@ -155,57 +158,72 @@ class HashGridEncoding:
     def load_params(self, p: dict) -> None:
         self.table = p["hash.table"]
 
+    def _features(self, idx):
+        """The F features of table entries *idx* (UInt32, in entries): a list of F Floats."""
+        import drjit as dr
+
+        ns = jit()
+        packet = {2: ns.Array2f, 3: ns.Array3f, 4: ns.Array4f}.get(self.F)
+        if packet is not None:
+            g = dr.gather(packet, self.table, idx)
+            return [g[f] for f in range(self.F)]
+        if self.F == 1:
+            return [dr.gather(ns.Float, self.table, idx)]
+        return [dr.gather(ns.Float, self.table, idx * self.F + f) for f in range(self.F)]
+
     def __call__(self, x, n: int, with_tangent: bool):
         """-> value TensorXf [F * L, N] (rows ordered feature-major), tangent [F * L, 3, N]."""
         import drjit as dr
 
         ns = jit()
         U, L, F = ns.UInt32, self.levels, self.F
-        n_op = dr.opaque(U, n)
-        k = dr.arange(U, L * n * 8)
-        corner = k & 7
-        lp = k >> 3  # level * N + point
-        level = lp // n_op
-        point = lp - level * n_op
+        n_op = opaque_scalar(U, n)
+        k = dr.arange(U, L * n)  # level * N + point
+        level = k // n_op
+        point = k - level * n_op
         res_u = dr.gather(U, self._res, level)
         res = ns.Float(res_u)
         scale = 0.5 * res
-        cell, w_axis, d_axis, bits = [], [], [], []
+        base, frac = [], []
         for i in range(3):
             p = dr.clip((dr.gather(ns.Float, x[i], point) + 1.0) * scale, 0.0, res - 1e-4)
             c = dr.floor(p)
-            frac = p - c
-            bit = (corner >> i) & 1
-            on = bit == 1
-            cell.append(U(c) + bit)
-            w_axis.append(dr.select(on, frac, 1.0 - frac))
-            d_axis.append(dr.select(on, scale, -scale))
-            bits.append(bit)
-        w = w_axis[0] * w_axis[1] * w_axis[2]
+            base.append(U(c))
+            frac.append(p - c)
+        one_minus = [1.0 - f for f in frac]
         r1 = res_u + 1
-        dense_idx = cell[0] + cell[1] * r1 + cell[2] * (r1 * r1)
-        hash_idx = ((cell[0] * _PRIMES[0]) ^ (cell[1] * _PRIMES[1]) ^ (cell[2] * _PRIMES[2])) & (self.size - 1)
-        idx = dr.select(dr.gather(ns.Bool, self._dense, level), dense_idx, hash_idx)
-        idx = (idx + level * self.size) * F
-        rows_v, rows_t = [], []
-        dw = None
-        if with_tangent:
-            dw = [d_axis[0] * w_axis[1] * w_axis[2], d_axis[1] * w_axis[0] * w_axis[2], d_axis[2] * w_axis[0] * w_axis[1]]
-        for f in range(F):
-            g = dr.gather(ns.Float, self.table, idx + f)
-            rows_v.append(dr.block_sum(w * g, 8))  # [L * N], level-major
+        dense = dr.gather(ns.Bool, self._dense, level)
+        offset = level * self.size
+        value = [None] * F  # F x [L * N], level-major
+        tangent = [[None] * 3 for _ in range(F)]  # F x 3 x [L * N]
+        for corner in range(8):
+            bit = [(corner >> i) & 1 for i in range(3)]
+            cx, cy, cz = [base[i] + 1 if bit[i] else base[i] for i in range(3)]
+            w_axis = [frac[i] if bit[i] else one_minus[i] for i in range(3)]
+            w = w_axis[0] * w_axis[1] * w_axis[2]
+            idx = dr.select(dense, cx + cy * r1 + cz * (r1 * r1),
+                            ((cx * _PRIMES[0]) ^ (cy * _PRIMES[1]) ^ (cz * _PRIMES[2])) & (self.size - 1)) + offset
+            g = self._features(idx)
             if with_tangent:
-                # three [L * N] arrays -> the [L, 3, N] layout of the tangent tensor
-                stacked = dr.concat([dr.block_sum(dw[i] * g, 8) for i in range(3)])  # [(i * L + l) * N + p]
-                j = dr.arange(U, L * 3 * n)  # target ((l * 3 + i) * N + p)
-                lp3 = j // n_op
-                pp = j - lp3 * n_op
-                ll = lp3 // 3
-                ii = lp3 - ll * 3
-                rows_t.append(dr.gather(ns.Float, stacked, (ii * L + ll) * n_op + pp))
-        value = ns.TensorXf(dr.concat(rows_v), shape=(F * L, n))
-        tangent = ns.TensorXf(dr.concat(rows_t), shape=(F * L, 3, n)) if with_tangent else None
-        return value, tangent
+                sign = [scale if bit[i] else -scale for i in range(3)]
+                dw = [sign[0] * w_axis[1] * w_axis[2], sign[1] * w_axis[0] * w_axis[2], sign[2] * w_axis[0] * w_axis[1]]
+            for f in range(F):
+                value[f] = w * g[f] if corner == 0 else value[f] + w * g[f]
+                if with_tangent:
+                    for i in range(3):
+                        tangent[f][i] = dw[i] * g[f] if corner == 0 else tangent[f][i] + dw[i] * g[f]
+        value_t = ns.TensorXf(concat_flat(value), shape=(F * L, n))
+        if not with_tangent:
+            return value_t, None
+        # per feature, [(i * L + l) * N + p] -> the [L, 3, N] layout of the tangent tensor
+        j = dr.arange(U, L * 3 * n)  # target ((l * 3 + i) * N + p)
+        lp3 = j // n_op
+        pp = j - lp3 * n_op
+        ll = lp3 // 3
+        ii = lp3 - ll * 3
+        src = (ii * L + ll) * n_op + pp
+        rows_t = [dr.gather(ns.Float, concat_flat(tangent[f]), src) for f in range(F)]
+        return value_t, ns.TensorXf(concat_flat(rows_t), shape=(F * L, 3, n))
 
 
 # ------------------------------------------------------------------ the SDF network

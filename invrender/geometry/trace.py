@@ -9,8 +9,14 @@ active (``dr.compress``), so the work follows the rays that have not converged.
    by halving it. Converged when ``|f| < epsilon``; missed when the two ends cross.
 3. Rays that neither converged nor missed after ``max_steps`` are sampled uniformly between
    the two ends; the first sign change is refined with ``secant_steps`` secant iterations.
-4. For rays that miss, the point of minimal SDF along the ray (uniform samples in
-   ``[t_near, t_far]``) is returned too: IDR's mask loss uses it.
+4. For rays that miss, the point of minimal SDF along the ray is returned too: IDR's mask
+   loss uses it. Always available for free: the smallest SDF value among the points the
+   tracer evaluated anyway (both ends, and the fallback samples), accurate to O(f*^2) since
+   sphere-tracing steps shrink near the closest approach. With ``with_min_sdf=True`` and
+   ``min_sdf = "samples"`` (the trainer's default), IDR's search refines it: ``n_samples``
+   uniform samples in ``[t_near, t_far]`` per missing ray. That costs two thirds of a full
+   view's tracing time, so rendering skips it; fitting with the iterates alone is 1.5x
+   faster but lost 0.6-0.8 dB of held-out PSNR on the default scene (docs/benchmarks.md).
 
 The hit point is *not* differentiable here; :func:`invrender.render.idr.implicit_hit_point`
 re-attaches gradients with IDR's implicit differentiation.
@@ -20,6 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from ..nn import concat_flat, opaque_scalar
 from ..variant import jit
 
 
@@ -39,6 +46,11 @@ class TraceConfig:
     """Radius of the bounding sphere (normalised units)."""
     secant_delta: float = 1e-3
     """Step of the final secant refinement of each hit along its ray."""
+    min_sdf: str = "samples"
+    """How the minimal-SDF point of a missing ray is found when a caller asks for it (the
+    trainer's mask loss): ``"samples"`` (IDR's ``n_samples`` uniform samples per missing
+    ray) or ``"iterates"`` (the smallest SDF among the points the tracer evaluated; no
+    extra work, lower quality fits)."""
 
 
 @dataclass
@@ -71,9 +83,12 @@ def ray_sphere(o, d, radius: float):
     return hit & (t1 > 0), t0, t1
 
 
-def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
+def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None, with_min_sdf: bool = False) -> TraceResult:
     """Trace rays ``o + t d`` (Array3f, *d* unit length, normalised coordinates) against
-    ``sdf.distance``. Nothing here is recorded for AD."""
+    ``sdf.distance``. Nothing here is recorded for AD.
+
+    ``with_min_sdf``: find the minimal-SDF point of missing rays as ``cfg.min_sdf`` says
+    (for a mask loss); otherwise it is the tracer's own best point (free)."""
     import drjit as dr
 
     ns = jit()
@@ -87,7 +102,10 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
         t_b = ns.Float(t_far)
         converged = dr.zeros(ns.Bool, n)
         missed = ~in_sphere
-        dr.eval(t_f, t_b, converged, missed)
+        # smallest SDF seen along each ray, and where (the mask loss's point on misses)
+        best_f = dr.full(ns.Float, 1e10, n)
+        best_t = ns.Float(t_near)
+        dr.eval(t_f, t_b, converged, missed, best_f, best_t)
 
         active = dr.compress(~missed)
         steps = 0
@@ -100,13 +118,19 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
             tb = dr.gather(ns.Float, t_b, active)
             m = dr.width(active)
             # evaluate both ends in one batch
-            pts = ns.Array3f(dr.concat([oa[0] + tf * da[0], oa[0] + tb * da[0]]),
-                             dr.concat([oa[1] + tf * da[1], oa[1] + tb * da[1]]),
-                             dr.concat([oa[2] + tf * da[2], oa[2] + tb * da[2]]))
+            front, back = oa + tf * da, oa + tb * da
+            dr.eval(front, back)  # one kernel for both ends' points
+            pts = ns.Array3f(*[concat_flat([front[i], back[i]]) for i in range(3)])
             f = sdf.distance(pts)
             ff = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m))
-            fb = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m) + dr.opaque(ns.UInt32, m))
+            fb = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m) + opaque_scalar(ns.UInt32, m))
             conv_now = dr.abs(ff) < cfg.epsilon
+            bf = dr.gather(ns.Float, best_f, active)
+            back_lower = fb < ff
+            f_seen = dr.select(back_lower, fb, ff)
+            better = f_seen < bf
+            dr.scatter(best_f, f_seen, active, better)
+            dr.scatter(best_t, dr.select(back_lower, tb, tf), active, better)
             # overshoot (inside the surface, f < 0): step back by |f| / 2
             tf_next = dr.select(ff < 0, tf + 0.5 * ff, tf + ff)
             tb_next = dr.select(fb < 0, tb - 0.5 * fb, tb - fb)
@@ -116,13 +140,13 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
             dr.scatter(t_b, tb_next, active)
             dr.scatter(converged, conv_now, active)
             dr.scatter(missed, crossed, active)
-            dr.eval(t_f, t_b, converged, missed)
+            dr.eval(t_f, t_b, converged, missed, best_f, best_t)
             active = dr.compress(~converged & ~missed)
 
         # 3. rays still undecided: uniform samples between the two ends, then secant
         undecided = dr.compress(~converged & ~missed)
         if dr.width(undecided) > 0:
-            _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, undecided, cfg)
+            _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, undecided, cfg, best_f, best_t)
 
         hit = converged & in_sphere
         # 3b. one secant step along the ray on every hit: |f| < epsilon bounds the distance to
@@ -134,19 +158,22 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None) -> TraceResult:
             th = dr.gather(ns.Float, t_f, hit_idx)
             m = dr.width(hit_idx)
             step = cfg.secant_delta
-            both = sdf.distance(ns.Array3f(*[dr.concat([oh[i] + th * dh[i], oh[i] + (th - step) * dh[i]]) for i in range(3)]))
+            both = sdf.distance(ns.Array3f(*[concat_flat([oh[i] + th * dh[i], oh[i] + (th - step) * dh[i]]) for i in range(3)]))
             f1 = dr.gather(ns.Float, both, dr.arange(ns.UInt32, m))
-            f2 = dr.gather(ns.Float, both, dr.arange(ns.UInt32, m) + dr.opaque(ns.UInt32, m))
+            f2 = dr.gather(ns.Float, both, dr.arange(ns.UInt32, m) + opaque_scalar(ns.UInt32, m))
             slope = (f1 - f2) / step
             dt = dr.clip(-f1 / dr.select(slope < -1e-3, slope, -1e-3), -step, step)
             dr.scatter(t_f, th + dr.select(slope < -1e-3, dt, 0.0), hit_idx)
         # 4. minimal-SDF point on rays that miss but cross the sphere
-        t_min = ns.Float(t_f)
-        miss_idx = dr.compress(~hit & in_sphere)
-        if dr.width(miss_idx) > 0:
-            tmin_m = _min_sdf_t(sdf, o, d, t_near, t_far, miss_idx, cfg)
-            dr.scatter(t_min, tmin_m, miss_idx)
-        t_out = dr.select(hit, t_f, t_min)
+        if cfg.min_sdf not in ("samples", "iterates"):
+            from ..errors import InvRenderError
+
+            raise InvRenderError(f"trace.min_sdf={cfg.min_sdf!r}: use 'samples' or 'iterates'")
+        if with_min_sdf and cfg.min_sdf == "samples":
+            miss_idx = dr.compress(~hit & in_sphere)
+            if dr.width(miss_idx) > 0:
+                dr.scatter(best_t, _min_sdf_t(sdf, o, d, t_near, t_far, miss_idx, cfg), miss_idx)
+        t_out = dr.select(hit, t_f, best_t)
         x = o + t_out * d
         dr.eval(hit, t_out, x)
         return TraceResult(hit=hit, t=t_out, x=x, in_sphere=in_sphere, steps=steps)
@@ -158,7 +185,7 @@ def _sample_points(o, d, idx, t0, t1, n_samples: int):
 
     ns = jit()
     m = dr.width(idx)
-    m_op = dr.opaque(ns.UInt32, m)  # ray count changes every call: keep it out of the kernel
+    m_op = opaque_scalar(ns.UInt32, m)  # ray count changes every call: keep it out of the kernel
     k = dr.arange(ns.UInt32, m * n_samples)
     ray = k % m_op
     s = ns.Float(k // m_op)
@@ -169,7 +196,9 @@ def _sample_points(o, d, idx, t0, t1, n_samples: int):
     return dr.gather(ns.Array3f, o, gi) + t * dr.gather(ns.Array3f, d, gi), t, m
 
 
-def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceConfig):
+def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceConfig, best_f, best_t):
+    """Uniform samples between the two ends of the undecided rays *idx*; secant refinement of
+    the first sign change (a hit), else a miss. Updates the rays' smallest SDF seen."""
     import drjit as dr
 
     ns = jit()
@@ -182,13 +211,20 @@ def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceCo
     first = dr.full(ns.UInt32, cfg.n_samples, m)
     found = dr.zeros(ns.Bool, m)
     lanes = dr.arange(ns.UInt32, m)
-    m_op = dr.opaque(ns.UInt32, m)
+    m_op = opaque_scalar(ns.UInt32, m)
+    bf = dr.gather(ns.Float, best_f, idx)
+    bt = dr.gather(ns.Float, best_t, idx)
     for s in range(cfg.n_samples):
         fs = dr.gather(ns.Float, f, lanes + s * m_op)
         newly = ~found & (fs < 0)
         first = dr.select(newly, s, first)
         found |= newly
-    dr.eval(first, found)
+        better = fs < bf
+        bf = dr.select(better, fs, bf)
+        bt = dr.select(better, dr.gather(ns.Float, t, lanes + s * m_op), bt)
+    dr.scatter(best_f, bf, idx)
+    dr.scatter(best_t, bt, idx)
+    dr.eval(first, found, best_f, best_t)
     sel = dr.compress(found)
     if dr.width(sel) > 0:
         fi = dr.gather(ns.UInt32, first, sel)
@@ -230,7 +266,7 @@ def _min_sdf_t(sdf, o, d, t_near, t_far, idx, cfg: TraceConfig):
     f = sdf.distance(pts)
     dr.eval(f, t)
     lanes = dr.arange(ns.UInt32, m)
-    m_op = dr.opaque(ns.UInt32, m)
+    m_op = opaque_scalar(ns.UInt32, m)
     best_f = dr.full(ns.Float, 1e10, m)
     best_t = dr.gather(ns.Float, t, lanes)
     for s in range(cfg.n_samples):

@@ -37,8 +37,12 @@ def load_run(run: str | Path, vs, cfg: RunConfig | None = None) -> tuple[RunConf
     return cfg, model_from_checkpoint(cfg, vs.K[train], vs.c2w[train], ckpts[-1])
 
 
-def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dict:
-    """Evaluate *run* against *dataset* (path or ViewSet); returns and writes ``eval.json``."""
+def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_spp: int = 64) -> dict:
+    """Evaluate *run* against *dataset* (path or ViewSet); returns and writes ``eval.json``.
+
+    Held-out views are rendered with *spp* stratified rays per pixel, and silhouette pixels
+    (where those rays disagree on the hit) again with *edge_spp* (0: off), see
+    :meth:`Model.render_view`."""
     import trimesh
 
     from ..data import load_dataset
@@ -54,7 +58,8 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dic
     vs = resample_viewset(vs_full, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
     cfg, model = load_run(run, vs, cfg)
     _, held = holdout_split(vs.n_views, cfg.data.holdout_every)
-    result: dict = {"run": str(run), "dataset": str(vs.root), "heldout_views": [vs.view_ids[i] for i in held]}
+    result: dict = {"run": str(run), "dataset": str(vs.root), "heldout_views": [vs.view_ids[i] for i in held],
+                    "spp": spp, "edge_spp": edge_spp}
 
     radius = float(np.cbrt(abs(np.linalg.det(vs.scale_mat[:3, :3]))))
     mesh_path = run / "mesh.ply"
@@ -74,7 +79,7 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False) -> dic
     per_view = []
     h, w = vs.resolution
     for pos in held:
-        r = model.render_camera(vs.K[pos], vs.c2w[pos], h, w, spp=spp)
+        r = model.render_camera(vs.K[pos], vs.c2w[pos], h, w, spp=spp, edge_spp=edge_spp)
         photo = linear_to_srgb(vs.images[pos])
         pred = np.clip(r["rgb_srgb"], 0, 1)
         m = vs.masks[pos]

@@ -33,7 +33,8 @@ def eikonal_loss(gradient):
     """Mean of (|grad f| - 1)^2 over the sample points."""
     import drjit as dr
 
-    return dr.mean(dr.square(dr.norm(gradient) - 1.0))
+    # dr.mean would put 1 / N into the kernel as a literal: N changes every step
+    return dr.sum(dr.square(dr.norm(gradient) - 1.0)) / opaque(dr.width(gradient))
 
 
 def scalar(x) -> float:

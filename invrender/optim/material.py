@@ -301,11 +301,12 @@ def _visibility_table(model, pix, h: int, w: int, trace_cfg, vis_cfg, quiet: boo
     return ns.Float(out.reshape(-1))
 
 
-def evaluate_material(run: str | Path, dataset=None, spp: int = 4) -> dict:
+def evaluate_material(run: str | Path, dataset=None, spp: int = 4, edge_spp: int = 64) -> dict:
     """Held-out views of a run's material stage: image PSNR of the physical renders, and,
     where the dataset has ground truth (``gt/albedo``, ``gt/roughness``, ``gt/metallic``),
     albedo PSNR after per-channel scale alignment, roughness and metallic MAE. Writes and
-    returns ``RUN/material_eval.json``."""
+    returns ``RUN/material_eval.json``. Silhouette pixels are rendered again with
+    *edge_spp* rays (0: off), as in :func:`invrender.optim.evaluate.evaluate`."""
     import drjit as dr
 
     from ..data.image_io import linear_to_srgb, read_exr
@@ -323,7 +324,7 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4) -> dict:
     has_gt = gt is not None and (gt / "albedo").is_dir() and cfg.data.downscale <= 1 and not cfg.data.res
     per_view, alb_p, alb_t, rough_p, rough_t, met_p, met_t = [], [], [], [], [], [], []
     for pos in held:
-        r = model.render_camera(vs.K[pos], vs.c2w[pos], h, w, spp=spp)
+        r = model.render_camera(vs.K[pos], vs.c2w[pos], h, w, spp=spp, edge_spp=edge_spp)
         photo = linear_to_srgb(vs.images[pos])
         m = vs.masks[pos]
         rec = {"view": vs.view_ids[pos], "psnr": psnr(np.clip(r["rgb_srgb"], 0, 1), photo),
@@ -353,7 +354,7 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4) -> dict:
         rough_p.append(rough[sel]); rough_t.append(read_exr(gt / "roughness" / name).reshape(-1, 3)[sel, 0])
         if (gt / "metallic").is_dir():
             met_p.append(met[sel]); met_t.append(read_exr(gt / "metallic" / name).reshape(-1, 3)[sel, 0])
-    result = {"run": str(run), "heldout_views": [vs.view_ids[i] for i in held], "spp": spp,
+    result = {"run": str(run), "heldout_views": [vs.view_ids[i] for i in held], "spp": spp, "edge_spp": edge_spp,
               "psnr": float(np.mean([p["psnr"] for p in per_view])) if per_view else None,
               "psnr_masked": float(np.mean([p["psnr_masked"] for p in per_view])) if per_view else None,
               "per_view": per_view}
@@ -472,7 +473,7 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
                                                    mc.visibility.directions)
         o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float((rem % w + jitter[0] - 0.5).astype(np.float32)),
                               ns.Float((rem // w + jitter[1] - 0.5).astype(np.float32)))
-        res = render_rays(model.sdf, phys, o, d, cfg.trace)
+        res = render_rays(model.sdf, phys, o, d, cfg.trace, with_min_sdf=True)  # mask loss
         pix_d = ns.UInt32(pix.astype(np.uint32))
         gt_mask = dr.gather(ns.Bool, mask_all, pix_d)
         hit_pix = dr.gather(ns.UInt32, pix_d, res.hit_index)

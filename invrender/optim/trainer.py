@@ -37,7 +37,7 @@ from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig
 from ..render.idr import render_rays, scatter_hits
 from ..variant import jit
-from ..nn import Adam
+from ..nn import Adam, concat_flat
 from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar
 
 
@@ -131,7 +131,17 @@ class RunConfig:
         unknown = sorted(set(d) - set(parts))
         if unknown:
             raise InvRenderError(f"{where}: unknown section(s) {unknown}; valid: {sorted(parts)}")
+        d = {k: dict(v) for k, v in d.items()}
+        # fields added later, with the value that reproduces runs written before them
+        for section, key, legacy in _LEGACY_DEFAULTS:
+            if section in d:
+                d[section].setdefault(key, legacy)
         return RunConfig(**{k: dataclass_from_dict(cls, d.get(k, {}), f"{where} [{k}]") for k, cls in parts.items()})
+
+
+_LEGACY_DEFAULTS = (("renderer", "reflection_frequencies", 0),)
+"""(section, key, value) for config fields whose default changed the model: a run's
+``config.json`` without the key was written before it and loads with *value*."""
 
 
 def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None, res=None,
@@ -213,44 +223,69 @@ class Model:
         self.renderer.load_params(part("renderer/"))
         self.rig.load_params(part("cam/"))
 
-    def render_camera(self, K: np.ndarray, c2w: np.ndarray, h: int, w: int, spp: int = 1) -> dict:
+    def render_camera(self, K: np.ndarray, c2w: np.ndarray, h: int, w: int, spp: int = 1, edge_spp: int = 0) -> dict:
         """Render a camera that is not in the rig (e.g. a held-out view): K ``[3, 3]``, c2w
         ``[4, 4]`` in normalised coordinates, no pose correction. See :meth:`render_view`."""
-        return self.render_view(0, h, w, spp=spp, rig=CameraRig(K[None], c2w[None]))
+        return self.render_view(0, h, w, spp=spp, rig=CameraRig(K[None], c2w[None]), edge_spp=edge_spp)
 
-    def render_view(self, view: int, h: int, w: int, chunk: int = 1 << 14, spp: int = 1, rig=None) -> dict:
+    def render_view(self, view: int, h: int, w: int, chunk: int = 1 << 14, spp: int = 1, rig=None,
+                    edge_spp: int = 0) -> dict:
         """Render a full view of *rig* (default: the model's; *view* indexes it): sRGB colour,
         normals, hit coverage, each ``[H, W, ...]``. ``spp`` a square: 1 (pixel centres), 4 (2 x 2), ...
 
         Sub-pixel samples are averaged in *linear* radiance (misses count as black), as a
         camera's pixel integrates light, and only then encoded to sRGB: averaging sRGB values
-        darkens every partly covered silhouette pixel."""
+        darkens every partly covered silhouette pixel.
+
+        ``edge_spp`` (a square larger than ``spp``; 0: off) is adaptive anti-aliasing: pixels
+        whose ``spp`` samples disagree on hitting the surface, and pixels whose coverage
+        differs from one of their 8 neighbours', are rendered again with ``edge_spp``
+        stratified samples. Coverage from 4 samples is quantised to quarters, which is most
+        of the error along silhouettes."""
         import drjit as dr
+        from scipy.ndimage import maximum_filter, minimum_filter
 
         from ..data.image_io import linear_to_srgb, srgb_to_linear
 
         ns = jit()
-        rgb_linear = np.zeros((h * w, 3), np.float32)
-        normal = np.zeros((h * w, 3), np.float32)
-        hits = np.zeros(h * w, np.float32)
-        side = int(round(math.sqrt(spp)))
-        if side * side != spp or side < 1:
-            raise InvRenderError(f"spp {spp}: use a square number (1, 4, 9, 16): the samples form a stratified grid")
-        offsets = [((i + 0.5) / side - 0.5, (j + 0.5) / side - 0.5) for i in range(side) for j in range(side)]
-        with dr.suspend_grad():
-            for s in range(0, h * w, chunk):
-                pix = np.arange(s, min(s + chunk, h * w))
-                for dx, dy in offsets:
-                    col = ns.Float((pix % w).astype(np.float32) + dx)
-                    row = ns.Float((pix // w).astype(np.float32) + dy)
-                    view_idx = dr.zeros(ns.UInt32, len(pix)) + view
-                    o, d = (rig or self.rig).rays(view_idx, col, row)
-                    out = render_rays(self.sdf, self.renderer, o, d, self.cfg.trace)
-                    n = len(pix)
-                    rgb_srgb = np.array(scatter_hits(out.rgb_hit, out.hit_index, n)).T
-                    rgb_linear[pix] += srgb_to_linear(np.clip(rgb_srgb, 0.0, 1.0)) / len(offsets)
-                    normal[pix] += np.array(scatter_hits(out.normal_hit, out.hit_index, n)).T / len(offsets)
-                    hits[pix] += np.array(out.hit, dtype=np.float32) / len(offsets)
+
+        def grid(count: int, name: str) -> list:
+            side = int(round(math.sqrt(count)))
+            if side * side != count or side < 1:
+                raise InvRenderError(f"{name} {count}: use a square number (1, 4, 9, 16, ...): the samples form a stratified grid")
+            return [((i + 0.5) / side - 0.5, (j + 0.5) / side - 0.5) for i in range(side) for j in range(side)]
+
+        def render_pixels(pixels: np.ndarray, offsets: list):
+            """Mean linear radiance, normal and coverage of *pixels* over the sub-pixel *offsets*."""
+            rgb_lin = np.zeros((len(pixels), 3), np.float32)
+            nrm = np.zeros((len(pixels), 3), np.float32)
+            cov = np.zeros(len(pixels), np.float32)
+            with dr.suspend_grad():
+                for s in range(0, len(pixels), chunk):
+                    pix = pixels[s:s + chunk]
+                    sl = slice(s, s + len(pix))
+                    for dx, dy in offsets:
+                        col = ns.Float((pix % w).astype(np.float32) + dx)
+                        row = ns.Float((pix // w).astype(np.float32) + dy)
+                        view_idx = dr.zeros(ns.UInt32, len(pix)) + view
+                        o, d = (rig or self.rig).rays(view_idx, col, row)
+                        out = render_rays(self.sdf, self.renderer, o, d, self.cfg.trace)
+                        n = len(pix)
+                        rgb_srgb = np.array(scatter_hits(out.rgb_hit, out.hit_index, n)).T
+                        rgb_lin[sl] += srgb_to_linear(np.clip(rgb_srgb, 0.0, 1.0)) / len(offsets)
+                        nrm[sl] += np.array(scatter_hits(out.normal_hit, out.hit_index, n)).T / len(offsets)
+                        cov[sl] += np.array(out.hit, dtype=np.float32) / len(offsets)
+            return rgb_lin, nrm, cov
+
+        offsets = grid(spp, "spp")
+        rgb_linear, normal, hits = render_pixels(np.arange(h * w), offsets)
+        if edge_spp and edge_spp > spp:
+            edge_offsets = grid(edge_spp, "edge_spp")
+            cov = hits.reshape(h, w)
+            # partly covered pixels, and both sides of any change of coverage
+            edge = np.flatnonzero(((cov > 0) & (cov < 1)) | (maximum_filter(cov, 3) != minimum_filter(cov, 3)))
+            if len(edge):
+                rgb_linear[edge], normal[edge], hits[edge] = render_pixels(edge, edge_offsets)
         rgb = linear_to_srgb(rgb_linear).astype(np.float32)
         return {"rgb_srgb": rgb.reshape(h, w, 3), "normal": normal.reshape(h, w, 3), "hit": hits.reshape(h, w)}
 
@@ -338,7 +373,12 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     threads_before = dr.thread_count()
     if fc.deterministic:  # before the model: its sphere pre-fit accumulates gradients too
         dr.set_thread_count(1)
+    t_init = time.perf_counter()
     model = Model(without_sphere_prefit(cfg) if resume else cfg, vs.K[train], vs.c2w[train])
+    # the sphere pre-fit runs lazily: finish it here, so the first step's time is the step's
+    dr.eval(*model.params().values())
+    dr.sync_thread()
+    init_s = time.perf_counter() - t_init
     opt = Adam(model.params(), lr=fc.lr, eps=1e-12)
     for k in opt.params:
         if k.startswith("cam/"):
@@ -396,7 +436,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             colour_mask = dr.gather(ns.Bool, lv.colour_mask, pix_d)
             o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float(col.astype(np.float32)),
                                   ns.Float(row.astype(np.float32)))
-            res = render_rays(model.sdf, model.renderer, o, d, cfg.trace)
+            res = render_rays(model.sdf, model.renderer, o, d, cfg.trace, with_min_sdf=True)  # mask loss
             n = fc.batch_rays
             # colour: hits inside the mask
             m_hit = dr.gather(ns.Bool, colour_mask, res.hit_index)
@@ -413,7 +453,9 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             opt.step(lr)
             model.load_params(opt.params)
             it += 1
-            if compile_s is None:
+            if compile_s is None:  # compilation (or kernel-cache loads) + one step
+                dr.eval(*opt.params.values())
+                dr.sync_thread()
                 compile_s = time.perf_counter() - t_it
             if it % fc.log_every == 0 or it == fc.iters:
                 w_sum = scalar(dr.sum(w_hit))
@@ -442,7 +484,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     mesh_path = export_mesh(model, vs, out / "mesh.ply", fc.mesh_resolution)
     if held:
         _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
-    metrics = {"iterations": it, "fit_seconds": fit_seconds, "first_step_seconds": compile_s,
+    metrics = {"iterations": it, "fit_seconds": fit_seconds, "init_seconds": init_s, "first_step_seconds": compile_s,
                "interrupted": interrupted["flag"], "mesh": str(mesh_path), "history": history}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     if interrupted["flag"]:
@@ -479,7 +521,7 @@ def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points
         k = min(n_hit, eikonal_points - n_uni)
         near = dr.gather(ns.Array3f, dr.detach(res.x_hit), ns.UInt32(rng.integers(0, n_hit, k).astype(np.uint32)))
         near = near + ns.Array3f(rng.normal(0.0, 0.02, (3, k)).astype(np.float32))
-        pts = ns.Array3f(*[dr.concat([pts[i], near[i]]) for i in range(3)])
+        pts = ns.Array3f(*[concat_flat([pts[i], near[i]]) for i in range(3)])
     return l_mask, eikonal_loss(sdf(pts, with_gradient=True).gradient)
 
 

@@ -37,7 +37,8 @@ class RayBatchOutput:
     t: object
     """Float [N]: hit distance, or distance of the minimal-SDF point for misses (detached)."""
     x_trace: object
-    """Array3f [N]: traced hit point, or minimal-SDF point on a miss (detached)."""
+    """Array3f [N]: traced hit point, or minimal-SDF point on a miss (detached; searched
+    only with ``with_min_sdf``, else the tracer's best point)."""
     in_sphere: object
     """Bool [N]: the ray meets the bounding sphere."""
 
@@ -59,14 +60,16 @@ def implicit_hit_point(sdf, o, d, t0):
     return x, s0
 
 
-def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None) -> RayBatchOutput:
+def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None, with_min_sdf: bool = False) -> RayBatchOutput:
     """Render rays (Array3f origin / unit direction, normalised coordinates, may carry
-    gradients) with the SDF and an appearance model ``renderer(x, n, view_dir, z)``."""
+    gradients) with the SDF and an appearance model ``renderer(x, n, view_dir, z)``.
+    ``with_min_sdf``: search the minimal-SDF point of missing rays (``x_trace``) as the
+    trace config says, for a mask loss (see :func:`~invrender.geometry.trace.sphere_trace`)."""
     import drjit as dr
 
     ns = jit()
     o, d = ns.Array3f(o), ns.Array3f(d)  # also accepts Mitsuba's Point3f / Vector3f
-    tr = sphere_trace(sdf, dr.detach(o), dr.detach(d), trace_cfg)
+    tr = sphere_trace(sdf, dr.detach(o), dr.detach(d), trace_cfg, with_min_sdf=with_min_sdf)
     idx = dr.compress(tr.hit)
     o_h = dr.gather(ns.Array3f, o, idx)
     d_h = dr.gather(ns.Array3f, d, idx)
