@@ -131,3 +131,46 @@ def test_run_configs_written_before_a_model_field_load_with_the_old_model():
     new_in = NeuralRenderer(RunConfig().renderer, 16).mlp.weights[0].shape[1]
     old_in = NeuralRenderer(cfg.renderer, 16).mlp.weights[0].shape[1]
     assert new_in - old_in == 3 * (1 + 2 * d["renderer"]["reflection_frequencies"]) + 1
+
+
+def test_camera_refinement_recovers_perturbed_poses(tmp_path):
+    """``fit.train_cameras`` on the synthetic ``pose_error`` effect (cameras written with
+    about 2 degrees of error): the refined cameras reproject the true surface much closer to
+    where the true cameras do than the written ones."""
+    import trimesh
+
+    from invrender import load_dataset, synth
+    from invrender.data.viewset import project_points
+    from invrender.optim.evaluate import load_run
+    from invrender.optim.trainer import fit
+    from invrender.synthetic.spec import load_scene_spec
+
+    from conftest import REPO
+
+    spec = load_scene_spec(REPO / "scenes" / "blob.toml")
+    spec.render = dataclasses.replace(spec.render, aov_spp=4, effect_spp=16)
+    spec.object = dataclasses.replace(spec.object, mesh_resolution=96)
+    data = tmp_path / "posed"
+    synth(spec, data, views=16, res=32, spp=32, effects=["pose_error=2.0"], quiet=True)
+    cfg = _tiny(400)
+    cfg.fit = dataclasses.replace(cfg.fit, train_cameras=True)
+    cfg.data = dataclasses.replace(cfg.data, holdout_every=0)
+    fit(data, tmp_path / "run", cfg, quiet=True)
+    vs = load_dataset(data)
+    _, model = load_run(tmp_path / "run", vs)
+    meta = json.loads((data / "gt" / "scene.json").read_text())
+    S_inv = np.linalg.inv(vs.scale_mat)
+    c2w_true = np.array([S_inv @ np.array(c) for c in meta["c2w_true"]])
+    for c in c2w_true:
+        c[:3, :3] /= np.cbrt(np.linalg.det(c[:3, :3]))
+    pts = vs.to_normalized(np.asarray(trimesh.load(data / "gt" / "mesh.ply", process=False).vertices))[::20]
+
+    def reprojection_px(c2w):
+        return np.mean([np.linalg.norm(project_points(pts, vs.K[v], np.linalg.inv(c2w[v]))[0]
+                                       - project_points(pts, vs.K[v], np.linalg.inv(c2w_true[v]))[0], axis=1).mean()
+                        for v in range(vs.n_views)])
+
+    written, refined = reprojection_px(vs.c2w), reprojection_px(model.rig.corrected_c2w())
+    print(f"reprojection error: written {written:.3f} px, refined {refined:.3f} px")
+    assert written > 0.5  # the effect moved the cameras
+    assert refined < 0.6 * written, (written, refined)

@@ -445,7 +445,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             l_rgb = rgb_l1(res.rgb_hit, t_hit, w_hit, n)
             alpha = fc.mask_alpha * 2.0 ** min(fc.mask_alpha_doublings,
                                                math.floor(frac / 0.8 * (fc.mask_alpha_doublings + 1)))
-            l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, n, fc.eikonal_points, rng)
+            l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, n, fc.eikonal_points, rng, o, d)
             loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
             dr.backward(loss)
             warm = min(1.0, (it + 1) / max(1, fc.warmup))
@@ -501,16 +501,24 @@ def save_npz(path: Path, arrays: dict) -> None:
             np.savez(fh, **arrays)
 
 
-def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng):
+def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng, o=None, d=None):
     """IDR's mask loss (every ray in the sphere that is not a hit inside the mask, at its hit
     or minimal-SDF point) and the eikonal loss (half uniform in [-1, 1]^3, half near the
-    batch's hits) for a batch rendered by :func:`render_rays`."""
+    batch's hits) for a batch rendered by :func:`render_rays`.
+
+    ``o``, ``d``: the batch's rays. As in IDR, the mask-loss points are then ``o + t d`` with
+    only ``t`` detached, so the silhouette pulls on the cameras too (camera refinement);
+    without them the traced points are used (the same values, no camera gradient)."""
     import drjit as dr
 
     ns = jit()
     sel = dr.compress(~(res.hit & gt_mask) & res.in_sphere)
     if dr.width(sel) > 0:
-        f_sel = sdf.distance(dr.gather(ns.Array3f, res.x_trace, sel))
+        if o is not None:
+            x_sel = dr.gather(ns.Array3f, o, sel) + dr.gather(ns.Float, res.t, sel) * dr.gather(ns.Array3f, d, sel)
+        else:
+            x_sel = dr.gather(ns.Array3f, res.x_trace, sel)
+        f_sel = sdf.distance(x_sel)
         l_mask = mask_loss(f_sel, dr.gather(ns.Bool, gt_mask, sel), opaque(alpha), n_rays)
     else:
         l_mask = ns.Float(0.0)
