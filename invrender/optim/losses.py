@@ -29,12 +29,19 @@ def mask_loss(sdf_values, target_mask, alpha, n_rays: int):
     return dr.sum(bce) / (alpha * n_rays)
 
 
+def mean(x):
+    """``dr.mean(x)`` with the count as an opaque value: ``dr.mean`` puts 1 / N into the
+    kernel as a literal, and N (hits, sample points) changes every step."""
+    import drjit as dr
+
+    return dr.sum(x) / opaque(dr.width(x))
+
+
 def eikonal_loss(gradient):
     """Mean of (|grad f| - 1)^2 over the sample points."""
     import drjit as dr
 
-    # dr.mean would put 1 / N into the kernel as a literal: N changes every step
-    return dr.sum(dr.square(dr.norm(gradient) - 1.0)) / opaque(dr.width(gradient))
+    return mean(dr.square(dr.norm(gradient) - 1.0))
 
 
 def scalar(x) -> float:

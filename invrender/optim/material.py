@@ -153,7 +153,7 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
     from ..data.image_io import linear_to_srgb, write_exr
     from ..render.idr import render_rays
     from ..render.physical import PhysicalRenderer
-    from .losses import rgb_l1, scalar
+    from .losses import mean, rgb_l1, scalar
 
     ns = jit()
     run = Path(run)
@@ -222,16 +222,16 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
             f2 = model.sdf(x2, with_gradient=False, with_feature=True).feature
         p1, p2 = phys.svbrdf(x, f1), phys.svbrdf(x2, f2)
         diff = dr.abs(p1.base_color - p2.base_color)
-        l_smooth = dr.mean(diff[0] + diff[1] + diff[2] + dr.abs(p1.roughness - p2.roughness)
-                           + dr.abs(p1.metallic - p2.metallic))
-        l_metal = dr.mean(p1.metallic)
+        l_smooth = mean(diff[0] + diff[1] + diff[2] + dr.abs(p1.roughness - p2.roughness)
+                        + dr.abs(p1.metallic - p2.metallic))
+        l_metal = mean(p1.metallic)
         loss = loss + sv.smoothness_weight * l_smooth + sv.metallic_sparsity_weight * l_metal
         dr.backward(loss)
         opt.step(mc.lr * mc.lr_final_factor ** (it / max(1, mc.iters - 1)))
         if compile_s is None:
             compile_s = time.perf_counter() - t_it
         if (it + 1) % mc.log_every == 0 or it + 1 == mc.iters:
-            mse = scalar(dr.mean(dr.squared_norm(dr.detach(res.rgb_hit) - target))) / 3.0
+            mse = scalar(mean(dr.squared_norm(dr.detach(res.rgb_hit) - target))) / 3.0
             rec = {"iter": it + 1, "loss": scalar(loss), "rgb": scalar(l_rgb), "smooth": scalar(l_smooth),
                    "metallic_mean": scalar(l_metal), "psnr_batch": 10 * math.log10(1.0 / max(mse, 1e-12)),
                    "elapsed_s": time.perf_counter() - t0}
