@@ -501,23 +501,21 @@ def save_npz(path: Path, arrays: dict) -> None:
             np.savez(fh, **arrays)
 
 
-def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng, o=None, d=None):
+def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng, o, d):
     """IDR's mask loss (every ray in the sphere that is not a hit inside the mask, at its hit
     or minimal-SDF point) and the eikonal loss (half uniform in [-1, 1]^3, half near the
     batch's hits) for a batch rendered by :func:`render_rays`.
 
-    ``o``, ``d``: the batch's rays. As in IDR, the mask-loss points are then ``o + t d`` with
-    only ``t`` detached, so the silhouette pulls on the cameras too (camera refinement);
-    without them the traced points are used (the same values, no camera gradient)."""
+    ``o``, ``d``: the batch's rays (differentiable). As in IDR, the mask-loss points are
+    ``o + t d`` with only ``t`` detached, so the silhouettes pull on the cameras too (camera
+    refinement); the traced points (``res.x_trace``, detached) have the same values but no
+    camera gradient."""
     import drjit as dr
 
     ns = jit()
     sel = dr.compress(~(res.hit & gt_mask) & res.in_sphere)
     if dr.width(sel) > 0:
-        if o is not None:
-            x_sel = dr.gather(ns.Array3f, o, sel) + dr.gather(ns.Float, res.t, sel) * dr.gather(ns.Array3f, d, sel)
-        else:
-            x_sel = dr.gather(ns.Array3f, res.x_trace, sel)
+        x_sel = dr.gather(ns.Array3f, o, sel) + dr.gather(ns.Float, res.t, sel) * dr.gather(ns.Array3f, d, sel)
         f_sel = sdf.distance(x_sel)
         l_mask = mask_loss(f_sel, dr.gather(ns.Bool, gt_mask, sel), opaque(alpha), n_rays)
     else:

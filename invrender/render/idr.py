@@ -63,7 +63,7 @@ def implicit_hit_point(sdf, o, d, t0):
 def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None, with_min_sdf: bool = False) -> RayBatchOutput:
     """Render rays (Array3f origin / unit direction, normalised coordinates, may carry
     gradients) with the SDF and an appearance model ``renderer(x, n, view_dir, z)``.
-    ``with_min_sdf``: search the minimal-SDF point of missing rays (``x_trace``) as the
+    ``with_min_sdf``: search the minimal-SDF point of missing rays (``t``, ``x_trace``) as the
     trace config says, for a mask loss (see :func:`~invrender.geometry.trace.sphere_trace`)."""
     import drjit as dr
 
