@@ -212,6 +212,8 @@ class HashGridEncoding:
                 if with_tangent:
                     for i in range(3):
                         tangent[f][i] = dw[i] * g[f] if corner == 0 else tangent[f][i] + dw[i] * g[f]
+        if with_tangent:  # values and tangents share the corner gathers: one kernel for all
+            dr.eval(*value, *[t for per_feature in tangent for t in per_feature])
         value_t = ns.TensorXf(concat_flat(value), shape=(F * L, n))
         if not with_tangent:
             return value_t, None

@@ -41,8 +41,7 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
     """Evaluate *run* against *dataset* (path or ViewSet); returns and writes ``eval.json``.
 
     Held-out views are rendered with *spp* stratified rays per pixel, and silhouette pixels
-    (where those rays disagree on the hit) again with *edge_spp* (0: off), see
-    :meth:`Model.render_view`."""
+    again with *edge_spp* (0: off), see :meth:`Model.render_view`."""
     import trimesh
 
     from ..data import load_dataset
