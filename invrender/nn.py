@@ -33,6 +33,23 @@ def opaque_scalar(dtype, value):
     return hit
 
 
+def udiv(k, n: int):
+    """``k // n`` for UInt32 lanes *k* (below 2^31) and a Python int *n* that enters the
+    kernel as an opaque value (so the kernel does not depend on it).
+
+    LLVM has no vector integer division: an opaque divisor makes every lane run a scalar
+    ``udiv``, which took 2-5.6 ms on 1.5M lanes against 0.57 ms here. The quotient is
+    estimated in float (``k * (1/n)``, relative error below 2^-22) and corrected by one
+    step either way, which makes it exact for quotients below 2^22."""
+    import drjit as dr
+
+    ns = jit()
+    n_op = opaque_scalar(ns.UInt32, n)
+    q = ns.UInt32(ns.Float(k) * opaque_scalar(ns.Float, 1.0 / n))
+    q = dr.select(q * n_op > k, q - 1, q)
+    return dr.select((q + 1) * n_op <= k, q + 1, q)
+
+
 def concat_flat(arrays):
     """Concatenation of flat Dr.Jit arrays (of one type) whose kernels do not depend on the
     sizes.
@@ -62,6 +79,17 @@ def concat_flat(arrays):
         out = piece if out is None else dr.select(inside, piece, out)
         start += size
     return out
+
+
+def array3f(a):
+    """Array3f from a NumPy array [3, N], one buffer per component.
+
+    ``Array3f(a)`` on a [3, N] array keeps one flat buffer and reads component i at
+    ``i * N + k``, with N as a literal in every kernel that uses the points (forward and
+    backward): for point sets whose size changes each step, one compile per size."""
+    ns = jit()
+    a = np.asarray(a, np.float32)
+    return ns.Array3f(*[ns.Float(np.ascontiguousarray(a[i])) for i in range(3)])
 
 
 def rows_to_tensor(rows, n: int):
@@ -202,7 +230,7 @@ def add_bias(z, b, n: int):
     ns = jit()
     rows = z.shape[0]
     k = dr.arange(ns.UInt32, rows * n)
-    bias = dr.gather(ns.Float, b.array, k // opaque_scalar(ns.UInt32, n))
+    bias = dr.gather(ns.Float, b.array, udiv(k, n))
     return ns.TensorXf(z.array + bias, shape=z.shape)
 
 
@@ -215,8 +243,9 @@ def scale_tangent(t, s, n: int):
     rows = t.shape[0]
     k = dr.arange(ns.UInt32, rows * 3 * n)
     n_op = opaque_scalar(ns.UInt32, n)
-    point = k % n_op
-    channel = k // (3 * n_op)
+    rc = udiv(k, n)  # channel * 3 + axis
+    point = k - rc * n_op
+    channel = rc // 3
     return ns.TensorXf(t.array * dr.gather(ns.Float, s.array, channel * n_op + point), shape=t.shape)
 
 

@@ -231,3 +231,20 @@ def test_mesh_extraction_of_analytic_sphere():
 
     m = trimesh.Trimesh(verts, faces)
     assert m.is_watertight and m.volume == pytest.approx(4 / 3 * np.pi * 0.6**3, rel=0.01)
+
+
+def test_udiv_is_exact():
+    """nn.udiv (float estimate + one correction) equals integer division, including lanes
+    next to multiples of the divisor and divisors that make the float reciprocal inexact."""
+    import drjit as dr
+
+    from invrender.nn import udiv
+
+    ns = jit()
+    rng = np.random.default_rng(0)
+    for n in (1, 3, 7, 1000, 16384, 23031, 65537, 1_000_003):
+        k = np.concatenate([np.arange(0, 4 * n, max(1, n // 7)), np.arange(n * 64 - 5, n * 64 + 5),
+                            rng.integers(0, min(2**31 - 1, n * 4_000_000), 5000)]).astype(np.uint32)
+        q = np.array(udiv(ns.UInt32(k), n))
+        np.testing.assert_array_equal(q, k // n, err_msg=f"n={n}")
+    assert dr.width(udiv(dr.arange(ns.UInt32, 10), 3)) == 10

@@ -29,7 +29,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from ..nn import TangentMLP, concat_flat, concat_rows, opaque_scalar, row, rows_to_tensor, slice_flat, tangent_rows_to_tensor
+from ..nn import (TangentMLP, array3f, concat_flat, concat_rows, opaque_scalar, row, rows_to_tensor, slice_flat,
+                  tangent_rows_to_tensor, udiv)
 from ..variant import jit
 
 
@@ -179,7 +180,7 @@ class HashGridEncoding:
         U, L, F = ns.UInt32, self.levels, self.F
         n_op = opaque_scalar(U, n)
         k = dr.arange(U, L * n)  # level * N + point
-        level = k // n_op
+        level = udiv(k, n)
         point = k - level * n_op
         res_u = dr.gather(U, self._res, level)
         res = ns.Float(res_u)
@@ -219,7 +220,7 @@ class HashGridEncoding:
             return value_t, None
         # per feature, [(i * L + l) * N + p] -> the [L, 3, N] layout of the tangent tensor
         j = dr.arange(U, L * 3 * n)  # target ((l * 3 + i) * N + p)
-        lp3 = j // n_op
+        lp3 = udiv(j, n)
         pp = j - lp3 * n_op
         ll = lp3 // 3
         ii = lp3 - ll * 3
@@ -285,7 +286,7 @@ class SDFNetwork:
         for _ in range(steps):
             self.load_params(opt.params)
             p = rng.uniform(-1.0, 1.0, (3, points)).astype(np.float32)
-            x = ns.Array3f(p)
+            x = array3f(p)
             s = self(x, with_gradient=True)
             target = ns.Float(np.linalg.norm(p, axis=0) - self.cfg.init_radius)
             loss = dr.mean(dr.abs(s.distance - target)) + 0.1 * dr.mean(dr.square(dr.norm(s.gradient) - 1.0))

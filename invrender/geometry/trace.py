@@ -26,7 +26,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from ..nn import concat_flat, opaque_scalar
+from ..nn import concat_flat, opaque_scalar, udiv
 from ..variant import jit
 
 
@@ -121,6 +121,7 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None, with_min_sdf: bool =
             front, back = oa + tf * da, oa + tb * da
             dr.eval(front, back)  # one kernel for both ends' points
             pts = ns.Array3f(*[concat_flat([front[i], back[i]]) for i in range(3)])
+            dr.eval(pts)  # one kernel for the three coordinates (else one per gather from them)
             f = sdf.distance(pts)
             ff = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m))
             fb = dr.gather(ns.Float, f, dr.arange(ns.UInt32, m) + opaque_scalar(ns.UInt32, m))
@@ -187,8 +188,9 @@ def _sample_points(o, d, idx, t0, t1, n_samples: int):
     m = dr.width(idx)
     m_op = opaque_scalar(ns.UInt32, m)  # ray count changes every call: keep it out of the kernel
     k = dr.arange(ns.UInt32, m * n_samples)
-    ray = k % m_op
-    s = ns.Float(k // m_op)
+    sample = udiv(k, m)
+    ray = k - sample * m_op
+    s = ns.Float(sample)
     gi = dr.gather(ns.UInt32, idx, ray)
     a = dr.gather(ns.Float, t0, ray)
     b = dr.gather(ns.Float, t1, ray)

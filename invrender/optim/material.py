@@ -25,7 +25,7 @@ from ..appearance.svbrdf import SVBRDFConfig, SVBRDFNetwork
 from ..config import dataclass_from_dict, git_hash
 from ..errors import InvRenderError
 from ..light.sg import TrainableSGLight, initial_lobes, lobes_to_envmap
-from ..nn import Adam
+from ..nn import Adam, array3f
 from ..render.visibility import VisibilityConfig
 from ..variant import jit
 
@@ -217,7 +217,7 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
         x = dr.detach(res.x_hit)
         with dr.suspend_grad():
             rng_n = rng.normal(size=(3, n_hit)).astype(np.float32) * sv.smoothness_sigma
-            x2 = x + ns.Array3f(rng_n)
+            x2 = x + array3f(rng_n)
             f1 = model.sdf(x, with_gradient=False, with_feature=True).feature
             f2 = model.sdf(x2, with_gradient=False, with_feature=True).feature
         p1, p2 = phys.svbrdf(x, f1), phys.svbrdf(x2, f2)

@@ -37,7 +37,7 @@ from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig
 from ..render.idr import render_rays, scatter_hits
 from ..variant import jit
-from ..nn import Adam, concat_flat
+from ..nn import Adam, array3f, concat_flat
 from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar
 
 
@@ -521,12 +521,12 @@ def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points
     else:
         l_mask = ns.Float(0.0)
     n_uni = eikonal_points // 2
-    pts = ns.Array3f(rng.uniform(-1.0, 1.0, (3, n_uni)).astype(np.float32))
+    pts = array3f(rng.uniform(-1.0, 1.0, (3, n_uni)))
     n_hit = dr.width(res.hit_index)
     if n_hit > 0:
         k = min(n_hit, eikonal_points - n_uni)
         near = dr.gather(ns.Array3f, dr.detach(res.x_hit), ns.UInt32(rng.integers(0, n_hit, k).astype(np.uint32)))
-        near = near + ns.Array3f(rng.normal(0.0, 0.02, (3, k)).astype(np.float32))
+        near = near + array3f(rng.normal(0.0, 0.02, (3, k)))
         pts = ns.Array3f(*[concat_flat([pts[i], near[i]]) for i in range(3)])
     return l_mask, eikonal_loss(sdf(pts, with_gradient=True).gradient)
 
