@@ -41,6 +41,8 @@ def test_effect_changes_images_where_expected(name, effect_capture):
     clean, _, masks, _ = _load(effect_capture(scene, None))
     imgs, fx, masks_fx, meta = _load(effect_capture(scene, name))
     assert name in meta["effects"]
+    # a medium's photos take more samples, so their noise stays the camera's
+    assert meta["photo_spp"] == meta["spp"] * (4 if name == "subsurface" else 1)
     diff = np.abs(imgs - clean).mean()
     if name == "pose_error":  # same photos, other cameras written (checked below)
         assert diff == 0.0

@@ -44,8 +44,13 @@ class DiagnoseConfig:
     """Shot-like variance per unit linear radiance a nominal capture may have. With
     ``nominal_noise`` it covers the Monte Carlo noise of a 64-spp path-traced capture
     (measured on scenes/knot.toml: variance 0.0019-0.0055 x from dark to bright pixels)."""
-    min_gap_closed: float = 0.1
-    """The verdict's effect must close at least this fraction of the held-out gap."""
+    min_gap_closed: float = 0.05
+    """The verdict's effect must close at least this fraction of the held-out gap. The gap
+    includes the base model's own error, most of it even on a clean capture (default scene:
+    held-out L1 0.026 against a floor of 0.014), so a real effect that the fit has partly
+    absorbed may close only a few percent of it. 0.05 was chosen on the validation cases
+    (docs/benchmarks.md): at 0.1 the own-fit vignetting case (0.054) was missed; no clean
+    case passes at either value."""
     significance: float = 2.0
     """... and shrink the held-out residual by this many standard errors (over 8 x 8 blocks)."""
     parsimony: float = 0.85

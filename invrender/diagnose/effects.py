@@ -269,7 +269,16 @@ class ToneCurve(Effect):
         e_gain = np.abs(y - g * x).mean()
         e_curve = np.abs(y - curve(x)).mean()
         s = float(1.0 - e_curve / max(e_gain, 1e-12))
-        return Signature(s, s > self.NONLINEAR_GAIN, {"explained_beyond_gain": s})
+        # A response curve f acts on each surface point alike in every view, so on diffuse
+        # parts a fit absorbs it into the albedo, rho' = f(rho E) / E, leaving no residual but
+        # an albedo that falls (compressive f) or rises with the irradiance E. Reported, not
+        # scored: an albedo can also correlate with the light by design.
+        alb = luminance(ctx.buf.albedo)
+        ok = m & (alb > 1e-3)
+        irr = luminance(ctx.buf.diffuse) / np.maximum(alb, 1e-3)
+        c_baked = corr(np.log(alb[ok]), np.log(np.maximum(irr[ok], 1e-4))) if ok.sum() > 16 else 0.0
+        return Signature(s, s > self.NONLINEAR_GAIN, {"explained_beyond_gain": s,
+                                                      "albedo_correlation_with_irradiance": c_baked})
 
     def extend(self, ctx):
         curve, knots, w, a = self._fit(ctx)
@@ -544,8 +553,17 @@ class Interreflection(Effect):
         c = corr(luminance(ctx.residual)[m], ind[m]) if m.any() else 0.0
         cav = (1.0 - ctx.buf.ambient_occlusion) * luminance(ctx.buf.albedo)
         c_cav = corr(luminance(ctx.residual)[m], cav[m]) if m.any() else 0.0
+        # On a diffuse surface under one light, indirect light is indistinguishable from a
+        # brighter albedo (rho (E_d + E_i) = rho' E_d with rho' = rho (1 + E_i / E_d)), so a
+        # fit to the photos bakes it in and leaves no residual. What it leaves is in the
+        # fitted albedo: brighter where the indirect-to-direct ratio is high. Reported, not
+        # scored (the verdict needs a held-out shrink, which a baked effect does not give).
+        ratio = ind / np.maximum(luminance(ctx.layers.direct), 1e-4)
+        c_baked = corr(np.log(np.maximum(luminance(ctx.buf.albedo), 1e-3))[m], np.log1p(np.maximum(ratio, 0.0))[m]) \
+            if m.any() else 0.0
         return Signature(c, c > CORRELATION_SUPPORT, {"correlation_with_indirect": c,
-                                                      "correlation_with_cavity_x_albedo": c_cav})
+                                                      "correlation_with_cavity_x_albedo": c_cav,
+                                                      "albedo_correlation_with_indirect_ratio": c_baked})
 
     def extend(self, ctx):
         """Object layer + alpha x (path traced with more bounces - direct), alpha >= 0 and a

@@ -326,6 +326,7 @@ def synth(
         aov_rm = mi.load_dict({"type": "aov", "aovs": "rm:albedo",
                                "inner": {"type": "path", "max_depth": 1, "hide_emitters": True}})
         timings["scene_load"] = time.perf_counter() - t0
+        photo_spp = spp * max(1, spec.render.medium_spp_factor) if "subsurface" in effects else spp
 
         t0 = time.perf_counter()
         coverage_total = 0.0
@@ -337,7 +338,8 @@ def synth(
             alpha = rgba[..., 3]
             mask = alpha >= 0.5
             coverage_total += float(mask.mean())
-            physical = renderer.render(effect_scene, c2w_true[i], view_seed)[..., :3] if effect_scene else clean
+            physical = renderer.render(effect_scene, c2w_true[i], view_seed, spp=photo_spp)[..., :3] \
+                if effect_scene else clean
             photo = apply_camera_effects(physical, i, camera_params)
             if effect_scene is not None or pose_info is not None:
                 # E[with] - E[without], both at effect_spp with the same seed
@@ -378,7 +380,7 @@ def synth(
         write_exr(tmp_dir / "gt" / "envmap.exr", env)
         meta = {
             "scene": spec.to_dict(),
-            "views": n_views, "resolution": res, "spp": spp, "seed": seed,
+            "views": n_views, "resolution": res, "spp": spp, "photo_spp": photo_spp, "seed": seed,
             "effects": {name: {"strength": s, "kind": EFFECTS[name].kind, "meaning": EFFECTS[name].meaning}
                         for name, s in effects.items()},
             "effect_params": {**camera_params,

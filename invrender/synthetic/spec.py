@@ -106,6 +106,13 @@ class RenderSpec:
     (lower Monte Carlo noise than the photos, so the map shows the effect, not the noise)."""
     aov_spp: int = 16
     """Samples per pixel of the ground-truth AOVs (albedo, roughness, normal, depth)."""
+    medium_spp_factor: int = 4
+    """Photos of a scene with a participating medium (the ``subsurface`` effect, rendered by
+    ``volpath``) take this many times ``spp``: volumetric paths are noisier per sample, and a
+    capture's noise should stay a property of its camera, not a side effect of the named
+    effect. Measured on scenes/knot.toml (4 views at 128², std of the difference of two seeds
+    over the mean, inside the mask): clean 0.115; subsurface 0.236 at 1x (diagnosed as
+    ``noise``), 0.117 at 4x."""
     seed: int = 0
     """Base seed (view i renders with seed 100003 x seed + i; effect parameters derive from it too)."""
 
