@@ -317,16 +317,15 @@ def _jsonable(o):
 def _shadow_fn(fitted):
     """Occlusion test against the run's SDF for the near-light extension."""
     from ..geometry.trace import sphere_trace
-    from ..variant import jit
+    from ..nn import array3f
 
     cfg, model = fitted.cfg, fitted.model
-    ns = jit()
 
     def occluded(o: np.ndarray, d: np.ndarray, dist: np.ndarray) -> np.ndarray:
         import drjit as dr
 
         with dr.suspend_grad():
-            tr = sphere_trace(model.sdf, ns.Array3f(o.T.astype(np.float32)), ns.Array3f(d.T.astype(np.float32)), cfg.trace)
+            tr = sphere_trace(model.sdf, array3f(o.T), array3f(d.T), cfg.trace)
             hit = np.array(tr.hit, bool)
             t = np.array(tr.t, np.float32)
         return hit & (t < dist)

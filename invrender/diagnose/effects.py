@@ -21,6 +21,7 @@ from typing import Callable
 import numpy as np
 
 from .buffers import ModelBuffers
+from ..nn import array3f
 from .where import NoiseModel, Split, fit_noise, image_radius, luminance, quantisation_variance
 
 EFFECT_NAMES = ["interreflection", "shadowing", "exposure", "white_balance", "tone_curve", "vignetting",
@@ -551,7 +552,8 @@ class Interreflection(Effect):
         m = ctx.split.train_mask() & _interior(ctx)
         ind = luminance(ctx.layers.full - ctx.layers.direct)
         c = corr(luminance(ctx.residual)[m], ind[m]) if m.any() else 0.0
-        cav = (1.0 - ctx.buf.ambient_occlusion) * luminance(ctx.buf.albedo)
+        alb = luminance(ctx.buf.albedo)
+        cav = (1.0 - ctx.buf.ambient_occlusion) * alb
         c_cav = corr(luminance(ctx.residual)[m], cav[m]) if m.any() else 0.0
         # On a diffuse surface under one light, indirect light is indistinguishable from a
         # brighter albedo (rho (E_d + E_i) = rho' E_d with rho' = rho (1 + E_i / E_d)), so a
@@ -559,8 +561,7 @@ class Interreflection(Effect):
         # fitted albedo: brighter where the indirect-to-direct ratio is high. Reported, not
         # scored (the verdict needs a held-out shrink, which a baked effect does not give).
         ratio = ind / np.maximum(luminance(ctx.layers.direct), 1e-4)
-        c_baked = corr(np.log(np.maximum(luminance(ctx.buf.albedo), 1e-3))[m], np.log1p(np.maximum(ratio, 0.0))[m]) \
-            if m.any() else 0.0
+        c_baked = corr(np.log(np.maximum(alb, 1e-3))[m], np.log1p(np.maximum(ratio, 0.0))[m]) if m.any() else 0.0
         return Signature(c, c > CORRELATION_SUPPORT, {"correlation_with_indirect": c,
                                                       "correlation_with_cavity_x_albedo": c_cav,
                                                       "albedo_correlation_with_indirect_ratio": c_baked})
@@ -654,8 +655,8 @@ class NearLight(Effect):
         d2 = (to_l**2).sum(-1)
         wo = to_l / np.sqrt(d2)[:, None]
 
-        def a3(a):
-            return ns.Array3f(np.ascontiguousarray(a.T, np.float32))
+        def a3(a):  # [N, 3] -> Array3f, N kept out of the kernels (nn.array3f)
+            return array3f(a.T)
 
         p = BRDFParams(base_color=a3(b.albedo[m]), roughness=ns.Float(b.roughness[m].astype(np.float32)),
                        metallic=ns.Float(b.metallic[m].astype(np.float32)))

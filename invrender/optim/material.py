@@ -169,7 +169,7 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
     if len(pix_ok) == 0:
         raise InvRenderError(f"{vs.root}: the masks of the training views are empty")
     n_train, h, w = imgs.shape[:3]
-    target_all = ns.Array3f(linear_to_srgb(imgs).reshape(-1, 3).T.astype(np.float32))
+    target_all = array3f(linear_to_srgb(imgs).reshape(-1, 3).T)
     # initial light: grey, bright enough that albedo 0.5 explains the mean in-mask radiance
     mean_rad = float(imgs.reshape(-1, 3)[pix_ok].mean())
     light = TrainableSGLight(initial_lobes(mc.lobes, radiance=max(mean_rad / 0.5, 1e-3), overlap=mc.light_overlap))
@@ -440,7 +440,7 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
     imgs, msks = vs.images[train], vs.masks[train]
     n_train, h, w = imgs.shape[:3]
     colour = _colour_masks(msks, mc.boundary_px)
-    target_all = ns.Array3f(linear_to_srgb(imgs).reshape(-1, 3).T.astype(np.float32))
+    target_all = array3f(linear_to_srgb(imgs).reshape(-1, 3).T)
     mask_all = ns.Bool(msks.reshape(-1))
     colour_all = ns.Bool(colour.reshape(-1))
     phys.visibility_source = None

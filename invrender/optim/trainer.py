@@ -191,7 +191,7 @@ class _Level:
         self.factor = factor
         self.n, self.h, self.w = images.shape[:3]
         srgb = linear_to_srgb(images)
-        self.rgb = ns.Array3f(srgb.reshape(-1, 3).T.astype(np.float32))  # [n * h * w]
+        self.rgb = array3f(srgb.reshape(-1, 3).T)  # [n * h * w]
         self.mask = ns.Bool(masks.reshape(-1))
         # pixels whose colour is trusted: the mask, less a band along its edges
         colour = masks if boundary_px <= 0 else np.stack([
