@@ -156,6 +156,8 @@ class _Renderer:
         self.mesh_world, self.uv, self.env = mesh_world, uv, env
         self.albedo, self.roughness, self.metallic = material_at(mesh_obj_pts, spec.material)
         self._scenes: dict[str, object] = {}
+        self.integrator: dict[str, str] = {}
+        """Integrator type of each cached scene (``path`` or ``volpath``)."""
         self.nonfinite = 0
         """Non-finite pixel values Mitsuba returned (set to 0; reported in scene.json)."""
 
@@ -211,6 +213,7 @@ class _Renderer:
         scene_dict = {"type": "scene", "integrator": integrator, "sensor": sensor,
                       "object": self._mesh(bsdf, interior, with_uv), **emitters}
         scene = mi.load_dict(scene_dict)
+        self.integrator[key] = integrator["type"]
         self._scenes[key] = (scene, mi.traverse(scene))
         return self._scenes[key]
 
@@ -326,7 +329,8 @@ def synth(
         aov_rm = mi.load_dict({"type": "aov", "aovs": "rm:albedo",
                                "inner": {"type": "path", "max_depth": 1, "hide_emitters": True}})
         timings["scene_load"] = time.perf_counter() - t0
-        photo_spp = spp * max(1, spec.render.medium_spp_factor) if "subsurface" in effects else spp
+        volumetric = renderer.integrator.get("effect") == "volpath"
+        photo_spp = spp * max(1, spec.render.medium_spp_factor) if volumetric else spp
 
         t0 = time.perf_counter()
         coverage_total = 0.0
