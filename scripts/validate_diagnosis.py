@@ -19,7 +19,9 @@ Prints and writes (OUT/results.json, OUT/summary.md, and with --benchmarks the s
 between `<!-- validate_diagnosis:MODE:begin -->` and `<!-- validate_diagnosis:MODE:end -->` of that
 file, one section per mode): the confusion matrix, top-1 / top-2 accuracy, per-effect accuracy, localisation IoU
 (top 10 % of `where/` against top 10 % of |gt/effect|) and the gap closed for the true
-effect.
+effect. Cases that earlier runs of the same mode left in OUT/results.json are kept and
+summarised with this run's (a case run again replaces its earlier result), so a protocol can
+be run in parts; captures and fits already in OUT are reused.
 """
 from __future__ import annotations
 
@@ -118,7 +120,13 @@ def main() -> None:
             for s in strengths:
                 for k in range(args.seeds):
                     cases.append((scene, e, s, 1 + k + 10 * strengths.index(s)))
-    results = []
+    names_now = {f"{sc}-{e}-{m:g}-s{sd}" if e != "none" else f"{sc}-clean-s{sd}" for sc, e, m, sd in cases}
+    earlier = []  # cases of earlier invocations into the same --out (same mode), kept in the summary
+    if (out / "results.json").exists():
+        stored = json.loads((out / "results.json").read_text())
+        if stored.get("mode") == args.mode:
+            earlier = [r for r in stored["results"] if r["case"] not in names_now]
+    results = list(earlier)
     t_all = time.perf_counter()
     shared_cache: dict = {}
     for scene, effect, mult, seed in cases:
@@ -167,7 +175,7 @@ def main() -> None:
         print(f"{name:34s} -> {predicted:16s} (gap closed true {res['gap_closed_true'] if res['gap_closed_true'] is not None else float('nan'):.2f}, "
               f"IoU {loc if loc is not None else float('nan'):.2f}, {t_diag:.0f} s)", flush=True)
         (out / "results.json").write_text(json.dumps({"mode": args.mode, "results": results}, indent=1))
-    summary = summarise(results, args.mode, time.perf_counter() - t_all, args)
+    summary = summarise(results, args.mode, time.perf_counter() - t_all, args, n_earlier=len(earlier))
     (out / "summary.md").write_text(summary)
     print(summary)
     if args.benchmarks:
@@ -197,7 +205,8 @@ def rescore(res: dict, report: Path) -> dict:
             "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"]}
 
 
-def summarise(results: list[dict], mode: str, seconds: float | None, args, rescored: str | None = None) -> str:
+def summarise(results: list[dict], mode: str, seconds: float | None, args, rescored: str | None = None,
+              n_earlier: int = 0) -> str:
     names = sorted({r["effect"] for r in results} | {r["predicted"] for r in results}, key=lambda n: (n == "none", n))
     head = f"Mode `{mode}`" + (" (one fit per scene on its clean capture: easier than fitting every case)"
                                if mode == "shared" else "") + f"; {len(results)} cases; "
@@ -209,6 +218,8 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
                  f"--clean {args.clean} --mode {mode}" + (f" --fit-iters {args.fit_iters}" if args.fit_iters else "")
                  + (f" --material-iters {args.material_iters}" if args.material_iters else "")
                  + (f" --shared-run {args.shared_run}" if args.shared_run else "") + "`")
+        if n_earlier:
+            head += f"; {n_earlier} of the cases are from earlier runs into `{args.out}`, not timed here"
     lines = [head, ""]
     top1 = np.mean([r["predicted"] == r["effect"] for r in results])
     top2 = np.mean([r["effect"] in r["top2"] or r["predicted"] == r["effect"] for r in results])

@@ -136,3 +136,28 @@ def test_parse_effects():
         parse_effects(["noise=lots"])
     with pytest.raises(SceneSpecError, match="must be > 0"):
         parse_effects(["noise=-1"])
+
+
+def test_near_light_adds_no_render_noise(tmp_path):
+    """The near light is rendered apart from the environment, so its photos are as noisy as a
+    clean capture's; in one scene with both emitters they were 1.35x as noisy (0.042 vs 0.031
+    at 128², scripts/measure_capture_noise.py)."""
+    from invrender import synth
+
+    from conftest import TINY, tiny_spec
+
+    def sigma(effects):
+        a, b = tmp_path / "a", tmp_path / "b"
+        for out, s in ((a, 1), (b, 2)):
+            synth(tiny_spec("knot", views=2), out, effects=effects, seed=3, sampler_seed=s, quiet=True,
+                  overwrite=True, **TINY)
+        A = np.stack([read_exr(a / "image_hdr" / f"{i:04d}.exr")[..., :3] for i in range(2)])
+        B = np.stack([read_exr(b / "image_hdr" / f"{i:04d}.exr")[..., :3] for i in range(2)])
+        m = np.stack([read_mask(a / "mask" / f"{i:04d}.png")[0] for i in range(2)])
+        far = ~np.stack([binary_dilation(mi, iterations=2) for mi in m])
+        assert np.abs(A - B)[far].max() == 0.0  # same cameras, hidden emitters: background identical
+        return float(np.sqrt(((A - B)[m] ** 2).mean() / 2))
+
+    clean, near = sigma(None), sigma(["near_light"])
+    assert clean > 0.0
+    assert near < 1.15 * clean, (near, clean)

@@ -174,7 +174,13 @@ class _Renderer:
         """A scene for *key*, cached: ``base`` (clean physics), ``effect`` (with the scene
         effects), ``neutral`` (the effect scene with every effect set to zero strength but the
         same plugins, so it consumes random numbers like ``effect`` and the difference of the
-        two is the effect, not Monte Carlo noise), ``aov_rm`` (roughness/metallic as albedo)."""
+        two is the effect, not Monte Carlo noise), ``near_light`` (the effect scene lit by the
+        near light alone), ``aov_rm`` (roughness/metallic as albedo).
+
+        The near light is rendered apart from the environment and the two images added (light
+        transport is linear in the emitters). In one scene Mitsuba would pick one of the two
+        emitters per light sample: the photos' noise was then 0.042 against a clean capture's
+        0.031 (absolute, inside the mask), now 0.032 (``scripts/measure_capture_noise.py``)."""
         if key in self._scenes:
             return self._scenes[key]
         mi = self.mi
@@ -188,8 +194,8 @@ class _Renderer:
         integrator: dict = {"type": "path", "max_depth": 2, "hide_emitters": True}
         bsdf, interior, with_uv = self.principled(), None, False
         emitters: dict = {"env": {"type": "envmap", "bitmap": mi.Bitmap(self.env), "scale": 1.0}}
-        if key in ("effect", "neutral"):
-            on = key == "effect"
+        if key in ("effect", "neutral", "near_light"):
+            on = key in ("effect", "near_light")
             if "interreflection" in effects and on:
                 integrator["max_depth"] = 2 + max(1, int(round(effects["interreflection"])))
             if "defocus" in effects:
@@ -204,10 +210,11 @@ class _Renderer:
                 interior = {"type": "homogeneous", "sigma_t": 1.0 / mfp,
                             "albedo": {"type": "rgb", "value": np.clip(self.albedo.mean(0) ** 0.25, 0, 0.99).tolist()}}
                 integrator = {"type": "volpath", "max_depth": 64, "rr_depth": 16, "hide_emitters": True}
-            if near_light is not None:
-                intensity = near_light["intensity"] if on else [0.0, 0.0, 0.0]
-                emitters["near_light"] = {"type": "point", "position": near_light["position"],
-                                          "intensity": {"type": "rgb", "value": intensity}}
+            if key == "near_light":
+                if near_light is None:
+                    raise ValueError("the near_light scene needs the near light's position and intensity")
+                emitters = {"near_light": {"type": "point", "position": near_light["position"],
+                                           "intensity": {"type": "rgb", "value": near_light["intensity"]}}}
         elif key == "aov_rm":
             bsdf = roughness_metallic_aov_bsdf()
         scene_dict = {"type": "scene", "integrator": integrator, "sensor": sensor,
@@ -250,11 +257,15 @@ def synth(
     seed: int | None = None,
     overwrite: bool = False,
     quiet: bool = False,
+    sampler_seed: int | None = None,
 ) -> SynthResult:
     """Render a synthetic multi-view capture of *scene* (a TOML path or a SceneSpec) into *out*.
 
     ``effects`` is a list like ``["exposure", "noise=0.5"]`` or a dict name -> strength (see
-    :data:`invrender.synthetic.effects.EFFECTS`). Returns a :class:`SynthResult`.
+    :data:`invrender.synthetic.effects.EFFECTS`). ``seed`` draws the cameras' jitter and the
+    effects' parameters, and by default the Monte Carlo samples too; ``sampler_seed`` gives
+    the samples their own seed (the same capture with other render noise). Returns a
+    :class:`SynthResult`.
     """
     t_start = time.perf_counter()
     spec = scene if isinstance(scene, SceneSpec) else load_scene_spec(scene)
@@ -321,8 +332,17 @@ def synth(
         mi = renderer.mi
         scene_effects = [e for e in effects if EFFECTS[e].kind == "scene" and e != "pose_error"]
         base = renderer.scene("base", {}, distance, distance, None)
-        effect_scene = renderer.scene("effect", effects, distance, distance, near_light) if scene_effects else None
-        neutral_scene = renderer.scene("neutral", effects, distance, distance, near_light) if scene_effects else None
+        effect_scene = renderer.scene("effect", effects, distance, distance, None) if scene_effects else None
+        neutral_scene = renderer.scene("neutral", effects, distance, distance, None) if scene_effects else None
+        point_scene = renderer.scene("near_light", effects, distance, distance, near_light) if near_light else None
+
+        def render_effect(c2w: np.ndarray, view_seed: int, n_spp: int) -> np.ndarray:
+            """The effect scene's radiance [H, W, 3]: environment part plus near-light part."""
+            img = renderer.render(effect_scene, c2w, view_seed, spp=n_spp)[..., :3]
+            if point_scene is not None:
+                img = img + renderer.render(point_scene, c2w, view_seed, spp=n_spp)[..., :3]
+            return img
+
         rm_scene = renderer.scene("aov_rm", {}, distance, distance, None)
         aov = mi.load_dict({"type": "aov", "aovs": "albedo:albedo,nn:sh_normal,pos:position",
                             "inner": {"type": "path", "max_depth": 1, "hide_emitters": True}})
@@ -336,19 +356,19 @@ def synth(
         coverage_total = 0.0
         for i in _progress(range(n_views), n_views, f"synth {spec.name}", quiet):
             name = f"{i:04d}"
-            view_seed = seed * 100003 + i
+            view_seed = (seed if sampler_seed is None else int(sampler_seed)) * 100003 + i
             rgba = renderer.render(base, c2w_true[i], view_seed)  # [H, W, 4]
             clean = rgba[..., :3]
             alpha = rgba[..., 3]
             mask = alpha >= 0.5
             coverage_total += float(mask.mean())
-            physical = renderer.render(effect_scene, c2w_true[i], view_seed, spp=photo_spp)[..., :3] \
-                if effect_scene else clean
+            physical = render_effect(c2w_true[i], view_seed, photo_spp) if effect_scene else clean
             photo = apply_camera_effects(physical, i, camera_params)
             if effect_scene is not None or pose_info is not None:
                 # E[with] - E[without], both at effect_spp with the same seed
                 hi = spec.render.effect_spp
-                with_hi = renderer.render(effect_scene or base, c2w_true[i], view_seed, spp=hi)[..., :3]
+                with_hi = render_effect(c2w_true[i], view_seed, hi) if effect_scene \
+                    else renderer.render(base, c2w_true[i], view_seed, spp=hi)[..., :3]
                 without_hi = renderer.render(neutral_scene or base, c2w_written[i], view_seed, spp=hi)[..., :3]
                 effect_map = apply_camera_effects(with_hi, i, camera_params) - without_hi
             else:
