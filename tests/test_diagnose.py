@@ -221,3 +221,5 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
     assert next(r for r in rep["effects"] if r["name"] == "interreflection").get("skipped") is None
     assert len(list((out / "where").glob("*.exr"))) == 16 and (out / "report.html").exists()
+
+

@@ -254,9 +254,14 @@ def _photo_fields(vs, covered: np.ndarray) -> dict:
 def pixel_filtered(buf: ModelBuffers, sigma: float) -> ModelBuffers:
     """The buffers with the radiance layers integrated over a Gaussian pixel footprint of
     *sigma* pixels (a camera pixel and its optics are not point samples; Mitsuba's default
-    film filter is a Gaussian of 0.5 px): ``coverage' = G * coverage`` and
-    ``radiance' = G * (coverage radiance) / coverage'``, so ``coverage' radiance'`` is the
-    filtered object layer."""
+    film filter is a Gaussian of 0.5 px), within the object:
+    ``radiance' = G * (coverage radiance) / G * coverage``.
+
+    The coverage is left as it is: it is already an area sample (2 x 2 rays per pixel), and
+    filtering it again blurred the model's silhouette beyond the photos'. That extra blur
+    absorbed part of a defocused capture's blur, so the diffusion extension explained it
+    better than the lens did; on a clean capture it raised the held-out L1 by 3.6 %
+    (docs/benchmarks.md, "Pixel footprint")."""
     import dataclasses
 
     from scipy import ndimage
@@ -264,11 +269,12 @@ def pixel_filtered(buf: ModelBuffers, sigma: float) -> ModelBuffers:
     if sigma <= 0:
         return buf
     s3, s2 = (0, sigma, sigma, 0), (0, sigma, sigma)
-    cov = ndimage.gaussian_filter(buf.coverage, s2, mode="nearest")
-    out = {"coverage": cov}
+    den = ndimage.gaussian_filter(buf.coverage, s2, mode="nearest")[..., None]
+    inside = (buf.coverage[..., None] > 0) & (den > 1e-4)
+    out = {}
     for name in ("radiance", "radiance_unshadowed", "diffuse", "specular"):
         layer = ndimage.gaussian_filter(getattr(buf, name) * buf.coverage[..., None], s3, mode="nearest")
-        out[name] = np.where(cov[..., None] > 1e-4, layer / np.maximum(cov[..., None], 1e-4), getattr(buf, name))
+        out[name] = np.where(inside, layer / np.maximum(den, 1e-4), getattr(buf, name)).astype(np.float32)
     return dataclasses.replace(buf, **out)
 
 

@@ -299,7 +299,6 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     }
     report = json.loads(json.dumps(report, default=_jsonable))
     (out / "report.json").write_text(json.dumps(report, indent=1))
-    (out / "report.json").write_text(json.dumps(report, indent=1))
     write_html(out / "report.html", report, ctx, where)
     return report
 
