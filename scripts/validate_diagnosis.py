@@ -170,7 +170,8 @@ def main() -> None:
                "confidence": rep["verdict"]["confidence"],
                "gap_closed_true": true_row["gap_closed"] if true_row else None,
                "gap_closed_verdict": rep["verdict"]["gap_closed"], "localisation_iou": loc,
-               "gap_psnr": rep["gap"]["psnr"], "seconds_fit": t_fit, "seconds_diagnose": t_diag}
+               "gap_psnr": rep["gap"]["psnr"], "seconds_fit": t_fit, "seconds_diagnose": t_diag,
+               **absorbed_stats(rep)}
         results.append(res)
         print(f"{name:34s} -> {predicted:16s} (gap closed true {res['gap_closed_true'] if res['gap_closed_true'] is not None else float('nan'):.2f}, "
               f"IoU {loc if loc is not None else float('nan'):.2f}, {t_diag:.0f} s)", flush=True)
@@ -194,6 +195,17 @@ def write_benchmarks(path: Path, mode: str, summary: str) -> None:
     path.write_text(text)
 
 
+ABSORBED_STATS = (("interreflection", "albedo_correlation_with_indirect_ratio"),
+                  ("tone_curve", "albedo_correlation_with_irradiance"))
+"""Report-only statistics of effects a fit can absorb into the albedo (docs/diagnosis.md)."""
+
+
+def absorbed_stats(rep: dict) -> dict:
+    """The report's statistics of absorbed effects, by name (None where a row lacks one)."""
+    rows = {r["name"]: r for r in rep["effects"]}
+    return {stat: (rows.get(eff, {}).get("signature_stats") or {}).get(stat) for eff, stat in ABSORBED_STATS}
+
+
 def rescore(res: dict, report: Path) -> dict:
     """A stored case result with its verdict recomputed from the report's effect rows."""
     from invrender.diagnose.core import verdict
@@ -202,7 +214,7 @@ def rescore(res: dict, report: Path) -> dict:
     v = verdict(rep["effects"], DiagnoseConfig())
     ranked = [r["name"] for r in rep["effects"] if r.get("supported") and r["gap_closed"] > 0]
     return {**res, "predicted": v["effect"], "top2": ranked[:2] if v["effect"] != "none" else ["none"],
-            "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"]}
+            "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"], **absorbed_stats(rep)}
 
 
 def summarise(results: list[dict], mode: str, seconds: float | None, args, rescored: str | None = None,
@@ -243,6 +255,17 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
         gc = [r["gap_closed_true"] for r in rows if r["gap_closed_true"] is not None]
         lines.append(f"| {t} | {len(rows)} | {np.mean([r['predicted'] == t for r in rows]):.2f} | "
                      f"{np.mean(loc) if loc else float('nan'):.2f} | {np.mean(gc) if gc else float('nan'):.2f} |")
+    absorbed = [r for r in results if r["effect"] in ("none", "interreflection", "tone_curve", "near_light")
+                and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
+    if absorbed:
+        lines.append("")
+        lines.append("Report-only statistics of the effects a fit absorbs into the albedo (not in the verdict):")
+        lines.append("")
+        lines.append("| case | " + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
+        lines.append("|---" * (len(ABSORBED_STATS) + 1) + "|")
+        for r in sorted(absorbed, key=lambda r: (r["effect"], r["case"])):
+            lines.append(f"| {r['case']} | " + " | ".join(
+                f"{r[stat]:+.2f}" if r.get(stat) is not None else "–" for _, stat in ABSORBED_STATS) + " |")
     lines.append("")
     lines.append(f"Mean diagnosis time {np.mean([r['seconds_diagnose'] for r in results]):.0f} s per case.")
     return "\n".join(lines)

@@ -223,3 +223,25 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert len(list((out / "where").glob("*.exr"))) == 16 and (out / "report.html").exists()
 
 
+
+
+def test_pixel_footprint_filters_radiance_and_keeps_the_area_sampled_coverage():
+    """The footprint integrates the radiance over a Gaussian inside the object (a constant
+    radiance stays constant up to the silhouette) and leaves the coverage, already an area
+    sample, unchanged: the model's silhouette is not blurred a second time."""
+    import dataclasses
+
+    from scipy import ndimage
+
+    from invrender.diagnose.buffers import pixel_filtered
+
+    buf, _ = fake_buffers()
+    out = pixel_filtered(buf, 0.5)
+    np.testing.assert_array_equal(out.coverage, buf.coverage)
+    inner = np.stack([ndimage.binary_erosion(c >= 1.0, iterations=3) for c in buf.coverage])
+    blurred = ndimage.gaussian_filter(buf.radiance, (0, 0.5, 0.5, 0), mode="nearest")
+    np.testing.assert_allclose(out.radiance[inner], blurred[inner], atol=1e-5)
+    flat = dataclasses.replace(buf, radiance=np.where(buf.coverage[..., None] > 0, 0.3, 0.0).astype(np.float32))
+    edge = buf.coverage > 0
+    np.testing.assert_allclose(pixel_filtered(flat, 0.5).radiance[edge], 0.3, rtol=1e-5)
+    assert pixel_filtered(buf, 0.0) is buf
