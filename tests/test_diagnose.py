@@ -245,3 +245,23 @@ def test_pixel_footprint_filters_radiance_and_keeps_the_area_sampled_coverage():
     edge = buf.coverage > 0
     np.testing.assert_allclose(pixel_filtered(flat, 0.5).radiance[edge], 0.3, rtol=1e-5)
     assert pixel_filtered(buf, 0.0) is buf
+
+
+def test_view_direction_r2_separates_camera_gains_from_view_dependent_looks():
+    """Per-view values drawn at random (a camera's exposure) are not predicted by the
+    direction the view sees the object from; a smooth function of that direction is."""
+    from types import SimpleNamespace
+
+    from invrender.diagnose.effects import view_direction_r2
+
+    rng = np.random.default_rng(4)
+    n = 24
+    az = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    d = np.stack([np.cos(az), np.full(n, 0.4), np.sin(az)], -1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    view_dir = np.broadcast_to(d[:, None, None, :], (n, 4, 4, 3)).astype(np.float32)
+    ctx = SimpleNamespace(buf=SimpleNamespace(n_views=n, view_dir=view_dir, hit=np.ones((n, 4, 4), bool)))
+    assert view_direction_r2(ctx, rng.normal(0, 0.3, n)) < 0.2
+    assert view_direction_r2(ctx, 0.3 * d[:, 0] + rng.normal(0, 0.02, n)) > 0.9
+    few = SimpleNamespace(buf=SimpleNamespace(n_views=6, view_dir=view_dir[:6], hit=np.ones((6, 4, 4), bool)))
+    assert np.isnan(view_direction_r2(few, rng.normal(size=6)))

@@ -190,17 +190,50 @@ class Effect:
         raise NotImplementedError
 
 
+def view_direction_r2(ctx: Context, per_view: np.ndarray) -> float:
+    """How well the direction a view sees the object from predicts a per-view value:
+    leave-one-out R^2 of a linear fit on the mean view direction over the object's pixels
+    (NaN with fewer than 8 views). Near or below 0 for values drawn per view at random (a
+    camera's exposure), near 1 for a smooth function of the viewpoint (an appearance the
+    model gets wrong from some sides, such as light through a translucent object)."""
+    buf = ctx.buf
+    n = buf.n_views
+    if n < 8:
+        return float("nan")
+    d = np.stack([buf.view_dir[v][buf.hit[v]].mean(0) if buf.hit[v].any() else np.zeros(3) for v in range(n)])
+    A = np.concatenate([np.ones((n, 1)), d], 1)
+    y = np.asarray(per_view, np.float64)
+    pred = np.empty(n)
+    for k in range(n):
+        keep = np.arange(n) != k
+        x, *_ = np.linalg.lstsq(A[keep], y[keep], rcond=None)
+        pred[k] = A[k] @ x
+    ss = float(((y - y.mean()) ** 2).sum())
+    return float(1.0 - ((y - pred) ** 2).sum() / ss) if ss > 0 else float("nan")
+
+
 class Exposure(Effect):
     name = "exposure"
     GAIN_STD_STOPS = 0.05
     """Per-view gains spreading more than 0.05 stops (3.5 %): beyond what a fitted model's
     view-dependent error gives (measured on clean captures, docs/benchmarks.md)."""
+    VIEW_R2 = 0.5
+    """Per-view gains that the viewpoint predicts this well (leave-one-out R^2, see
+    :func:`view_direction_r2`) are the object's view-dependent look, not the camera's
+    exposure, which does not depend on where the camera stands. A subsurface capture's gains
+    give 0.83, an exposure capture's -0.30 (docs/benchmarks.md). An auto-exposure that
+    follows the brightness of the scene behind the object smoothly around the orbit would be
+    missed by this rule."""
 
     def signature(self, ctx):
         g = _per_view_gains(ctx, per_channel=False)[:, 0]
         stops = np.log2(np.maximum(g, 1e-6))
         s = float(np.std(stops))
-        return Signature(s, s > self.GAIN_STD_STOPS, {"per_view_stops_std": s, "per_view_stops": stops.round(4).tolist()})
+        r2 = view_direction_r2(ctx, stops)
+        follows_view = bool(np.isfinite(r2) and r2 > self.VIEW_R2)
+        return Signature(s, s > self.GAIN_STD_STOPS and not follows_view,
+                         {"per_view_stops_std": s, "gain_view_direction_r2": r2,
+                          "per_view_stops": stops.round(4).tolist()})
 
     def extend(self, ctx):
         g = _per_view_gains(ctx, per_channel=False)
@@ -215,10 +248,16 @@ class WhiteBalance(Effect):
     more than 3 % between views."""
 
     def signature(self, ctx):
+        """As for exposure, a per-view colour that the viewpoint predicts (mean leave-one-out
+        R^2 over the channels above ``Exposure.VIEW_R2``) is the object's look, not the camera's."""
         g = np.log(np.maximum(_per_view_gains(ctx, per_channel=True), 1e-6))
         chroma = g - g.mean(1, keepdims=True)
         s = float(np.std(chroma - chroma.mean(0), axis=0).mean())
-        return Signature(s, s > self.CHROMA_STD, {"per_view_chroma_std": s})
+        r2 = [view_direction_r2(ctx, chroma[:, c]) for c in range(chroma.shape[1])]
+        r2 = float(np.mean(r2)) if all(np.isfinite(r2)) else float("nan")
+        follows_view = bool(np.isfinite(r2) and r2 > Exposure.VIEW_R2)
+        return Signature(s, s > self.CHROMA_STD and not follows_view,
+                         {"per_view_chroma_std": s, "chroma_view_direction_r2": r2})
 
     def extend(self, ctx):
         g = _per_view_gains(ctx, per_channel=True)
