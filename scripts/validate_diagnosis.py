@@ -257,7 +257,7 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
                      f"{np.mean(loc) if loc else float('nan'):.2f} | {np.mean(gc) if gc else float('nan'):.2f} |")
     absorbed = [r for r in results if r["effect"] in ("none", "interreflection", "tone_curve", "near_light")
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
-    if absorbed:
+    if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics
         lines.append("")
         lines.append("Report-only statistics of the effects a fit absorbs into the albedo (not in the verdict):")
         lines.append("")
