@@ -65,6 +65,11 @@ def localisation(diag_dir: Path, case_dir: Path, view_ids) -> float | None:
     return float(np.mean(ious))
 
 
+def case_name(scene: str, effect: str, mult: float, seed: int) -> str:
+    """A case's directory name under OUT/cases, OUT/fits and OUT/diagnoses."""
+    return f"{scene}-{effect}-{mult:g}-s{seed}" if effect != "none" else f"{scene}-clean-s{seed}"
+
+
 def fit_case(case: Path, run: Path, fit_iters: int | None, material_iters: int | None) -> None:
     """The default `invrender fit` (geometry, then material and light), iterations optionally shortened."""
     from invrender.optim.material import MaterialFitConfig, fit_material
@@ -120,7 +125,7 @@ def main() -> None:
             for s in strengths:
                 for k in range(args.seeds):
                     cases.append((scene, e, s, 1 + k + 10 * strengths.index(s)))
-    names_now = {f"{sc}-{e}-{m:g}-s{sd}" if e != "none" else f"{sc}-clean-s{sd}" for sc, e, m, sd in cases}
+    names_now = {case_name(*c) for c in cases}
     earlier = []  # cases of earlier invocations into the same --out (same mode), kept in the summary
     if (out / "results.json").exists():
         stored = json.loads((out / "results.json").read_text())
@@ -130,7 +135,7 @@ def main() -> None:
     t_all = time.perf_counter()
     shared_cache: dict = {}
     for scene, effect, mult, seed in cases:
-        name = f"{scene}-{effect}-{mult:g}-s{seed}" if effect != "none" else f"{scene}-clean-s{seed}"
+        name = case_name(scene, effect, mult, seed)
         case = out / "cases" / name
         if not (case / "gt" / "scene.json").exists():
             eff = [f"{effect}={mult * EFFECTS[effect].default_strength:g}"] if effect != "none" else None

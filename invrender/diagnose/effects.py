@@ -221,7 +221,7 @@ class Exposure(Effect):
     """Per-view gains that the viewpoint predicts this well (leave-one-out R^2, see
     :func:`view_direction_r2`) are the object's view-dependent look, not the camera's
     exposure, which does not depend on where the camera stands. A subsurface capture's gains
-    give 0.83, an exposure capture's -0.30 (docs/benchmarks.md). An auto-exposure that
+    give 0.87, an exposure capture's -0.29 (docs/benchmarks.md). An auto-exposure that
     follows the brightness of the scene behind the object smoothly around the orbit would be
     missed by this rule."""
 
