@@ -223,8 +223,6 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert len(list((out / "where").glob("*.exr"))) == 16 and (out / "report.html").exists()
 
 
-
-
 def test_pixel_footprint_filters_radiance_and_keeps_the_area_sampled_coverage():
     """The footprint integrates the radiance over a Gaussian inside the object (a constant
     radiance stays constant up to the silhouette) and leaves the coverage, already an area
