@@ -258,8 +258,8 @@ def test_view_direction_r2_separates_camera_gains_from_view_dependent_looks():
     d = np.stack([np.cos(az), np.full(n, 0.4), np.sin(az)], -1)
     d /= np.linalg.norm(d, axis=1, keepdims=True)
     view_dir = np.broadcast_to(d[:, None, None, :], (n, 4, 4, 3)).astype(np.float32)
-    ctx = SimpleNamespace(buf=SimpleNamespace(n_views=n, view_dir=view_dir, hit=np.ones((n, 4, 4), bool)))
+    ctx = SimpleNamespace(buf=SimpleNamespace(n_views=n, view_dir=view_dir, hit=np.ones((n, 4, 4), bool)), cache={})
     assert view_direction_r2(ctx, rng.normal(0, 0.3, n)) < 0.2
     assert view_direction_r2(ctx, 0.3 * d[:, 0] + rng.normal(0, 0.02, n)) > 0.9
-    few = SimpleNamespace(buf=SimpleNamespace(n_views=6, view_dir=view_dir[:6], hit=np.ones((6, 4, 4), bool)))
+    few = SimpleNamespace(buf=SimpleNamespace(n_views=6, view_dir=view_dir[:6], hit=np.ones((6, 4, 4), bool)), cache={})
     assert np.isnan(view_direction_r2(few, rng.normal(size=6)))

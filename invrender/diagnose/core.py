@@ -47,10 +47,10 @@ class DiagnoseConfig:
     min_gap_closed: float = 0.05
     """The verdict's effect must close at least this fraction of the held-out gap. The gap
     includes the base model's own error, most of it even on a clean capture (default scene:
-    held-out L1 0.026 against a floor of 0.014), so a real effect that the fit has partly
+    held-out L1 0.029 against a floor of 0.016), so a real effect that the fit has partly
     absorbed may close only a few percent of it. 0.05 was chosen on the validation cases
-    (docs/benchmarks.md): at 0.1 the own-fit vignetting case (0.054) was missed; no clean
-    case passes at either value."""
+    (docs/benchmarks.md): at 0.1 the own-fit vignetting case (0.054, now 0.067) was missed;
+    no clean case passes at either value."""
     significance: float = 2.0
     """... and shrink the held-out residual by this many standard errors (over 8 x 8 blocks)."""
     parsimony: float = 0.85

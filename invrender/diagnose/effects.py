@@ -200,8 +200,10 @@ def view_direction_r2(ctx: Context, per_view: np.ndarray) -> float:
     n = buf.n_views
     if n < 8:
         return float("nan")
-    d = np.stack([buf.view_dir[v][buf.hit[v]].mean(0) if buf.hit[v].any() else np.zeros(3) for v in range(n)])
-    A = np.concatenate([np.ones((n, 1)), d], 1)
+    if "view_directions" not in ctx.cache:
+        ctx.cache["view_directions"] = np.stack([buf.view_dir[v][buf.hit[v]].mean(0) if buf.hit[v].any()
+                                                 else np.zeros(3) for v in range(n)])
+    A = np.concatenate([np.ones((n, 1)), ctx.cache["view_directions"]], 1)
     y = np.asarray(per_view, np.float64)
     pred = np.empty(n)
     for k in range(n):
@@ -210,6 +212,11 @@ def view_direction_r2(ctx: Context, per_view: np.ndarray) -> float:
         pred[k] = A[k] @ x
     ss = float(((y - y.mean()) ** 2).sum())
     return float(1.0 - ((y - pred) ** 2).sum() / ss) if ss > 0 else float("nan")
+
+
+def follows_viewpoint(r2: float) -> bool:
+    """A :func:`view_direction_r2` above ``Exposure.VIEW_R2``: the viewpoint predicts the values."""
+    return bool(np.isfinite(r2) and r2 > Exposure.VIEW_R2)
 
 
 class Exposure(Effect):
@@ -230,8 +237,7 @@ class Exposure(Effect):
         stops = np.log2(np.maximum(g, 1e-6))
         s = float(np.std(stops))
         r2 = view_direction_r2(ctx, stops)
-        follows_view = bool(np.isfinite(r2) and r2 > self.VIEW_R2)
-        return Signature(s, s > self.GAIN_STD_STOPS and not follows_view,
+        return Signature(s, s > self.GAIN_STD_STOPS and not follows_viewpoint(r2),
                          {"per_view_stops_std": s, "gain_view_direction_r2": r2,
                           "per_view_stops": stops.round(4).tolist()})
 
@@ -255,8 +261,7 @@ class WhiteBalance(Effect):
         s = float(np.std(chroma - chroma.mean(0), axis=0).mean())
         r2 = [view_direction_r2(ctx, chroma[:, c]) for c in range(chroma.shape[1])]
         r2 = float(np.mean(r2)) if all(np.isfinite(r2)) else float("nan")
-        follows_view = bool(np.isfinite(r2) and r2 > Exposure.VIEW_R2)
-        return Signature(s, s > self.CHROMA_STD and not follows_view,
+        return Signature(s, s > self.CHROMA_STD and not follows_viewpoint(r2),
                          {"per_view_chroma_std": s, "chroma_view_direction_r2": r2})
 
     def extend(self, ctx):
