@@ -263,3 +263,33 @@ def test_view_direction_r2_separates_camera_gains_from_view_dependent_looks():
     assert view_direction_r2(ctx, 0.3 * d[:, 0] + rng.normal(0, 0.02, n)) > 0.9
     few = SimpleNamespace(buf=SimpleNamespace(n_views=6, view_dir=view_dir[:6], hit=np.ones((6, 4, 4), bool)), cache={})
     assert np.isnan(view_direction_r2(few, rng.normal(size=6)))
+
+
+def test_tone_curve_that_leaves_gains_following_the_viewpoint_is_not_supported():
+    """A camera's response is the same in every view: photos whose brightness still follows
+    the side they are taken from once the fitted curve is applied (a translucent object seen
+    from its lit side) do not support a tone curve; the same curve with no such gains does."""
+    import dataclasses
+
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+    from invrender.synthetic.effects import tone_curve
+
+    buf, rng = fake_buffers(n_views=12)
+    az = np.linspace(0, 2 * np.pi, 12, endpoint=False)
+    d = np.stack([np.cos(az), np.full(12, 0.3), np.sin(az)], -1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    buf = dataclasses.replace(buf, view_dir=np.broadcast_to(d[:, None, None, :], buf.view_dir.shape).astype(np.float32).copy(),
+                              train=[v for v in range(12) if v % 4], held=[0, 4, 8])
+    clean = buf.composite()
+    side = (2.0 ** (0.3 * d[:, 0]))[:, None, None, None]
+
+    def signature(img):
+        b = with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0)))
+        return LIBRARY["tone_curve"].signature(Context(b, make_split(b), 0.07, 0.003))
+
+    camera = signature(tone_curve(clean, 1.5))
+    assert camera.supported and camera.stats["per_view_stops_std_after_curve"] < 0.05, camera.stats
+    look = signature(tone_curve(clean, 1.5) * side)
+    assert look.score > 0.03 and not look.supported, look.stats
+    assert look.stats["gain_after_curve_view_direction_r2"] > 0.5

@@ -148,13 +148,14 @@ def l1(ctx: Context, pred: np.ndarray, mask: np.ndarray) -> float:
     return float(np.abs(ctx.buf.photo - pred)[mask].mean())
 
 
-def _per_view_gains(ctx: Context, per_channel: bool) -> np.ndarray:
-    """``[V, 3]`` L1 gains of each view's object layer (fit pixels)."""
+def _per_view_gains(ctx: Context, per_channel: bool, obj: np.ndarray | None = None) -> np.ndarray:
+    """``[V, 3]`` L1 gains of each view's object layer (default: the base one; fit pixels)."""
     t = ctx.target_obj
+    obj = ctx.obj if obj is None else obj
     gains = np.ones((ctx.buf.n_views, 3))
     for v in range(ctx.buf.n_views):
         m = ctx.split.fit_pixels(v) & (ctx.buf.coverage[v] > 0)
-        x, y = ctx.obj[v][m], t[v][m]
+        x, y = obj[v][m], t[v][m]
         if len(x) < 10:
             continue
         if per_channel:
@@ -322,8 +323,19 @@ class ToneCurve(Effect):
         ok = m & (alb > 1e-3)
         irr = luminance(ctx.buf.diffuse) / np.maximum(alb, 1e-3)
         c_baked = corr(np.log(alb[ok]), np.log(np.maximum(irr[ok], 1e-4))) if ok.sum() > 16 else 0.0
-        return Signature(s, s > self.NONLINEAR_GAIN, {"explained_beyond_gain": s,
-                                                      "albedo_correlation_with_irradiance": c_baked})
+        # A camera's response is the same in every view. When the views still need gains of
+        # their own once the curve is applied, and the viewpoint predicts those gains, the
+        # curve stands in for a look of the object that changes with the side it is seen
+        # from (light through a translucent object flattens its shading from the lit side):
+        # subsurface captures keep 0.12-0.16 stops (R^2 0.73-0.87), tone-curve captures
+        # 0.012-0.015 (docs/benchmarks.md).
+        stops = np.log2(np.maximum(_per_view_gains(ctx, False, ctx.cov * curve(ctx.buf.radiance))[:, 0], 1e-6))
+        spread = float(np.std(stops))
+        r2 = view_direction_r2(ctx, stops)
+        view_dependent = spread > Exposure.GAIN_STD_STOPS and follows_viewpoint(r2)
+        return Signature(s, s > self.NONLINEAR_GAIN and not view_dependent,
+                         {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,
+                          "per_view_stops_std_after_curve": spread, "gain_after_curve_view_direction_r2": r2})
 
     def extend(self, ctx):
         curve, knots, w, a = self._fit(ctx)
@@ -551,18 +563,22 @@ class Defocus(Effect):
 
 class Subsurface(Effect):
     name = "subsurface"
-    SIGMAS = (1.0, 1.5, 2.0, 2.5, 3.0, 4.0, 6.0)
+    SIGMAS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
+    """Diffusion radii (pixels) the extension tries."""
+    WEIGHTS = (0.25, 0.5, 0.75, 1.0)
+    """Fractions of the entering light that diffuses."""
 
-    def _smooth(self, ctx, sigma):
-        """Normalised convolution of the radiance within the object: light diffusing under
-        the surface, not across the silhouette."""
-        key = f"sss{sigma}"
+    def _smooth(self, ctx, sigma, layer="radiance"):
+        """Normalised convolution of a layer (``radiance`` or ``diffuse``) within the object:
+        light diffusing under the surface, not across the silhouette."""
+        key = f"sss-{layer}-{sigma}"
         if key not in ctx.cache:
+            x = getattr(ctx.buf, layer)
             hit = ctx.buf.hit.astype(np.float32)
-            num = _blur(ctx.buf.radiance * hit[..., None], sigma)
+            num = _blur(x * hit[..., None], sigma)
             den = _blur(hit, sigma)[..., None]
             inside = (ctx.buf.hit[..., None]) & (den > 1e-3)
-            ctx.cache[key] = np.where(inside, num / np.maximum(den, 1e-3), ctx.buf.radiance)
+            ctx.cache[key] = np.where(inside, num / np.maximum(den, 1e-3), x)
         return ctx.cache[key]
 
     def signature(self, ctx):
@@ -572,20 +588,40 @@ class Subsurface(Effect):
         return Signature(c, c > CORRELATION_SUPPORT, {"interior_correlation_with_diffusion": c})
 
     def extend(self, ctx):
-        """Diffusion approximation in screen space: radiance = (1 - w) R + w (G_sigma * R)
-        inside the object, (sigma, w) fitted on the training views."""
+        """Diffusion approximation in screen space. The light that enters the surface (the
+        model's diffuse part D) spreads under it, while the reflection at the boundary (the
+        specular part S) stays sharp: radiance = g ((1 - w) D + w G_sigma * D) + k S inside
+        the object. (sigma, w) by grid search, the per-channel g, k >= 0 by L1 on the
+        training views (g: the medium's colour, k: the boundary's reflectance)."""
         tm = ctx.split.train_mask() & (ctx.buf.coverage > 0)
+        sub = np.flatnonzero(tm.reshape(-1))[::3]
+        t = ctx.target_obj.reshape(-1, 3)
+        cov = ctx.cov.reshape(-1, 1)
+        d = ctx.buf.diffuse
+        spec = (ctx.cov * ctx.buf.specular).reshape(-1, 3)
+
+        def solve(x, rows):
+            coef = np.zeros((3, 2))
+            for c in range(3):
+                A = np.stack([x[rows, c], spec[rows, c]], -1)
+                coef[c] = l1_lstsq(A, t[rows, c], nonneg=(0, 1))
+            return coef
+
         best = None
         for s in self.SIGMAS:
-            d = ctx.cov * (self._smooth(ctx, s) - ctx.buf.radiance)
-            r = ctx.target_obj - ctx.obj
-            w = float(np.clip(l1_lstsq(d[tm].reshape(-1, 1), r[tm].reshape(-1))[0], 0.0, 1.0))
-            e = float(np.abs(r - w * d)[tm].mean())
-            if best is None or e < best[0]:
-                best = (e, s, w, ctx.obj + w * d)
-        _, s, w, obj = best
-        obj, g = refit_gain(ctx, obj)
-        return Extension(ctx.image(obj), {"sigma_px": s, "weight": w, "rgb_gain": g.round(4).tolist()})
+            blurred = self._smooth(ctx, s, "diffuse")
+            for w in self.WEIGHTS:
+                x = cov * ((1.0 - w) * d + w * blurred).reshape(-1, 3)
+                coef = solve(x, sub)
+                e = float(np.abs(t[sub] - x[sub] * coef[:, 0] - spec[sub] * coef[:, 1]).mean())
+                if best is None or e < best[0]:
+                    best = (e, s, w)
+        _, s, w = best
+        x = cov * ((1.0 - w) * d + w * self._smooth(ctx, s, "diffuse")).reshape(-1, 3)
+        coef = solve(x, np.flatnonzero(tm.reshape(-1)))
+        obj = (x * coef[:, 0] + spec * coef[:, 1]).reshape(ctx.obj.shape)
+        return Extension(ctx.image(obj), {"sigma_px": s, "weight": w, "rgb_gain": coef[:, 0].round(4).tolist(),
+                                          "specular_weight": coef[:, 1].round(4).tolist()})
 
 
 class Interreflection(Effect):
