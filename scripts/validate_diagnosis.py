@@ -241,6 +241,12 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
     top1 = np.mean([r["predicted"] == r["effect"] for r in results])
     top2 = np.mean([r["effect"] in r["top2"] or r["predicted"] == r["effect"] for r in results])
     lines.append(f"Top-1 accuracy {top1:.2f}, top-2 {top2:.2f}.")
+    scenes = sorted({r["scene"] for r in results})
+    if len(scenes) > 1:
+        lines.append("")
+        lines.append("Top-1 per scene: " + ", ".join(
+            f"`{sc}` {np.mean([r['predicted'] == r['effect'] for r in results if r['scene'] == sc]):.2f} "
+            f"({sum(r['scene'] == sc for r in results)} cases)" for sc in scenes) + ".")
     lines.append("")
     lines.append("| true \\ predicted | " + " | ".join(names) + " |")
     lines.append("|---" * (len(names) + 1) + "|")
