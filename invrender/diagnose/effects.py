@@ -329,7 +329,7 @@ class ToneCurve(Effect):
         # from (light through a translucent object flattens its shading from the lit side):
         # subsurface captures keep 0.12-0.16 stops (R^2 0.73-0.87), tone-curve captures
         # 0.012-0.015 (docs/benchmarks.md).
-        stops = np.log2(np.maximum(_per_view_gains(ctx, False, ctx.cov * curve(ctx.buf.radiance))[:, 0], 1e-6))
+        stops = np.log2(np.maximum(_per_view_gains(ctx, False, ctx.cov * self._curved(ctx))[:, 0], 1e-6))
         spread = float(np.std(stops))
         r2 = view_direction_r2(ctx, stops)
         view_dependent = spread > Exposure.GAIN_STD_STOPS and follows_viewpoint(r2)
@@ -337,10 +337,15 @@ class ToneCurve(Effect):
                          {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,
                           "per_view_stops_std_after_curve": spread, "gain_after_curve_view_direction_r2": r2})
 
+    def _curved(self, ctx):
+        """``[V, H, W, 3]`` the model's radiance through the fitted curve (computed once)."""
+        if "tone_radiance" not in ctx.cache:
+            ctx.cache["tone_radiance"] = self._fit(ctx)[0](ctx.buf.radiance)
+        return ctx.cache["tone_radiance"]
+
     def extend(self, ctx):
-        curve, knots, w, a = self._fit(ctx)
-        rad = curve(ctx.buf.radiance)
-        return Extension(ctx.image(ctx.cov * rad), {"log_knots": knots.round(4).tolist(),
+        _, knots, w, a = self._fit(ctx)
+        return Extension(ctx.image(ctx.cov * self._curved(ctx)), {"log_knots": knots.round(4).tolist(),
                                                     "log_slopes": w.round(4).tolist(), "log_offset": float(a),
                                                     "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0"})
 
@@ -593,32 +598,35 @@ class Subsurface(Effect):
         specular part S) stays sharp: radiance = g ((1 - w) D + w G_sigma * D) + k S inside
         the object. (sigma, w) by grid search, the per-channel g, k >= 0 by L1 on the
         training views (g: the medium's colour, k: the boundary's reflectance)."""
-        tm = ctx.split.train_mask() & (ctx.buf.coverage > 0)
-        sub = np.flatnonzero(tm.reshape(-1))[::3]
+        rows = np.flatnonzero((ctx.split.train_mask() & (ctx.buf.coverage > 0)).reshape(-1))
+        sub = rows[::3]
         t = ctx.target_obj.reshape(-1, 3)
-        cov = ctx.cov.reshape(-1, 1)
-        d = ctx.buf.diffuse
+        d = (ctx.cov * ctx.buf.diffuse).reshape(-1, 3)
         spec = (ctx.cov * ctx.buf.specular).reshape(-1, 3)
 
-        def solve(x, rows):
+        def blurred(sigma):
+            """``[pixels, 3]`` cov x G_sigma * D."""
+            return (ctx.cov * self._smooth(ctx, sigma, "diffuse")).reshape(-1, 3)
+
+        def solve(x, at):
+            """Per-channel (g, k) >= 0 of ``t ~ g x + k S`` at *at* (x given there)."""
             coef = np.zeros((3, 2))
             for c in range(3):
-                A = np.stack([x[rows, c], spec[rows, c]], -1)
-                coef[c] = l1_lstsq(A, t[rows, c], nonneg=(0, 1))
+                coef[c] = l1_lstsq(np.stack([x[:, c], spec[at, c]], -1), t[at, c], nonneg=(0, 1))
             return coef
 
         best = None
         for s in self.SIGMAS:
-            blurred = self._smooth(ctx, s, "diffuse")
+            b = blurred(s)[sub]
             for w in self.WEIGHTS:
-                x = cov * ((1.0 - w) * d + w * blurred).reshape(-1, 3)
+                x = (1.0 - w) * d[sub] + w * b
                 coef = solve(x, sub)
-                e = float(np.abs(t[sub] - x[sub] * coef[:, 0] - spec[sub] * coef[:, 1]).mean())
+                e = float(np.abs(t[sub] - x * coef[:, 0] - spec[sub] * coef[:, 1]).mean())
                 if best is None or e < best[0]:
                     best = (e, s, w)
         _, s, w = best
-        x = cov * ((1.0 - w) * d + w * self._smooth(ctx, s, "diffuse")).reshape(-1, 3)
-        coef = solve(x, np.flatnonzero(tm.reshape(-1)))
+        x = (1.0 - w) * d + w * blurred(s)
+        coef = solve(x[rows], rows)
         obj = (x * coef[:, 0] + spec * coef[:, 1]).reshape(ctx.obj.shape)
         return Extension(ctx.image(obj), {"sigma_px": s, "weight": w, "rgb_gain": coef[:, 0].round(4).tolist(),
                                           "specular_weight": coef[:, 1].round(4).tolist()})
