@@ -233,11 +233,15 @@ class Exposure(Effect):
     follows the brightness of the scene behind the object smoothly around the orbit would be
     missed by this rule."""
 
+    @staticmethod
+    def gain_spread(ctx: Context, obj: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
+        """(per-view log2 gains ``[V]``, their std, :func:`view_direction_r2` of them) of an
+        object layer (default: the base one) against the photos."""
+        stops = np.log2(np.maximum(_per_view_gains(ctx, False, obj)[:, 0], 1e-6))
+        return stops, float(np.std(stops)), view_direction_r2(ctx, stops)
+
     def signature(self, ctx):
-        g = _per_view_gains(ctx, per_channel=False)[:, 0]
-        stops = np.log2(np.maximum(g, 1e-6))
-        s = float(np.std(stops))
-        r2 = view_direction_r2(ctx, stops)
+        stops, s, r2 = self.gain_spread(ctx)
         return Signature(s, s > self.GAIN_STD_STOPS and not follows_viewpoint(r2),
                          {"per_view_stops_std": s, "gain_view_direction_r2": r2,
                           "per_view_stops": stops.round(4).tolist()})
@@ -329,9 +333,7 @@ class ToneCurve(Effect):
         # from (light through a translucent object flattens its shading from the lit side):
         # subsurface captures keep 0.12-0.16 stops (R^2 0.73-0.87), tone-curve captures
         # 0.012-0.015 (docs/benchmarks.md).
-        stops = np.log2(np.maximum(_per_view_gains(ctx, False, ctx.cov * self._curved(ctx))[:, 0], 1e-6))
-        spread = float(np.std(stops))
-        r2 = view_direction_r2(ctx, stops)
+        _, spread, r2 = Exposure.gain_spread(ctx, ctx.cov * self._curved(ctx))
         view_dependent = spread > Exposure.GAIN_STD_STOPS and follows_viewpoint(r2)
         return Signature(s, s > self.NONLINEAR_GAIN and not view_dependent,
                          {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,
