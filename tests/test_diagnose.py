@@ -181,6 +181,17 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
         w = read_exr(tmp_path / "where" / f"{v:04d}.exr", names=("Y",))
         assert w.shape == (48, 48, 1) and (w >= 0).all()
         assert (tmp_path / "residual" / f"{v:04d}.png").exists()
+    # the residual maps re-measure the report's held-out gap on the pixels they mark as scored
+    from invrender.data.image_io import read_exr_channels
+
+    tot = n = 0.0
+    for vid in on_disk["gap"]["heldout_views"]:
+        ch = read_exr_channels(tmp_path / "residual" / f"{vid:04d}.exr")
+        scored = ch["scored"] > 0.5
+        assert scored.any() and not (scored & (ch["domain"] < 0.5)).any()
+        tot += float(np.abs(np.stack([ch["R"], ch["G"], ch["B"]], -1)).mean(-1)[scored].sum())
+        n += float(scored.sum())
+    assert tot / n == pytest.approx(on_disk["gap"]["heldout_l1"], rel=1e-4)
 
 
 def test_where_ranks_the_region_that_holds_the_gap(tmp_path):
@@ -265,6 +276,28 @@ def test_view_direction_r2_separates_camera_gains_from_view_dependent_looks():
     assert np.isnan(view_direction_r2(few, rng.normal(size=6)))
 
 
+def test_view_direction_r2_holds_looks_that_differ_between_above_and_the_side():
+    """A look that is the same from above and below but differs from the side (a bowl's
+    inside) is no linear function of the view direction; the degree-2 fit predicts it, and
+    random gains stay unpredicted with its 9 coefficients."""
+    from types import SimpleNamespace
+
+    from invrender.diagnose.effects import _direction_basis, _loo_r2, view_direction_r2
+
+    rng = np.random.default_rng(5)
+    n = 32
+    k = np.arange(n) + 0.5
+    y = 1 - 2 * k / n
+    az = k * np.pi * (3 - np.sqrt(5))  # golden-angle spiral over the sphere
+    d = np.stack([np.sqrt(1 - y**2) * np.cos(az), y, np.sqrt(1 - y**2) * np.sin(az)], -1)
+    view_dir = np.broadcast_to(d[:, None, None, :], (n, 4, 4, 3)).astype(np.float32)
+    ctx = SimpleNamespace(buf=SimpleNamespace(n_views=n, view_dir=view_dir, hit=np.ones((n, 4, 4), bool)), cache={})
+    above_vs_side = 0.3 * d[:, 1] ** 2 + rng.normal(0, 0.02, n)
+    assert _loo_r2(_direction_basis(d, 1), above_vs_side) < 0.2
+    assert view_direction_r2(ctx, above_vs_side) > 0.8
+    assert max(view_direction_r2(ctx, rng.normal(0, 0.3, n)) for _ in range(20)) < 0.3
+
+
 def test_tone_curve_that_leaves_gains_following_the_viewpoint_is_not_supported():
     """A camera's response is the same in every view: photos whose brightness still follows
     the side they are taken from once the fitted curve is applied (a translucent object seen
@@ -293,3 +326,35 @@ def test_tone_curve_that_leaves_gains_following_the_viewpoint_is_not_supported()
     look = signature(tone_curve(clean, 1.5) * side)
     assert look.score > 0.03 and not look.supported, look.stats
     assert look.stats["gain_after_curve_view_direction_r2"] > 0.5
+
+
+def test_light_outside_the_silhouette_tells_a_blurred_image_from_diffusion_under_the_surface():
+    """A blur of the image puts the object's light outside its silhouette, light diffusing
+    under the surface does not; where the outline is blurred, a diffusion no wider than
+    that blur does not support `subsurface`."""
+    from scipy import ndimage
+
+    from invrender.diagnose.effects import LIBRARY, Context, light_outside_silhouette
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers()
+    obj = buf.coverage[..., None] * buf.radiance
+
+    def blurred(sigma):
+        o = ndimage.gaussian_filter(obj, (0, sigma, sigma, 0))
+        cv = ndimage.gaussian_filter(buf.coverage, (0, sigma, sigma))
+        img = o + (1 - cv[..., None]) * buf.background
+        return with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0)))
+
+    def ctx_of(b):
+        return Context(b, make_split(b), 0.07, 0.003)
+
+    for sharp in (buf, inject(buf, rng, "subsurface")):
+        assert not light_outside_silhouette(ctx_of(sharp))["significant"]
+    lens = ctx_of(blurred(1.0))
+    spill = light_outside_silhouette(lens)
+    assert spill["significant"] and spill["fraction"] > 0.02, spill
+    assert 0.6 < spill["edge_sigma_px"] < 2.0, spill
+    sig = LIBRARY["subsurface"].signature(lens)
+    assert sig.score > 0.15 and not sig.supported, sig.stats
+    assert LIBRARY["subsurface"].signature(ctx_of(inject(buf, rng, "subsurface"))).supported

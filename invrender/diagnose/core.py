@@ -169,12 +169,14 @@ def _write_maps(out: Path, ctx: Context, where: np.ndarray, quiet: bool) -> None
     res = ctx.residual
     scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
     rs = linear_to_srgb(np.clip(ctx.buf.photo, 0, 1)) - linear_to_srgb(np.clip(ctx.base, 0, 1))
+    scored = ctx.split.eval_mask()
     for v in tqdm(range(ctx.buf.n_views), desc="write maps", disable=quiet, dynamic_ncols=True):
         name = f"{ctx.buf.view_ids[v]:04d}"
         write_exr(out / "where" / f"{name}.exr", {"Y": where[v]})
         write_exr(out / "residual" / f"{name}.exr", {
             "R": res[v, ..., 0], "G": res[v, ..., 1], "B": res[v, ..., 2],
-            "srgb.R": rs[v, ..., 0], "srgb.G": rs[v, ..., 1], "srgb.B": rs[v, ..., 2]})
+            "srgb.R": rs[v, ..., 0], "srgb.G": rs[v, ..., 1], "srgb.B": rs[v, ..., 2],
+            "domain": ctx.split.domain[v].astype(np.float32), "scored": scored[v].astype(np.float32)})
         heatmap_png(out / "where" / f"{name}.png", where[v], ctx.buf.photo[v], scale)
         heatmap_png(out / "residual" / f"{name}.png", np.abs(res[v]).mean(-1), ctx.buf.photo[v], scale)
 

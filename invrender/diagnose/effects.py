@@ -175,6 +175,62 @@ def _interior(ctx: Context) -> np.ndarray:
     return ctx.cache["interior"]
 
 
+SPILL_Z = 4.0
+"""Light outside the silhouette must stand this many standard errors above 0 to count."""
+SPILL_EDGE_PX = 1.5
+"""How far beyond the object's edge the spill ring's pixel centres lie, roughly: the ring is
+2 px (city block) beyond the last object pixel, whose centre is about 0.5 px inside the edge."""
+
+
+def light_outside_silhouette(ctx: Context) -> dict:
+    """How much of the object's light the photos have just outside its silhouette, on the
+    training views, computed once.
+
+    The ring is the pixels 2 px (city block) beyond both the photo's mask and the model's
+    coverage; the first ring is left out, since it still holds pixels the object covers
+    partly that the model's 2 x 2 rays missed. In each view the ring's residual against the
+    background plate is fitted as ``photo - plate ~ a (photo at the nearest mask pixel -
+    plate)`` by least squares. ``fraction`` is the mean of a over the views and ``z`` its
+    ratio to the standard error of that mean: a background's texture puts errors in a that
+    are correlated within a view but not across views taken from elsewhere. A sharp
+    silhouette gives 0 (exactly 0 on a synthetic black background); a blur across the
+    outline gives a > 0 in every view (defocus 1x: 0.004-0.011). ``edge_sigma_px`` is the
+    Gaussian blur whose edge profile leaves that fraction ``SPILL_EDGE_PX`` beyond the edge
+    (0 when not ``significant``); the fraction is relative to the edge pixel, which a blur
+    also dims, so it is an upper estimate."""
+    from scipy import ndimage
+    from scipy.stats import norm
+
+    if "spill" in ctx.cache:
+        return ctx.cache["spill"]
+    buf = ctx.buf
+    per_view = []
+    for v in ctx.split.train:
+        if not buf.mask[v].any():
+            continue
+        obj = buf.mask[v] | (buf.coverage[v] > 0)
+        ring = ndimage.binary_dilation(obj, iterations=2) & ~ndimage.binary_dilation(obj, iterations=1)
+        _, (iy, ix) = ndimage.distance_transform_edt(~buf.mask[v], return_indices=True)
+        photo, plate = luminance(buf.photo[v]), luminance(buf.background[v])
+        x = (photo[iy, ix] - plate)[ring].astype(np.float64)
+        y = (photo - plate)[ring].astype(np.float64)
+        sxx = float((x * x).sum())
+        if len(x) > 16 and sxx > 0:
+            per_view.append(float((x * y).sum() / sxx))
+    out = {"fraction": 0.0, "z": 0.0, "significant": False, "edge_sigma_px": 0.0, "views": len(per_view)}
+    if len(per_view) >= 3:
+        a_v = np.asarray(per_view)
+        a = float(a_v.mean())
+        se = float(a_v.std(ddof=1) / np.sqrt(len(a_v)))
+        z = a / se if se > 0 else (np.inf if a > 0 else 0.0)
+        significant = bool(a > 0 and z > SPILL_Z)
+        sigma = float(SPILL_EDGE_PX / norm.isf(min(a, 0.49))) if significant else 0.0
+        out = {"fraction": a, "z": float(min(z, 1e6)), "significant": significant, "edge_sigma_px": sigma,
+               "views": len(per_view)}
+    ctx.cache["spill"] = out
+    return out
+
+
 # ---------------------------------------------------------------- effects
 
 class Effect:
@@ -191,21 +247,19 @@ class Effect:
         raise NotImplementedError
 
 
-def view_direction_r2(ctx: Context, per_view: np.ndarray) -> float:
-    """How well the direction a view sees the object from predicts a per-view value:
-    leave-one-out R^2 of a linear fit on the mean view direction over the object's pixels
-    (NaN with fewer than 8 views). Near or below 0 for values drawn per view at random (a
-    camera's exposure), near 1 for a smooth function of the viewpoint (an appearance the
-    model gets wrong from some sides, such as light through a translucent object)."""
-    buf = ctx.buf
-    n = buf.n_views
-    if n < 8:
-        return float("nan")
-    if "view_directions" not in ctx.cache:
-        ctx.cache["view_directions"] = np.stack([buf.view_dir[v][buf.hit[v]].mean(0) if buf.hit[v].any()
-                                                 else np.zeros(3) for v in range(n)])
-    A = np.concatenate([np.ones((n, 1)), ctx.cache["view_directions"]], 1)
-    y = np.asarray(per_view, np.float64)
+def _direction_basis(d: np.ndarray, degree: int) -> np.ndarray:
+    """``[n, 4]`` (degree 1) or ``[n, 9]`` (degree 2): the real spherical harmonics up to
+    *degree* of unit directions ``d [n, 3]``, without their constant factors."""
+    x, y, z = d.T
+    cols = [np.ones_like(x), x, y, z]
+    if degree >= 2:
+        cols += [x * y, y * z, x * z, x * x - y * y, 3 * z * z - 1]
+    return np.stack(cols, 1)
+
+
+def _loo_r2(A: np.ndarray, y: np.ndarray) -> float:
+    """Leave-one-out R^2 of the least-squares fit ``y ~ A``."""
+    n = len(y)
     pred = np.empty(n)
     for k in range(n):
         keep = np.arange(n) != k
@@ -213,6 +267,40 @@ def view_direction_r2(ctx: Context, per_view: np.ndarray) -> float:
         pred[k] = A[k] @ x
     ss = float(((y - y.mean()) ** 2).sum())
     return float(1.0 - ((y - pred) ** 2).sum() / ss) if ss > 0 else float("nan")
+
+
+QUADRATIC_VIEWS = 18
+"""Views needed before the viewpoint test also tries degree 2 (9 coefficients): with fewer,
+leaving one view out leaves too few per coefficient."""
+
+
+def view_direction_r2(ctx: Context, per_view: np.ndarray) -> float:
+    """How well the direction a view sees the object from predicts a per-view value:
+    leave-one-out R^2 of a fit on the mean view direction over the object's pixels, the
+    better of a linear one and (with >= ``QUADRATIC_VIEWS`` views) one of degree 2 in the
+    direction (NaN with fewer than 8 views). Leave-one-out scores choose between the two as
+    cross-validation does; a model with more coefficients only wins where it predicts views
+    it was not fitted on.
+
+    Near or below 0 for values drawn per view at random (a camera's exposure), near 1 for a
+    smooth function of the viewpoint (an appearance the model gets wrong from some sides,
+    such as light through a translucent object). Degree 2 holds looks that are the same from
+    opposite sides but differ between above and the side (the inside of a bowl seen from
+    above): the shared `bowl` subsurface capture's gains give 0.19 linear, 0.81 quadratic,
+    its exposure capture's -0.23 and -0.65 (docs/benchmarks.md)."""
+    buf = ctx.buf
+    n = buf.n_views
+    if n < 8:
+        return float("nan")
+    if "view_directions" not in ctx.cache:
+        d = np.stack([buf.view_dir[v][buf.hit[v]].mean(0) if buf.hit[v].any() else np.zeros(3) for v in range(n)])
+        ctx.cache["view_directions"] = d / np.maximum(np.linalg.norm(d, axis=1, keepdims=True), 1e-9)
+    d = ctx.cache["view_directions"]
+    y = np.asarray(per_view, np.float64)
+    r2 = _loo_r2(_direction_basis(d, 1), y)
+    if n >= QUADRATIC_VIEWS:
+        r2 = max(r2, _loo_r2(_direction_basis(d, 2), y))
+    return r2
 
 
 def follows_viewpoint(r2: float) -> bool:
@@ -588,27 +676,38 @@ class Subsurface(Effect):
             ctx.cache[key] = np.where(inside, num / np.maximum(den, 1e-3), x)
         return ctx.cache[key]
 
+    RADIUS_OVER_EDGE_BLUR = 2.0
+    """When the silhouette itself is blurred (light found outside it), the diffusion radius
+    must exceed this multiple of the silhouette's blur: a lens blurs the inside of the object
+    and its outline alike, light under the surface widens only the inside."""
+
     def signature(self, ctx):
         m = ctx.split.train_mask() & _interior(ctx)
         change = luminance(self._smooth(ctx, 2.0) - ctx.buf.radiance)
         c = corr(luminance(ctx.residual)[m], change[m]) if m.any() else 0.0
-        return Signature(c, c > CORRELATION_SUPPORT, {"interior_correlation_with_diffusion": c})
+        spill = light_outside_silhouette(ctx)
+        sigma, w, _ = self._fit(ctx)
+        # Light that enters the surface leaves it inside the object's outline, so diffusion
+        # puts none outside the silhouette; a blur of the image does. Where the photos have
+        # light outside it, a diffusion no wider than that blur is the blur (the shared `bowl`
+        # defocus capture: light 2 px out, an edge blur of about 0.6 px, a "diffusion" of 1 px).
+        # The smallest radius tried stands for any blur up to it, so it is never wider.
+        like_edge = spill["significant"] and sigma <= max(self.RADIUS_OVER_EDGE_BLUR * spill["edge_sigma_px"],
+                                                          self.SIGMAS[0])
+        return Signature(c, c > CORRELATION_SUPPORT and not like_edge,
+                         {"interior_correlation_with_diffusion": c, "diffusion_sigma_px": sigma,
+                          "light_outside_silhouette": spill["fraction"], "light_outside_silhouette_z": spill["z"],
+                          "silhouette_blur_sigma_px": spill["edge_sigma_px"]})
 
-    def extend(self, ctx):
-        """Diffusion approximation in screen space. The light that enters the surface (the
-        model's diffuse part D) spreads under it, while the reflection at the boundary (the
-        specular part S) stays sharp: radiance = g ((1 - w) D + w G_sigma * D) + k S inside
-        the object. (sigma, w) by grid search, the per-channel g, k >= 0 by L1 on the
-        training views (g: the medium's colour, k: the boundary's reflectance)."""
+    def _fit(self, ctx):
+        """(sigma, w, coef ``[3, 2]``) of the diffusion extension, computed once (see :meth:`extend`)."""
+        if "sss_fit" in ctx.cache:
+            return ctx.cache["sss_fit"]
         rows = np.flatnonzero((ctx.split.train_mask() & (ctx.buf.coverage > 0)).reshape(-1))
         sub = rows[::3]
         t = ctx.target_obj.reshape(-1, 3)
         d = (ctx.cov * ctx.buf.diffuse).reshape(-1, 3)
         spec = (ctx.cov * ctx.buf.specular).reshape(-1, 3)
-
-        def blurred(sigma):
-            """``[pixels, 3]`` cov x G_sigma * D."""
-            return (ctx.cov * self._smooth(ctx, sigma, "diffuse")).reshape(-1, 3)
 
         def solve(x, at):
             """Per-channel (g, k) >= 0 of ``t ~ g x + k S`` at *at* (x given there)."""
@@ -619,7 +718,7 @@ class Subsurface(Effect):
 
         best = None
         for s in self.SIGMAS:
-            b = blurred(s)[sub]
+            b = self._blurred_diffuse(ctx, s)[sub]
             for w in self.WEIGHTS:
                 x = (1.0 - w) * d[sub] + w * b
                 coef = solve(x, sub)
@@ -627,8 +726,25 @@ class Subsurface(Effect):
                 if best is None or e < best[0]:
                     best = (e, s, w)
         _, s, w = best
-        x = (1.0 - w) * d + w * blurred(s)
-        coef = solve(x[rows], rows)
+        x = (1.0 - w) * d + w * self._blurred_diffuse(ctx, s)
+        ctx.cache["sss_fit"] = (s, w, solve(x[rows], rows))
+        return ctx.cache["sss_fit"]
+
+    def _blurred_diffuse(self, ctx, sigma):
+        """``[pixels, 3]`` cov x G_sigma * D."""
+        return (ctx.cov * self._smooth(ctx, sigma, "diffuse")).reshape(-1, 3)
+
+    def extend(self, ctx):
+        """Diffusion approximation in screen space. The light that enters the surface (the
+        model's diffuse part D) spreads under it, while the reflection at the boundary (the
+        specular part S) stays sharp: radiance = g ((1 - w) D + w G_sigma * D) + k S inside
+        the object. (sigma, w) by grid search on a third of the training pixels, the
+        per-channel g, k >= 0 by L1 on the training views (g: the medium's colour, k: the
+        boundary's reflectance)."""
+        s, w, coef = self._fit(ctx)
+        d = (ctx.cov * ctx.buf.diffuse).reshape(-1, 3)
+        spec = (ctx.cov * ctx.buf.specular).reshape(-1, 3)
+        x = (1.0 - w) * d + w * self._blurred_diffuse(ctx, s)
         obj = (x * coef[:, 0] + spec * coef[:, 1]).reshape(ctx.obj.shape)
         return Extension(ctx.image(obj), {"sigma_px": s, "weight": w, "rgb_gain": coef[:, 0].round(4).tolist(),
                                           "specular_weight": coef[:, 1].round(4).tolist()})
