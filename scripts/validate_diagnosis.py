@@ -19,8 +19,8 @@ Prints and writes (OUT/results.json, OUT/summary.md, and with --benchmarks the s
 between `<!-- validate_diagnosis:MODE:begin -->` and `<!-- validate_diagnosis:MODE:end -->` of that
 file, one section per mode): the confusion matrix, top-1 / top-2 accuracy, per-effect accuracy, localisation IoU
 (top 10 % of `where/` against top 10 % of |gt/effect|) and the gap closed for the true
-effect; in shared mode also the gap closed by taking the true effect out of the photos, the
-most a perfect extension could close (the rest is the model's own error). Cases that earlier runs of the same mode left in OUT/results.json are kept and
+effect; in shared mode also the true effect's share of the gap (the gap closed by taking the
+true effect out of the photos; the rest is the model's own error). Cases that earlier runs of the same mode left in OUT/results.json are kept and
 summarised with this run's (a case run again replaces its earlier result), so a protocol can
 be run in parts; captures and fits already in OUT are reused.
 """
@@ -66,13 +66,14 @@ def localisation(diag_dir: Path, case_dir: Path, view_ids) -> float | None:
     return float(np.mean(ious))
 
 
-def true_effect_bound(diag_dir: Path, case_dir: Path, rep: dict) -> float | None:
-    """Gap closed if the capture's true effect (``gt/effect``) were taken out of the photos:
-    (L_base - L_without) / (L_base - L_floor) on the pixels the report scores (the ``scored``
-    channel of ``residual/``). What a perfect extension of that effect could close; the rest of
-    the gap is the model's own error. Only meaningful in shared mode, where the fit never saw
-    the effect (a fit to the effect's photos has absorbed part of it). None for clean cases
-    and reports without the channel."""
+def true_effect_share(diag_dir: Path, case_dir: Path, rep: dict) -> float | None:
+    """The true effect's share of the gap: the gap closed if the capture's effect
+    (``gt/effect``) were taken out of the photos, (L_base - L_without) / (L_base - L_floor) on
+    the pixels the report scores (the ``scored`` channel of ``residual/``); the rest of the gap
+    is the model's own error. An extension can close more than this share, since its gain
+    refit also corrects part of that error. Only meaningful in shared mode, where the fit never
+    saw the effect (a fit to the effect's photos has absorbed part of it). None for clean
+    cases and reports without the channel."""
     tot0 = tot1 = n = 0.0
     for vid in rep["gap"]["heldout_views"]:
         gt = case_dir / "gt" / "effect" / f"{vid:04d}.exr"
@@ -199,13 +200,13 @@ def main() -> None:
         predicted = rep["verdict"]["effect"]
         true_row = next((r for r in rep["effects"] if r["name"] == effect), None)
         loc = localisation(diag, case, rep["gap"]["heldout_views"]) if effect != "none" else None
-        bound = true_effect_bound(diag, case, rep) if effect != "none" and args.mode == "shared" else None
+        share = true_effect_share(diag, case, rep) if effect != "none" and args.mode == "shared" else None
         res = {"case": name, "scene": scene, "effect": effect, "strength_multiplier": mult, "seed": seed,
                "predicted": predicted, "top2": ranked[:2] if predicted != "none" else ["none"],
                "confidence": rep["verdict"]["confidence"],
                "gap_closed_true": true_row["gap_closed"] if true_row else None,
                "gap_closed_verdict": rep["verdict"]["gap_closed"], "localisation_iou": loc,
-               "gap_closed_bound": bound,
+               "gap_share_true_effect": share,
                "gap_psnr": rep["gap"]["psnr"], "seconds_fit": t_fit, "seconds_diagnose": t_diag,
                **absorbed_stats(rep)}
         results.append(res)
@@ -244,13 +245,14 @@ def absorbed_stats(rep: dict) -> dict:
 
 def rescore(res: dict, out: Path, mode: str) -> dict:
     """A stored case result with its verdict recomputed from the report's effect rows (and the
-    true effect's bound, shared mode, where the residual maps hold the scored pixels)."""
+    true effect's share of the gap, shared mode, where the residual maps hold the scored pixels)."""
     from invrender.diagnose.core import verdict
 
     diag = out / "diagnoses" / res["case"]
     rep = json.loads((diag / "report.json").read_text())
     if mode == "shared" and res["effect"] != "none":
-        res = {**res, "gap_closed_bound": true_effect_bound(diag, out / "cases" / res["case"], rep)}
+        res = {**{k: v for k, v in res.items() if k != "gap_closed_bound"},
+               "gap_share_true_effect": true_effect_share(diag, out / "cases" / res["case"], rep)}
     v = verdict(rep["effects"], DiagnoseConfig())
     ranked = [r["name"] for r in rep["effects"] if r.get("supported") and r["gap_closed"] > 0]
     return {**res, "predicted": v["effect"], "top2": ranked[:2] if v["effect"] != "none" else ["none"],
@@ -291,20 +293,20 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
             continue
         lines.append(f"| {t} | " + " | ".join(str(sum(r["predicted"] == p for r in rows)) for p in names) + " |")
     lines.append("")
-    bounded = any(r.get("gap_closed_bound") is not None for r in results)
+    with_share = any(r.get("gap_share_true_effect") is not None for r in results)
     lines.append("| effect | cases | top-1 | localisation IoU | gap closed (true effect, held-out) |"
-                 + (" gap closed by removing the true effect (bound) |" if bounded else ""))
-    lines.append("|---|---|---|---|---|" + ("---|" if bounded else ""))
+                 + (" true effect's share of the gap |" if with_share else ""))
+    lines.append("|---|---|---|---|---|" + ("---|" if with_share else ""))
     for t in names:
         rows = [r for r in results if r["effect"] == t]
         if not rows:
             continue
         loc = [r["localisation_iou"] for r in rows if r["localisation_iou"] is not None]
         gc = [r["gap_closed_true"] for r in rows if r["gap_closed_true"] is not None]
-        bd = [r["gap_closed_bound"] for r in rows if r.get("gap_closed_bound") is not None]
+        bd = [r["gap_share_true_effect"] for r in rows if r.get("gap_share_true_effect") is not None]
         lines.append(f"| {t} | {len(rows)} | {np.mean([r['predicted'] == t for r in rows]):.2f} | "
                      f"{np.mean(loc) if loc else float('nan'):.2f} | {np.mean(gc) if gc else float('nan'):.2f} |"
-                     + (f" {np.mean(bd) if bd else float('nan'):.2f} |" if bounded else ""))
+                     + (f" {np.mean(bd) if bd else float('nan'):.2f} |" if with_share else ""))
     absorbed = [r for r in results if r["effect"] in ("none", "interreflection", "tone_curve", "near_light")
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
     if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics

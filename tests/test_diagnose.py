@@ -334,10 +334,13 @@ def test_light_outside_the_silhouette_tells_a_blurred_image_from_diffusion_under
     that blur does not support `subsurface`."""
     from scipy import ndimage
 
+    import dataclasses
+
     from invrender.diagnose.effects import LIBRARY, Context, light_outside_silhouette
     from invrender.diagnose.where import make_split
 
-    buf, rng = fake_buffers()
+    buf, rng = fake_buffers(n_views=16)
+    buf = dataclasses.replace(buf, train=[v for v in range(16) if v % 4], held=[0, 4, 8, 12])
     obj = buf.coverage[..., None] * buf.radiance
 
     def blurred(sigma):
@@ -353,7 +356,7 @@ def test_light_outside_the_silhouette_tells_a_blurred_image_from_diffusion_under
         assert not light_outside_silhouette(ctx_of(sharp))["significant"]
     lens = ctx_of(blurred(1.0))
     spill = light_outside_silhouette(lens)
-    assert spill["significant"] and spill["fraction"] > 0.02, spill
+    assert spill["significant"] and spill["views_positive"] == 12 and spill["fraction"] > 0.02, spill
     assert 0.6 < spill["edge_sigma_px"] < 2.0, spill
     sig = LIBRARY["subsurface"].signature(lens)
     assert sig.score > 0.15 and not sig.supported, sig.stats

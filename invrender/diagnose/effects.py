@@ -175,8 +175,9 @@ def _interior(ctx: Context) -> np.ndarray:
     return ctx.cache["interior"]
 
 
-SPILL_Z = 4.0
-"""Light outside the silhouette must stand this many standard errors above 0 to count."""
+SPILL_P = 1e-3
+"""Light outside the silhouette counts when more views have it than chance allows: one-sided
+sign test over the views, p below this."""
 SPILL_EDGE_PX = 1.5
 """How far beyond the object's edge the spill ring's pixel centres lie, roughly: the ring is
 2 px (city block) beyond the last object pixel, whose centre is about 0.5 px inside the edge."""
@@ -190,16 +191,17 @@ def light_outside_silhouette(ctx: Context) -> dict:
     coverage; the first ring is left out, since it still holds pixels the object covers
     partly that the model's 2 x 2 rays missed. In each view the ring's residual against the
     background plate is fitted as ``photo - plate ~ a (photo at the nearest mask pixel -
-    plate)`` by least squares. ``fraction`` is the mean of a over the views and ``z`` its
-    ratio to the standard error of that mean: a background's texture puts errors in a that
-    are correlated within a view but not across views taken from elsewhere. A sharp
-    silhouette gives 0 (exactly 0 on a synthetic black background); a blur across the
-    outline gives a > 0 in every view (defocus 1x: 0.004-0.011). ``edge_sigma_px`` is the
+    plate)`` by least squares. ``fraction`` is the median of a over the views and ``p`` a
+    one-sided sign test of a > 0 over the views where a is not exactly 0: a background's
+    texture biases a within a view, with a sign that changes between views taken from
+    elsewhere, and a defocus blur, which depends on depth, gives a few views most of the
+    light (`bowl` 1x: median 0.003, largest 0.058, all 28 views positive). A sharp
+    silhouette gives 0 (exactly 0 on a synthetic black background). ``edge_sigma_px`` is the
     Gaussian blur whose edge profile leaves that fraction ``SPILL_EDGE_PX`` beyond the edge
     (0 when not ``significant``); the fraction is relative to the edge pixel, which a blur
     also dims, so it is an upper estimate."""
     from scipy import ndimage
-    from scipy.stats import norm
+    from scipy.stats import binom, norm
 
     if "spill" in ctx.cache:
         return ctx.cache["spill"]
@@ -217,16 +219,15 @@ def light_outside_silhouette(ctx: Context) -> dict:
         sxx = float((x * x).sum())
         if len(x) > 16 and sxx > 0:
             per_view.append(float((x * y).sum() / sxx))
-    out = {"fraction": 0.0, "z": 0.0, "significant": False, "edge_sigma_px": 0.0, "views": len(per_view)}
-    if len(per_view) >= 3:
-        a_v = np.asarray(per_view)
-        a = float(a_v.mean())
-        se = float(a_v.std(ddof=1) / np.sqrt(len(a_v)))
-        z = a / se if se > 0 else (np.inf if a > 0 else 0.0)
-        significant = bool(a > 0 and z > SPILL_Z)
-        sigma = float(SPILL_EDGE_PX / norm.isf(min(a, 0.49))) if significant else 0.0
-        out = {"fraction": a, "z": float(min(z, 1e6)), "significant": significant, "edge_sigma_px": sigma,
-               "views": len(per_view)}
+    a_v = np.asarray(per_view)
+    nonzero = a_v[a_v != 0]
+    positive = int((nonzero > 0).sum())
+    p = float(binom.sf(positive - 1, len(nonzero), 0.5)) if len(nonzero) else 1.0
+    a = float(np.median(a_v)) if len(a_v) else 0.0
+    significant = bool(a > 0 and p < SPILL_P)
+    sigma = float(SPILL_EDGE_PX / norm.isf(min(a, 0.49))) if significant else 0.0
+    out = {"fraction": a, "p": p, "views_positive": positive, "views": len(per_view), "significant": significant,
+           "edge_sigma_px": sigma}
     ctx.cache["spill"] = out
     return out
 
@@ -696,7 +697,8 @@ class Subsurface(Effect):
                                                           self.SIGMAS[0])
         return Signature(c, c > CORRELATION_SUPPORT and not like_edge,
                          {"interior_correlation_with_diffusion": c, "diffusion_sigma_px": sigma,
-                          "light_outside_silhouette": spill["fraction"], "light_outside_silhouette_z": spill["z"],
+                          "light_outside_silhouette": spill["fraction"], "light_outside_silhouette_p": spill["p"],
+                          "views_with_light_outside_silhouette": spill["views_positive"],
                           "silhouette_blur_sigma_px": spill["edge_sigma_px"]})
 
     def _fit(self, ctx):
