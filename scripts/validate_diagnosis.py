@@ -20,8 +20,8 @@ between `<!-- validate_diagnosis:MODE:begin -->` and `<!-- validate_diagnosis:MO
 file, one section per mode): the confusion matrix, top-1 / top-2 accuracy, per-effect accuracy, localisation IoU
 (top 10 % of `where/` against top 10 % of |gt/effect|) and the gap closed for the true
 effect; in shared mode also the true effect's share of the gap (the gap closed by taking the
-true effect out of the photos; the rest is the model's own error). Cases that earlier runs of the same mode left in OUT/results.json are kept and
-summarised with this run's (a case run again replaces its earlier result), so a protocol can
+true effect out of the photos; the rest is the model's own error). Cases that earlier runs
+of the same mode left in OUT/results.json are kept and summarised with this run's (a case run again replaces its earlier result), so a protocol can
 be run in parts; captures and fits already in OUT are reused.
 """
 from __future__ import annotations
@@ -251,8 +251,7 @@ def rescore(res: dict, out: Path, mode: str) -> dict:
     diag = out / "diagnoses" / res["case"]
     rep = json.loads((diag / "report.json").read_text())
     if mode == "shared" and res["effect"] != "none":
-        res = {**{k: v for k, v in res.items() if k != "gap_closed_bound"},
-               "gap_share_true_effect": true_effect_share(diag, out / "cases" / res["case"], rep)}
+        res = {**res, "gap_share_true_effect": true_effect_share(diag, out / "cases" / res["case"], rep)}
     v = verdict(rep["effects"], DiagnoseConfig())
     ranked = [r["name"] for r in rep["effects"] if r.get("supported") and r["gap_closed"] > 0]
     return {**res, "predicted": v["effect"], "top2": ranked[:2] if v["effect"] != "none" else ["none"],
@@ -303,10 +302,10 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
             continue
         loc = [r["localisation_iou"] for r in rows if r["localisation_iou"] is not None]
         gc = [r["gap_closed_true"] for r in rows if r["gap_closed_true"] is not None]
-        bd = [r["gap_share_true_effect"] for r in rows if r.get("gap_share_true_effect") is not None]
+        share = [r["gap_share_true_effect"] for r in rows if r.get("gap_share_true_effect") is not None]
         lines.append(f"| {t} | {len(rows)} | {np.mean([r['predicted'] == t for r in rows]):.2f} | "
                      f"{np.mean(loc) if loc else float('nan'):.2f} | {np.mean(gc) if gc else float('nan'):.2f} |"
-                     + (f" {np.mean(bd) if bd else float('nan'):.2f} |" if with_share else ""))
+                     + (f" {np.mean(share) if share else float('nan'):.2f} |" if with_share else ""))
     absorbed = [r for r in results if r["effect"] in ("none", "interreflection", "tone_curve", "near_light")
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
     if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics

@@ -687,7 +687,7 @@ class Subsurface(Effect):
         change = luminance(self._smooth(ctx, 2.0) - ctx.buf.radiance)
         c = corr(luminance(ctx.residual)[m], change[m]) if m.any() else 0.0
         spill = light_outside_silhouette(ctx)
-        sigma, w, _ = self._fit(ctx)
+        sigma, w, _, _ = self._fit(ctx)
         # Light that enters the surface leaves it inside the object's outline, so diffusion
         # puts none outside the silhouette; a blur of the image does. Where the photos have
         # light outside it, a diffusion no wider than that blur is the blur (the shared `bowl`
@@ -702,7 +702,8 @@ class Subsurface(Effect):
                           "silhouette_blur_sigma_px": spill["edge_sigma_px"]})
 
     def _fit(self, ctx):
-        """(sigma, w, coef ``[3, 2]``) of the diffusion extension, computed once (see :meth:`extend`)."""
+        """(sigma, w, coef ``[3, 2]``, x ``[pixels, 3]`` the diffused object layer before the
+        gains) of the diffusion extension, computed once (see :meth:`extend`)."""
         if "sss_fit" in ctx.cache:
             return ctx.cache["sss_fit"]
         rows = np.flatnonzero((ctx.split.train_mask() & (ctx.buf.coverage > 0)).reshape(-1))
@@ -729,7 +730,7 @@ class Subsurface(Effect):
                     best = (e, s, w)
         _, s, w = best
         x = (1.0 - w) * d + w * self._blurred_diffuse(ctx, s)
-        ctx.cache["sss_fit"] = (s, w, solve(x[rows], rows))
+        ctx.cache["sss_fit"] = (s, w, solve(x[rows], rows), x)
         return ctx.cache["sss_fit"]
 
     def _blurred_diffuse(self, ctx, sigma):
@@ -743,10 +744,8 @@ class Subsurface(Effect):
         the object. (sigma, w) by grid search on a third of the training pixels, the
         per-channel g, k >= 0 by L1 on the training views (g: the medium's colour, k: the
         boundary's reflectance)."""
-        s, w, coef = self._fit(ctx)
-        d = (ctx.cov * ctx.buf.diffuse).reshape(-1, 3)
+        s, w, coef, x = self._fit(ctx)
         spec = (ctx.cov * ctx.buf.specular).reshape(-1, 3)
-        x = (1.0 - w) * d + w * self._blurred_diffuse(ctx, s)
         obj = (x * coef[:, 0] + spec * coef[:, 1]).reshape(ctx.obj.shape)
         return Extension(ctx.image(obj), {"sigma_px": s, "weight": w, "rgb_gain": coef[:, 0].round(4).tolist(),
                                           "specular_weight": coef[:, 1].round(4).tolist()})
