@@ -361,3 +361,44 @@ def test_light_outside_the_silhouette_tells_a_blurred_image_from_diffusion_under
     sig = LIBRARY["subsurface"].signature(lens)
     assert sig.score > 0.15 and not sig.supported, sig.stats
     assert LIBRARY["subsurface"].signature(ctx_of(inject(buf, rng, "subsurface"))).supported
+
+
+def test_light_through_thin_parts_is_the_shading_of_the_opposite_normal():
+    """The diffusion extension's ``through`` layer: the model's diffuse shading as a function
+    of the normal (degree-2 spherical harmonics, fitted on the training views) evaluated at
+    -n. A shading that is exactly degree 2 is recovered at -n; photos with that light added
+    are fitted with the right weight, and the held-out gap is closed."""
+    import dataclasses
+
+    from invrender.diagnose.core import score
+    from invrender.diagnose.effects import LIBRARY, Context, back_shading, diffuse_shading
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers()
+    a, b = np.array([0.3, -0.5, -0.8]), np.array([0.6, 0.7, 0.2])
+    a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
+
+    def shading_of(n):  # a degree-2 function of the normal, positive on the whole sphere
+        return 0.5 + 0.3 * (n @ a) + 0.1 * (3 * (n @ b) ** 2 - 1)
+
+    hit = buf.hit[..., None]
+    e = np.where(hit, shading_of(buf.normal)[..., None], 0.0) * np.ones(3)
+    albedo = np.where(hit, np.array([0.7, 0.45, 0.3]), 0.5)
+    radiance = (albedo * e).astype(np.float32)
+    buf = dataclasses.replace(buf, radiance=radiance, radiance_unshadowed=radiance, diffuse=radiance,
+                              albedo=albedo.astype(np.float32))
+    ctx = Context(buf, make_split(buf), 0.07, 0.003)
+    np.testing.assert_allclose(diffuse_shading(buf)[buf.hit], e[buf.hit], rtol=1e-5)
+    back = back_shading(ctx, diffuse_shading(buf))
+    np.testing.assert_allclose(back[buf.hit], np.broadcast_to(shading_of(-buf.normal)[buf.hit][:, None], (buf.hit.sum(), 3)),
+                               atol=1e-4)
+
+    through = np.array([0.25, 0.2, 0.15])
+    e_back = np.where(hit, shading_of(-buf.normal)[..., None], 0.0)
+    img = buf.composite(radiance + through * e_back)
+    photos = with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0)))
+    ctx = Context(photos, make_split(photos), 0.07, 0.003)
+    ext = LIBRARY["subsurface"].extend(ctx)
+    np.testing.assert_allclose(ext.params["rgb_weights"]["through"], through, atol=0.01)
+    sc = score(ctx, ext.prediction)
+    assert sc["l1_after"] < 0.15 * sc["l1_before"], sc

@@ -123,6 +123,34 @@ def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ..
     return x
 
 
+def l1_nnls(A: np.ndarray, y: np.ndarray, iters: int = 8) -> np.ndarray:
+    """Non-negative least absolute deviations ``argmin_{x >= 0} sum |A x - y|`` by
+    iteratively reweighted non-negative least squares (:func:`scipy.optimize.nnls`)."""
+    from scipy.optimize import nnls
+
+    A = np.asarray(A, np.float64)
+    y = np.asarray(y, np.float64)
+    if len(y) == 0:
+        return np.zeros(A.shape[1])
+    eps = 1e-4 * max(float(np.abs(y).mean()), 1e-8)
+    w = np.ones(len(y))
+    x = np.zeros(A.shape[1])
+    ridge = 1e-12 * np.eye(A.shape[1])
+    for _ in range(iters):
+        # the weighted problem through its Gram matrix: |R x - z| with R^T R = A^T W A
+        # and R^T z = A^T W y has the same minimiser and is (columns x columns) small
+        Aw = A * w[:, None]
+        gram = Aw.T @ A
+        try:
+            R = np.linalg.cholesky(gram + ridge * max(np.trace(gram), 1e-30)).T
+            x, _ = nnls(R, np.linalg.solve(R.T, Aw.T @ y), maxiter=50 * A.shape[1])
+        except np.linalg.LinAlgError:  # (near-)collinear layers: the tall problem itself
+            sw = np.sqrt(w)
+            x, _ = nnls(A * sw[:, None], y * sw, maxiter=50 * A.shape[1])
+        w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
+    return x
+
+
 def channel_gain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
     """Per-channel L1 gain of y ~ g x over ``[N, 3]`` samples."""
     return np.array([l1_lstsq(x[:, c:c + 1], y[:, c])[0] for c in range(x.shape[1])])
@@ -661,21 +689,10 @@ class Subsurface(Effect):
     name = "subsurface"
     SIGMAS = (1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0, 24.0)
     """Diffusion radii (pixels) the extension tries."""
-    WEIGHTS = (0.25, 0.5, 0.75, 1.0)
-    """Fractions of the entering light that diffuses."""
 
     def _smooth(self, ctx, sigma, layer="radiance"):
-        """Normalised convolution of a layer (``radiance`` or ``diffuse``) within the object:
-        light diffusing under the surface, not across the silhouette."""
-        key = f"sss-{layer}-{sigma}"
-        if key not in ctx.cache:
-            x = getattr(ctx.buf, layer)
-            hit = ctx.buf.hit.astype(np.float32)
-            num = _blur(x * hit[..., None], sigma)
-            den = _blur(hit, sigma)[..., None]
-            inside = (ctx.buf.hit[..., None]) & (den > 1e-3)
-            ctx.cache[key] = np.where(inside, num / np.maximum(den, 1e-3), x)
-        return ctx.cache[key]
+        """A buffer layer (``radiance`` or ``diffuse``) diffused within the object."""
+        return self._smooth_layer(ctx, getattr(ctx.buf, layer), sigma, layer)
 
     RADIUS_OVER_EDGE_BLUR = 2.0
     """When the silhouette itself is blurred (light found outside it), the diffusion radius
@@ -687,7 +704,7 @@ class Subsurface(Effect):
         change = luminance(self._smooth(ctx, 2.0) - ctx.buf.radiance)
         c = corr(luminance(ctx.residual)[m], change[m]) if m.any() else 0.0
         spill = light_outside_silhouette(ctx)
-        sigma, w, _, _ = self._fit(ctx)
+        sigma = self._fit(ctx)[0]
         # Light that enters the surface leaves it inside the object's outline, so diffusion
         # puts none outside the silhouette; a blur of the image does. Where the photos have
         # light outside it, a diffusion no wider than that blur is the blur (the shared `bowl`
@@ -701,54 +718,110 @@ class Subsurface(Effect):
                           "views_with_light_outside_silhouette": spill["views_positive"],
                           "silhouette_blur_sigma_px": spill["edge_sigma_px"]})
 
+    LAYERS = ("surface", "diffused", "medium", "through", "specular")
+    """The extension's layers, each weighted per channel (``>= 0``): ``surface`` D, the
+    model's diffuse part; ``diffused`` G_sigma * D, the light that enters and leaves with the
+    surface's colour; ``medium`` G_sigma * E, light diffused deep enough to take the medium's
+    colour instead of the surface texture (E = D / (albedo (1 - metallic)), the diffuse
+    shading); ``through`` E(-n), light that entered the far side of a thin part; ``specular``
+    S, the boundary's reflection, kept sharp."""
+
     def _fit(self, ctx):
-        """(sigma, w, coef ``[3, 2]``, x ``[pixels, 3]`` the diffused object layer before the
-        gains) of the diffusion extension, computed once (see :meth:`extend`)."""
+        """(sigma, weights ``[3, 5]`` per channel and layer, object layer ``[pixels, 3]``):
+        the diffusion extension, computed once (see :meth:`extend`)."""
         if "sss_fit" in ctx.cache:
             return ctx.cache["sss_fit"]
         rows = np.flatnonzero((ctx.split.train_mask() & (ctx.buf.coverage > 0)).reshape(-1))
         sub = rows[::3]
         t = ctx.target_obj.reshape(-1, 3)
-        d = (ctx.cov * ctx.buf.diffuse).reshape(-1, 3)
-        spec = (ctx.cov * ctx.buf.specular).reshape(-1, 3)
+        shading = diffuse_shading(ctx.buf)
+        fixed = {"surface": (ctx.cov * ctx.buf.diffuse).reshape(-1, 3),
+                 "through": (ctx.cov * back_shading(ctx, shading)).reshape(-1, 3),
+                 "specular": (ctx.cov * ctx.buf.specular).reshape(-1, 3)}
 
-        def solve(x, at):
-            """Per-channel (g, k) >= 0 of ``t ~ g x + k S`` at *at* (x given there)."""
-            coef = np.zeros((3, 2))
-            for c in range(3):
-                coef[c] = l1_lstsq(np.stack([x[:, c], spec[at, c]], -1), t[at, c], nonneg=(0, 1))
-            return coef
+        def layers(sigma):
+            """``[5, pixels, 3]`` the layers at diffusion radius *sigma* (px)."""
+            return np.stack([fixed["surface"], self._blurred_diffuse(ctx, sigma),
+                             (ctx.cov * self._smooth_layer(ctx, shading, sigma, "shading")).reshape(-1, 3),
+                             fixed["through"], fixed["specular"]])
+
+        def solve(L, at):
+            """``[3, 5]`` per-channel non-negative L1 weights of the layers at *at*."""
+            return np.stack([l1_nnls(L[:, at, c].T, t[at, c]) for c in range(3)])
 
         best = None
         for s in self.SIGMAS:
-            b = self._blurred_diffuse(ctx, s)[sub]
-            for w in self.WEIGHTS:
-                x = (1.0 - w) * d[sub] + w * b
-                coef = solve(x, sub)
-                e = float(np.abs(t[sub] - x * coef[:, 0] - spec[sub] * coef[:, 1]).mean())
-                if best is None or e < best[0]:
-                    best = (e, s, w)
-        _, s, w = best
-        x = (1.0 - w) * d + w * self._blurred_diffuse(ctx, s)
-        ctx.cache["sss_fit"] = (s, w, solve(x[rows], rows), x)
+            L = layers(s)
+            W = solve(L, sub)
+            e = float(np.abs(t[sub] - np.einsum("lpc,cl->pc", L[:, sub], W)).mean())
+            if best is None or e < best[0]:
+                best = (e, s)
+        s = best[1]
+        L = layers(s)
+        W = solve(L, rows)
+        ctx.cache["sss_fit"] = (s, W, np.einsum("lpc,cl->pc", L, W))
         return ctx.cache["sss_fit"]
+
+    def _smooth_layer(self, ctx, x, sigma, key):
+        """Normalised convolution of an ``[V, H, W, 3]`` array within the object, cached
+        under *key*: light diffusing under the surface, not across the silhouette."""
+        k = f"sss-{key}-{sigma}"
+        if k not in ctx.cache:
+            hit = ctx.buf.hit.astype(np.float32)
+            num = _blur(x * hit[..., None], sigma)
+            den = _blur(hit, sigma)[..., None]
+            inside = (ctx.buf.hit[..., None]) & (den > 1e-3)
+            ctx.cache[k] = np.where(inside, num / np.maximum(den, 1e-3), x)
+        return ctx.cache[k]
 
     def _blurred_diffuse(self, ctx, sigma):
         """``[pixels, 3]`` cov x G_sigma * D."""
         return (ctx.cov * self._smooth(ctx, sigma, "diffuse")).reshape(-1, 3)
 
     def extend(self, ctx):
-        """Diffusion approximation in screen space. The light that enters the surface (the
-        model's diffuse part D) spreads under it, while the reflection at the boundary (the
-        specular part S) stays sharp: radiance = g ((1 - w) D + w G_sigma * D) + k S inside
-        the object. (sigma, w) by grid search on a third of the training pixels, the
-        per-channel g, k >= 0 by L1 on the training views (g: the medium's colour, k: the
+        """Diffusion approximation in screen space, with light through thin parts. Inside
+        the object, radiance = sum over :attr:`LAYERS` of per-channel weights >= 0 times the
+        layer: light that enters the surface spreads under it (blurred diffuse part and
+        blurred shading), part of it reaches the near side from the far side (the shading
+        of the opposite normal), and the reflection at the boundary stays sharp. sigma by
+        grid search on a third of the training pixels; the weights by non-negative L1 on the
+        training views (the medium's colour, how much of the light diffuses, the
         boundary's reflectance)."""
-        s, w, coef, x = self._fit(ctx)
-        spec = (ctx.cov * ctx.buf.specular).reshape(-1, 3)
-        obj = (x * coef[:, 0] + spec * coef[:, 1]).reshape(ctx.obj.shape)
-        return Extension(ctx.image(obj), {"sigma_px": s, "weight": w, "rgb_gain": coef[:, 0].round(4).tolist(),
-                                          "specular_weight": coef[:, 1].round(4).tolist()})
+        s, W, x = self._fit(ctx)
+        obj = x.reshape(ctx.obj.shape)
+        return Extension(ctx.image(obj), {"sigma_px": s, "layers": list(self.LAYERS),
+                                          "rgb_weights": {name: W[:, j].round(4).tolist()
+                                                          for j, name in enumerate(self.LAYERS)}})
+
+
+def diffuse_shading(buf: ModelBuffers) -> np.ndarray:
+    """``[V, H, W, 3]`` the model's diffuse shading E = D / (albedo (1 - metallic)): its
+    diffuse part without the surface's colour (0 off the object and where that colour is
+    below 0.02, where the division is unreliable)."""
+    colour = buf.albedo * (1.0 - buf.metallic[..., None])
+    ok = buf.hit[..., None] & (colour > 0.02)
+    return np.where(ok, buf.diffuse / np.maximum(colour, 0.02), 0.0)
+
+
+def shading_sh(ctx: Context, shading: np.ndarray) -> np.ndarray:
+    """``[9, 3]`` degree-2 real spherical-harmonic fit of the diffuse shading as a function
+    of the normal, on the training views' object pixels. Lambertian irradiance is almost
+    exactly a degree-2 function of the normal (Ramamoorthi and Hanrahan 2001); shadows and
+    the Burley terms are what the fit leaves out."""
+    m = ctx.split.train_mask() & ctx.buf.hit & (shading > 0).all(-1)
+    if m.sum() < 9:
+        return np.zeros((9, 3))
+    return np.linalg.lstsq(_direction_basis(ctx.buf.normal[m], 2), shading[m], rcond=None)[0]
+
+
+def back_shading(ctx: Context, shading: np.ndarray) -> np.ndarray:
+    """``[V, H, W, 3]`` the diffuse shading of the opposite normal, E(-n), from
+    :func:`shading_sh`: the light that falls on the far side of the surface (0 off the
+    object)."""
+    coef = shading_sh(ctx, shading)
+    n = ctx.buf.normal.reshape(-1, 3)
+    e = np.maximum(_direction_basis(-n, 2) @ coef, 0.0).reshape(shading.shape)
+    return np.where(ctx.buf.hit[..., None], e, 0.0)
 
 
 class Interreflection(Effect):
