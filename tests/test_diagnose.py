@@ -194,6 +194,23 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
     assert tot / n == pytest.approx(on_disk["gap"]["heldout_l1"], rel=1e-4)
 
 
+def test_a_capture_off_by_an_overall_scale_answers_none(tmp_path):
+    """Photos 30 % brighter than the model everywhere (a stronger light, a lighter material):
+    every extension's own light/material scale refit closes that gap, so none is shown
+    beyond the ``scale_refit`` reference and the verdict is ``none``."""
+    from invrender.diagnose.core import analyse
+
+    buf, rng = fake_buffers()
+    img = buf.composite() * 1.3
+    rep = analyse(with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(img)), tmp_path, _cfg(), quiet=True)
+    assert rep["scale_refit"]["gap_closed"] > 0.8 and rep["scale_refit"]["rgb_gain"] == pytest.approx([1.3] * 3, abs=0.02)
+    assert rep["verdict"]["effect"] == "none", [(r["name"], round(r["gap_closed"], 3), r["beyond_scale_gap_closed"],
+                                                r["supported"]) for r in rep["effects"]]
+    for r in rep["effects"]:
+        if r["beyond_scale_gap_closed"] is not None:
+            assert r["beyond_scale_gap_closed"] < 0.05, r["name"]
+
+
 def test_where_ranks_the_region_that_holds_the_gap(tmp_path):
     """A residual confined to the silhouette band makes the band the most concentrated region."""
     from invrender.diagnose.core import analyse

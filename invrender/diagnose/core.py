@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvRenderError
-from .effects import EFFECT_NAMES, LIBRARY, Context, floor_variance
+from .effects import EFFECT_NAMES, LIBRARY, Context, floor_variance, refit_gain
 from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
 
 
@@ -53,6 +53,13 @@ class DiagnoseConfig:
     no clean case passes at either value."""
     significance: float = 2.0
     """... and shrink the held-out residual by this many standard errors (over 8 x 8 blocks)."""
+    min_beyond_scale: float = 0.02
+    """... and close at least this fraction of the held-out gap more than the brief
+    light/material refit alone does (a per-channel scale of the model's object layer, which
+    every extension includes), by ``significance`` standard errors of the paired difference.
+    Without it, a capture whose only difference is the overall scale (brighter light,
+    a darker material) is given to whichever supported effect the scale happens to fit a
+    hair better."""
     parsimony: float = 0.85
     """A nested simpler effect (exposure in white balance) wins if it closes this fraction of
     what the richer one closes."""
@@ -92,6 +99,13 @@ def _block_means(err: np.ndarray, mask: np.ndarray, block: int = 8) -> tuple[np.
     return e[n > 0] / n[n > 0], n[n > 0]
 
 
+def _paired_se(diff: np.ndarray, mask: np.ndarray) -> float:
+    """Standard error of the mean of a paired error difference over *mask*, from the
+    means of 8 x 8 pixel blocks (neighbouring pixels' errors are correlated)."""
+    d, n = _block_means(diff, mask)
+    return float(np.sqrt(np.average((d - np.average(d, weights=n)) ** 2, weights=n) / max(len(d) - 1, 1)))
+
+
 def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) -> dict:
     """Held-out L1 / PSNR of a prediction (``noise``: a :class:`NoiseModel` that explains
     part of the residual instead of changing the mean)."""
@@ -117,8 +131,7 @@ def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) ->
         err1 = abs_residual(photo, pred)
         l1_1 = float(err1[em].mean())
         psnr1 = _psnr_srgb(photo, pred, em)
-        d, n = _block_means(err0 - err1, em)
-        se = float(np.sqrt(np.average((d - np.average(d, weights=n)) ** 2, weights=n) / max(len(d) - 1, 1)))
+        se = _paired_se(err0 - err1, em)
         region1 = float(err1[gap_region].mean()) if gap_region is not None and gap_region.any() else None
     return {"l1_before": l1_0, "l1_after": l1_1, "heldout_psnr_before": _psnr_srgb(photo, base, em),
             "heldout_psnr_after": psnr1, "shrink": l1_0 - l1_1, "shrink_se": se,
@@ -136,6 +149,15 @@ def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
         return {"effect": "none", "gap_closed": 0.0,
                 "confidence": float(1.0 - max(0.0, min(1.0, best["gap_closed"] / cfg.min_gap_closed))) if best else 1.0,
                 "reason": "no supported effect closes enough of the held-out gap beyond the noise floor"}
+    # reports written before the scale reference have no beyond-scale fields: not applied
+    beyond = [r for r in ok if r.get("beyond_scale_gap_closed") is None
+              or (r["beyond_scale_gap_closed"] >= cfg.min_beyond_scale
+                  and r["beyond_scale_shrink"] > cfg.significance * r["beyond_scale_se"])]
+    if not beyond:
+        return {"effect": "none", "gap_closed": 0.0, "confidence": 1.0,
+                "reason": "the supported effects close no more of the held-out gap than the light/material "
+                          "scale refit alone (`scale_refit`): the model's overall scale is off, no effect is shown"}
+    ok = beyond
     # noise is the explanation of last resort: an unmodelled effect that changes the mean
     # (a near light's Monte Carlo noise, a blur) also adds variance the noise model absorbs,
     # while extra noise alone cannot make a mean-changing model fit better
@@ -249,6 +271,15 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     floor_abs = float(np.sqrt(2 / np.pi * floor_variance(ctx, ctx.base[em])).mean()) if em.any() else 0.0
 
     # ---- which / how far
+    # the reference every extension is measured against: the brief light/material refit
+    # alone (a per-channel scale of the object layer, which each extension also fits)
+    scale_obj, scale_gain = refit_gain(ctx, ctx.obj)
+    scale_pred = ctx.image(scale_obj)
+    scale_err = abs_residual(buf.photo, scale_pred)
+    scale_sc = score(ctx, scale_pred, None, gap_region)
+    denom = scale_sc["l1_before"] - floor_abs
+    scale_ref = {"gap_closed": float(scale_sc["shrink"] / denom) if denom > 1e-9 else 0.0,
+                 "rgb_gain": scale_gain.round(4).tolist(), **scale_sc}
     rows, extensions = [], {}
     for name in tqdm(list(cfg.effects), desc="effects", disable=quiet, dynamic_ncols=True):
         eff = LIBRARY[name]
@@ -266,8 +297,15 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         rg = None
         if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
             rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
+        if ext.prediction is not None and em.any():
+            beyond = {"beyond_scale_shrink": scale_sc["l1_after"] - sc["l1_after"],
+                      "beyond_scale_se": _paired_se(scale_err - abs_residual(buf.photo, ext.prediction), em),
+                      "beyond_scale_gap_closed": float((scale_sc["l1_after"] - sc["l1_after"]) / denom)
+                      if denom > 1e-9 else 0.0}
+        else:  # noise: explains variance, not the mean, and has no scale to compare with
+            beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
         rows.append({"name": name, "signature": sig.score, "supported": bool(sig.supported), "signature_stats": sig.stats,
-                     **sc, "gap_closed": gap_closed, "region_gap_closed": rg, "params": ext.params,
+                     **sc, "gap_closed": gap_closed, "region_gap_closed": rg, **beyond, "params": ext.params,
                      "seconds": time.perf_counter() - t1})
         extensions[name] = ext
     rows.sort(key=lambda r: -r["shrink"])
@@ -295,6 +333,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         "where": {"regions": where_rows, "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
                   "map_source": where_source, "residual_maps": "residual/"},
         "effects": rows,
+        "scale_refit": scale_ref,
         "verdict": decision,
         "timings": {**(timings or {}), "analysis": time.perf_counter() - t0,
                     "total": sum((timings or {}).values()) + time.perf_counter() - t0},

@@ -607,7 +607,9 @@ class PoseError(Effect):
 
     def extend(self, ctx):
         obj_w, cov_w, params, shifts = self._fit(ctx)
-        return Extension(ctx.image(obj_w, cov_w), {"affine_px": params, "per_view_shift_px": shifts.round(3).tolist()})
+        obj_w, g = refit_gain(ctx, obj_w, cov_w)
+        return Extension(ctx.image(obj_w, cov_w), {"affine_px": params, "per_view_shift_px": shifts.round(3).tolist(),
+                                                   "rgb_gain": g.round(4).tolist()})
 
 
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
