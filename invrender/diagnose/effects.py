@@ -6,7 +6,8 @@ fitted on the training views, per-view parameters on each view's fit pixels (see
 :class:`invrender.diagnose.where.Split`). Extensions act on the model's *object layer*
 ``O = coverage x radiance``; the image is ``O + (1 - coverage) x background``. Each also
 refits a per-channel gain of the object layer (the brief light/material refit: the
-albedo-light scale is the part of the material a new effect shifts first).
+albedo-light scale is the part of the material a new effect shifts first); the diagnosis
+measures each against that refit alone (``scale_refit``, :func:`invrender.diagnose.core.analyse`).
 
 Signatures are dimensionless where possible (correlations, fractions of explained
 residual) and each has a threshold above which the effect is *supported*; the thresholds

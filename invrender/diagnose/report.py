@@ -80,6 +80,10 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
              f"<h2>Verdict: {html.escape(verdict['effect'])}</h2>",
              f"<p>gap closed on held-out pixels {_fmt(verdict['gap_closed'], 3)}, confidence {_fmt(verdict['confidence'], 3)}."
              f" Gap: PSNR {gap['psnr']:.2f} dB, L1 {gap['l1']:.5f} (noise floor {gap['floor_l1']:.5f}).</p>",
+             (f"<p>{html.escape(verdict['reason'])}.</p>" if verdict.get("reason") else ""),
+             (f"<p>The light/material scale refit alone (per-channel gain "
+              f"{html.escape(str(report['scale_refit']['rgb_gain']))}) closes {_fmt(report['scale_refit']['gap_closed'], 3)}"
+              f" of the gap; every extension includes it.</p>" if report.get("scale_refit") else ""),
              "<h2>Where</h2><p>Share of the residual against share of the pixels (red: residual, grey: area), "
              "ranked by concentration.</p><table><tr><th>region</th><th>residual share</th><th>area share</th>"
              "<th>concentration</th><th></th></tr>"]
@@ -91,14 +95,15 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
     parts.append("</table><h2>Which, and how far</h2><p>Sorted by held-out shrink of the L1 residual. "
                  "Gap closed = (L_base - L_with) / (L_base - L_floor).</p><table><tr><th>effect</th><th>signature</th>"
                  "<th>supported</th><th>L1 before</th><th>L1 after</th><th>PSNR before</th><th>PSNR after</th>"
-                 "<th>gap closed</th><th>in gap region</th></tr>")
+                 "<th>gap closed</th><th>beyond the scale refit</th><th>in gap region</th></tr>")
     for r in report["effects"]:
         if r.get("skipped"):
-            parts.append(f"<tr><td>{html.escape(r['name'])}</td><td colspan=8>skipped ({html.escape(r['skipped'])})</td></tr>")
+            parts.append(f"<tr><td>{html.escape(r['name'])}</td><td colspan=9>skipped ({html.escape(r['skipped'])})</td></tr>")
             continue
         parts.append("<tr>" + "".join(f"<td>{_fmt(x)}</td>" for x in [
             r["name"], r["signature"], r["supported"], r["l1_before"], r["l1_after"], r["heldout_psnr_before"],
-            r["heldout_psnr_after"], r["gap_closed"], r.get("region_gap_closed")]) + "</tr>")
+            r["heldout_psnr_after"], r["gap_closed"], r.get("beyond_scale_gap_closed"), r.get("region_gap_closed")])
+            + "</tr>")
     parts.append("</table><h2>Views</h2><p>photo · model · |residual| · where (same colour scale)</p>")
     err = np.abs(buf.photo - ctx.base).mean(-1)
     scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
