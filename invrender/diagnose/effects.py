@@ -100,11 +100,9 @@ class Extension:
 
 # ---------------------------------------------------------------- helpers
 
-def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = ()) -> np.ndarray:
-    """Least absolute deviations ``argmin_x sum |A x - y|`` by iteratively reweighted least
-    squares: the fits minimise the residual the diagnosis scores (L1), so a few badly
-    modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0 (by
-    refitting without them when negative)."""
+def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable) -> np.ndarray:
+    """``argmin sum |A x - y|`` by iteratively reweighted least squares: *weighted_solve*
+    ``(A, y, w) -> x`` minimises ``sum w (A x - y)^2`` under the caller's constraints."""
     A = np.asarray(A, np.float64)
     y = np.asarray(y, np.float64)
     if len(y) == 0:
@@ -113,6 +111,18 @@ def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ..
     w = np.ones(len(y))
     x = np.zeros(A.shape[1])
     for _ in range(iters):
+        x = weighted_solve(A, y, w)
+        w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
+    return x
+
+
+def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = ()) -> np.ndarray:
+    """Least absolute deviations ``argmin_x sum |A x - y|`` by iteratively reweighted least
+    squares: the fits minimise the residual the diagnosis scores (L1), so a few badly
+    modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0 (by
+    refitting without them when negative)."""
+
+    def solve(A, y, w):
         sw = np.sqrt(w)[:, None]
         x, *_ = np.linalg.lstsq(A * sw, y * sw[:, 0], rcond=None)
         for j in nonneg:
@@ -120,8 +130,9 @@ def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ..
                 keep = [k for k in range(A.shape[1]) if k != j]
                 x = np.zeros(A.shape[1])
                 x[keep], *_ = np.linalg.lstsq(A[:, keep] * sw, y * sw[:, 0], rcond=None)
-        w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
-    return x
+        return x
+
+    return _irls_l1(A, y, iters, solve)
 
 
 def l1_nnls(A: np.ndarray, y: np.ndarray, iters: int = 8) -> np.ndarray:
@@ -129,27 +140,19 @@ def l1_nnls(A: np.ndarray, y: np.ndarray, iters: int = 8) -> np.ndarray:
     iteratively reweighted non-negative least squares (:func:`scipy.optimize.nnls`)."""
     from scipy.optimize import nnls
 
-    A = np.asarray(A, np.float64)
-    y = np.asarray(y, np.float64)
-    if len(y) == 0:
-        return np.zeros(A.shape[1])
-    eps = 1e-4 * max(float(np.abs(y).mean()), 1e-8)
-    w = np.ones(len(y))
-    x = np.zeros(A.shape[1])
-    ridge = 1e-12 * np.eye(A.shape[1])
-    for _ in range(iters):
+    def solve(A, y, w):
         # the weighted problem through its Gram matrix: |R x - z| with R^T R = A^T W A
         # and R^T z = A^T W y has the same minimiser and is (columns x columns) small
         Aw = A * w[:, None]
         gram = Aw.T @ A
         try:
-            R = np.linalg.cholesky(gram + ridge * max(np.trace(gram), 1e-30)).T
-            x, _ = nnls(R, np.linalg.solve(R.T, Aw.T @ y), maxiter=50 * A.shape[1])
+            R = np.linalg.cholesky(gram + 1e-12 * max(np.trace(gram), 1e-30) * np.eye(A.shape[1])).T
+            return nnls(R, np.linalg.solve(R.T, Aw.T @ y), maxiter=50 * A.shape[1])[0]
         except np.linalg.LinAlgError:  # (near-)collinear layers: the tall problem itself
             sw = np.sqrt(w)
-            x, _ = nnls(A * sw[:, None], y * sw, maxiter=50 * A.shape[1])
-        w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
-    return x
+            return nnls(A * sw[:, None], y * sw, maxiter=50 * A.shape[1])[0]
+
+    return _irls_l1(A, y, iters, solve)
 
 
 def channel_gain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
