@@ -300,8 +300,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         if ext.prediction is not None and em.any():
             beyond = {"beyond_scale_shrink": scale_sc["l1_after"] - sc["l1_after"],
                       "beyond_scale_se": _paired_se(scale_err - abs_residual(buf.photo, ext.prediction), em),
-                      "beyond_scale_gap_closed": float((scale_sc["l1_after"] - sc["l1_after"]) / denom)
-                      if denom > 1e-9 else 0.0}
+                      "beyond_scale_gap_closed": gap_closed - scale_ref["gap_closed"]}
         else:  # noise: explains variance, not the mean, and has no scale to compare with
             beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
         rows.append({"name": name, "signature": sig.score, "supported": bool(sig.supported), "signature_stats": sig.stats,

@@ -745,26 +745,26 @@ class Subsurface(Effect):
                  "through": (ctx.cov * back_shading(ctx, shading)).reshape(-1, 3),
                  "specular": (ctx.cov * ctx.buf.specular).reshape(-1, 3)}
 
-        def layers(sigma):
-            """``[5, pixels, 3]`` the layers at diffusion radius *sigma* (px)."""
-            return np.stack([fixed["surface"], self._blurred_diffuse(ctx, sigma),
-                             (ctx.cov * self._smooth_layer(ctx, shading, sigma, "shading")).reshape(-1, 3),
-                             fixed["through"], fixed["specular"]])
+        def layers(sigma, at=slice(None)):
+            """``[5, pixels, 3]`` the layers at diffusion radius *sigma* (px), at pixels *at*."""
+            return np.stack([fixed["surface"][at], self._blurred_diffuse(ctx, sigma)[at],
+                             (ctx.cov * self._smooth_layer(ctx, shading, sigma, "shading")).reshape(-1, 3)[at],
+                             fixed["through"][at], fixed["specular"][at]])
 
         def solve(L, at):
-            """``[3, 5]`` per-channel non-negative L1 weights of the layers at *at*."""
-            return np.stack([l1_nnls(L[:, at, c].T, t[at, c]) for c in range(3)])
+            """``[3, 5]`` per-channel non-negative L1 weights of layers *L* (taken at *at*)."""
+            return np.stack([l1_nnls(L[:, :, c].T, t[at, c]) for c in range(3)])
 
         best = None
         for s in self.SIGMAS:
-            L = layers(s)
+            L = layers(s, sub)
             W = solve(L, sub)
-            e = float(np.abs(t[sub] - np.einsum("lpc,cl->pc", L[:, sub], W)).mean())
+            e = float(np.abs(t[sub] - np.einsum("lpc,cl->pc", L, W)).mean())
             if best is None or e < best[0]:
                 best = (e, s)
         s = best[1]
         L = layers(s)
-        W = solve(L, rows)
+        W = solve(L[:, rows], rows)
         ctx.cache["sss_fit"] = (s, W, np.einsum("lpc,cl->pc", L, W))
         return ctx.cache["sss_fit"]
 
