@@ -211,6 +211,36 @@ def test_a_capture_off_by_an_overall_scale_answers_none(tmp_path):
             assert r["beyond_scale_gap_closed"] < 0.05, r["name"]
 
 
+def test_noise_where_map_follows_the_noise_not_the_models_smooth_error(tmp_path):
+    """Shot noise on photos that also hold an error of the model that is smooth at the pixel
+    scale (one side 40 % brighter): the ``noise`` verdict's map is E|noise| given the
+    residual, which puts its top pixels on the noisy ones rather than on the brighter side,
+    where |photo - model| puts them."""
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose.core import analyse
+
+    buf, rng = fake_buffers()
+    clean = buf.composite()
+    half = (np.arange(48)[None, None, :, None] < 20) * buf.hit[..., None]
+    noise = rng.normal(size=clean.shape) * np.sqrt(0.015 * clean)
+    photo = clean * (1 + 0.4 * half) + noise
+    rep = analyse(with_photo(buf, photo), tmp_path, _cfg(), quiet=True)
+    assert rep["verdict"]["effect"] == "noise", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
+    assert "expected |effect|" in rep["where"]["map_source"]
+
+    def top_iou(a, b):
+        ta, tb = a >= np.quantile(a, 0.9), b >= np.quantile(b, 0.9)
+        return (ta & tb).sum() / (ta | tb).sum()
+
+    ious, base_ious = [], []
+    for v in range(buf.n_views):
+        w = read_exr(tmp_path / "where" / f"{v:04d}.exr", names=("Y",))[..., 0]
+        gt = np.abs(noise[v]).mean(-1) * (buf.coverage[v] > 0)
+        ious.append(top_iou(w, gt))
+        base_ious.append(top_iou(np.abs(photo[v] - clean[v]).mean(-1) * (buf.coverage[v] > 0), gt))
+    assert np.mean(ious) > np.mean(base_ious) + 0.2, (np.mean(ious), np.mean(base_ious))
+
+
 def test_where_ranks_the_region_that_holds_the_gap(tmp_path):
     """A residual confined to the silhouette band makes the band the most concentrated region."""
     from invrender.diagnose.core import analyse

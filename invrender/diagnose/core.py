@@ -312,7 +312,11 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
 
     # ---- where map: the verdict's predicted change where it changes the image, else the residual
     ext = extensions.get(decision["effect"])
-    if ext is not None and ext.prediction is not None:
+    if ext is not None and ext.where is not None:
+        where = ext.where
+        where_source = (f"{decision['effect']}: expected |effect| given the residual" if ext.prediction is None
+                        else f"|model with {decision['effect']} - model at the same scale|")
+    elif ext is not None and ext.prediction is not None:
         where = np.abs(ext.prediction - ctx.base).mean(-1)
         where_source = f"|model with {decision['effect']} - model|"
     else:

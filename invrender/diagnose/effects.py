@@ -96,6 +96,11 @@ class Extension:
     """``[V, H, W, 3]`` the model's image with the effect; None for ``noise`` (mean unchanged)."""
     params: dict
     noise: NoiseModel | None = None
+    where: np.ndarray | None = None
+    """``[V, H, W]`` where the effect lies: for ``noise`` (which leaves the mean alone) the
+    expected |extra noise|, for an effect that adds light or moves the image the change
+    beyond the extension's own scale refit; None: the diagnosis maps the whole change the
+    extension makes to the image (camera effects, whose scale is part of the effect)."""
 
 
 # ---------------------------------------------------------------- helpers
@@ -167,6 +172,14 @@ def refit_gain(ctx: Context, obj: np.ndarray, coverage=None) -> tuple[np.ndarray
     target = ctx.buf.photo - (1.0 - cov) * ctx.buf.background
     g = channel_gain(obj[tm], target[tm])
     return obj * g, g
+
+
+def change_beyond_gain(ctx: Context, prediction: np.ndarray, gain: np.ndarray) -> np.ndarray:
+    """``[V, H, W]`` |prediction - the model at the same per-channel gain|, channel mean: what
+    an extension changes in the image beyond the scale it refits along with its effect (the
+    where-map of an effect that adds light or moves and blurs the image, so that a
+    brightness change of the whole object does not outweigh the effect's own)."""
+    return np.abs(prediction - ctx.image(ctx.obj * gain)).mean(-1)
 
 
 def corr(a: np.ndarray, b: np.ndarray) -> float:
@@ -528,7 +541,31 @@ class Noise(Effect):
     def extend(self, ctx):
         nm = measured_noise(ctx)
         return Extension(None, {"read_variance": nm.read, "shot_variance_per_unit": nm.shot,
-                                "model": "var = read + shot x"}, noise=nm)
+                                "model": "var = read + shot x"}, noise=nm, where=self.expected_extra_noise(ctx, nm))
+
+    @staticmethod
+    def expected_extra_noise(ctx, nm: NoiseModel) -> np.ndarray:
+        """``[V, H, W]`` E[|n|] per pixel (mean over channels) of the noise beyond the floor,
+        given the residual: each pixel's residual less its neighbourhood's (a Gaussian of 2 px:
+        the model's error is smooth at that scale, white noise is not) is n + f, with n the extra
+        noise, variance ``nm.variance(x) - floor(x)``, and f the floor's noise. The posterior of
+        n is Gaussian (mean k r, variance k var_f, k = var_n / (var_n + var_f)) and E|n| its
+        folded mean. Where the noise is, in a map: the pixels whose residual is both large and
+        at intensities where the extra noise is strong, rather than every large residual."""
+        from scipy import ndimage
+        from scipy.special import erf
+
+        r = ctx.residual
+        # the model's error is smooth at this scale; the Gaussian keeps 1 / (4 pi 2^2) = 2 %
+        # of the pixel's own noise
+        r_white = r - np.stack([ndimage.gaussian_filter(r[..., c], (0, 2.0, 2.0)) for c in range(3)], -1)
+        x = np.maximum(ctx.base, 0.0)
+        var_f = np.maximum(floor_variance(ctx, x), 1e-12)
+        var_n = np.maximum(nm.variance(x) - var_f, 0.0)
+        k = var_n / (var_n + var_f)
+        mu, sd = k * r_white, np.sqrt(k * var_f) + 1e-12
+        folded = sd * np.sqrt(2 / np.pi) * np.exp(-0.5 * (mu / sd) ** 2) + mu * erf(mu / (sd * np.sqrt(2)))
+        return np.where(ctx.buf.coverage > 0, folded.mean(-1), 0.0)
 
 
 def measured_noise(ctx: Context) -> NoiseModel:
@@ -612,8 +649,9 @@ class PoseError(Effect):
     def extend(self, ctx):
         obj_w, cov_w, params, shifts = self._fit(ctx)
         obj_w, g = refit_gain(ctx, obj_w, cov_w)
-        return Extension(ctx.image(obj_w, cov_w), {"affine_px": params, "per_view_shift_px": shifts.round(3).tolist(),
-                                                   "rgb_gain": g.round(4).tolist()})
+        pred = ctx.image(obj_w, cov_w)
+        return Extension(pred, {"affine_px": params, "per_view_shift_px": shifts.round(3).tolist(),
+                                "rgb_gain": g.round(4).tolist()}, where=change_beyond_gain(ctx, pred, g))
 
 
 def _blur(img: np.ndarray, sigma: float) -> np.ndarray:
@@ -687,8 +725,10 @@ class Defocus(Effect):
     def extend(self, ctx):
         e, s0, s1, obj, cov = self._fit(ctx)
         obj, g = refit_gain(ctx, obj, cov)
-        return Extension(ctx.image(obj, cov), {"sigma0_px": s0, "sigma_coc_px": s1, "rgb_gain": g.round(4).tolist(),
-                                               "model": "sigma = sigma0 + sigma_coc |1 - z_focus / z|"})
+        pred = ctx.image(obj, cov)
+        return Extension(pred, {"sigma0_px": s0, "sigma_coc_px": s1, "rgb_gain": g.round(4).tolist(),
+                                "model": "sigma = sigma0 + sigma_coc |1 - z_focus / z|"},
+                         where=change_beyond_gain(ctx, pred, g))
 
 
 class Subsurface(Effect):
@@ -865,7 +905,8 @@ class Interreflection(Effect):
         obj = ctx.obj * coef[:, 0] + ind * coef[:, 1]
         return Extension(ctx.image(obj), {"rgb_gain": coef[:, 0].round(4).tolist(),
                                           "indirect_weight": coef[:, 1].round(4).tolist(),
-                                          "bounces": "see pathtraced layers"})
+                                          "bounces": "see pathtraced layers"},
+                         where=change_beyond_gain(ctx, ctx.image(obj), coef[:, 0]))
 
 
 class Anisotropy(Effect):
@@ -1009,7 +1050,8 @@ class NearLight(Effect):
         obj = ctx.obj * coef[:, 0] + ctx.cov * s * coef[:, 1]
         return Extension(ctx.image(obj), {"position_norm": pos.round(4).tolist(),
                                           "intensity_rgb": coef[:, 1].round(5).tolist(),
-                                          "rgb_gain": coef[:, 0].round(4).tolist()})
+                                          "rgb_gain": coef[:, 0].round(4).tolist()},
+                         where=change_beyond_gain(ctx, ctx.image(obj), coef[:, 0]))
 
 
 LIBRARY: dict[str, Effect] = {e.name: e for e in [
