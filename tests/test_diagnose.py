@@ -449,3 +449,36 @@ def test_light_through_thin_parts_is_the_shading_of_the_opposite_normal():
     np.testing.assert_allclose(ext.params["rgb_weights"]["through"], through, atol=0.01)
     sc = score(ctx, ext.prediction)
     assert sc["l1_after"] < 0.15 * sc["l1_before"], sc
+
+
+def test_a_look_that_changes_with_the_viewpoint_supports_diffusion_and_not_exposure():
+    """A fit to photos of a translucent object bakes the diffusion into its albedo; what
+    stays is a look that depends on the side the object is seen from (light through thin
+    parts). Per-view gains that a smooth function of the view direction predicts support
+    ``subsurface`` (and rule out a camera's exposure); gains drawn at random per view do
+    neither for subsurface, and are the exposure signature."""
+    import dataclasses
+
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    n = 24
+    buf, rng = fake_buffers(n_views=n)
+    az = np.linspace(0, 2 * np.pi, n, endpoint=False)
+    d = np.stack([np.cos(az), np.full(n, 0.4), np.sin(az)], -1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    buf = dataclasses.replace(buf, view_dir=np.broadcast_to(d[:, None, None, :], buf.view_dir.shape).astype(np.float32).copy(),
+                              train=[v for v in range(n) if v % 8], held=list(range(0, n, 8)))
+    clean = buf.composite()
+
+    def signatures(stops):
+        img = clean * (2.0 ** stops)[:, None, None, None]
+        b = with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(img))
+        ctx = Context(b, make_split(b), 0.07, 0.003)
+        return LIBRARY["subsurface"].signature(ctx), LIBRARY["exposure"].signature(ctx)
+
+    sss, exposure = signatures(0.3 * d[:, 0])
+    assert sss.supported and sss.stats["view_dependent_look"] and sss.stats["gain_view_direction_r2"] > 0.9
+    assert not exposure.supported
+    sss, exposure = signatures(rng.normal(0, 0.3, n))
+    assert not sss.stats["view_dependent_look"] and exposure.supported

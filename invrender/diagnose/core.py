@@ -246,8 +246,6 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     """The diagnosis of rendered :class:`ModelBuffers` *buf* (no run or Mitsuba needed for
     the effects that use neither the path-traced *layers* nor *shadow_fn*): writes the maps,
     ``report.json`` and ``report.html`` into *out* and returns the report."""
-    from tqdm import tqdm
-
     from .buffers import pixel_filtered
     from .report import write_html
 
@@ -271,43 +269,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     floor_abs = float(np.sqrt(2 / np.pi * floor_variance(ctx, ctx.base[em])).mean()) if em.any() else 0.0
 
     # ---- which / how far
-    # the reference every extension is measured against: the brief light/material refit
-    # alone (a per-channel scale of the object layer, which each extension also fits)
-    scale_obj, scale_gain = refit_gain(ctx, ctx.obj)
-    scale_pred = ctx.image(scale_obj)
-    scale_err = abs_residual(buf.photo, scale_pred)
-    scale_sc = score(ctx, scale_pred, None, gap_region)
-    denom = scale_sc["l1_before"] - floor_abs
-    scale_ref = {"gap_closed": float(scale_sc["shrink"] / denom) if denom > 1e-9 else 0.0,
-                 "rgb_gain": scale_gain.round(4).tolist(), **scale_sc}
-    rows, extensions = [], {}
-    for name in tqdm(list(cfg.effects), desc="effects", disable=quiet, dynamic_ncols=True):
-        eff = LIBRARY[name]
-        if time.perf_counter() > deadline or (eff.needs == "pathtraced" and layers is None):
-            why = "budget" if time.perf_counter() > deadline else "no path-traced layers"
-            rows.append({"name": name, "skipped": why, "signature": None, "supported": False,
-                         "gap_closed": 0.0, "shrink": 0.0, "shrink_se": 0.0})
-            continue
-        t1 = time.perf_counter()
-        sig = eff.signature(ctx)
-        ext = eff.extend(ctx)
-        sc = score(ctx, ext.prediction, ext.noise, gap_region)
-        denom = sc["l1_before"] - floor_abs
-        gap_closed = float(sc["shrink"] / denom) if denom > 1e-9 else 0.0
-        rg = None
-        if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
-            rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
-        if ext.prediction is not None and em.any():
-            beyond = {"beyond_scale_shrink": scale_sc["l1_after"] - sc["l1_after"],
-                      "beyond_scale_se": _paired_se(scale_err - abs_residual(buf.photo, ext.prediction), em),
-                      "beyond_scale_gap_closed": gap_closed - scale_ref["gap_closed"]}
-        else:  # noise: explains variance, not the mean, and has no scale to compare with
-            beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
-        rows.append({"name": name, "signature": sig.score, "supported": bool(sig.supported), "signature_stats": sig.stats,
-                     **sc, "gap_closed": gap_closed, "region_gap_closed": rg, **beyond, "params": ext.params,
-                     "seconds": time.perf_counter() - t1})
-        extensions[name] = ext
-    rows.sort(key=lambda r: -r["shrink"])
+    rows, extensions, scale_ref = run_effects(ctx, cfg.effects, cfg, gap_region, floor_abs, deadline, quiet)
     decision = verdict(rows, cfg)
 
     # ---- where map: the verdict's predicted change where it changes the image, else the residual
@@ -345,6 +307,54 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     (out / "report.json").write_text(json.dumps(report, indent=1))
     write_html(out / "report.html", report, ctx, where)
     return report
+
+
+def run_effects(ctx: Context, names, cfg: DiagnoseConfig, gap_region: np.ndarray, floor_abs: float,
+                 deadline: float, quiet: bool = True, desc: str = "effects") -> tuple[list[dict], dict, dict]:
+    """Each effect of *names* on *ctx*: its signature, its extension fitted on the training
+    pixels and scored on the held-out ones, against the light/material scale refit alone.
+    Returns (rows sorted by held-out shrink, extensions by name, the scale refit's row)."""
+    from tqdm import tqdm
+
+    buf, em = ctx.buf, ctx.split.eval_mask()
+    # the reference every extension is measured against: the brief light/material refit
+    # alone (a per-channel scale of the object layer, which each extension also fits)
+    scale_obj, scale_gain = refit_gain(ctx, ctx.obj)
+    scale_pred = ctx.image(scale_obj)
+    scale_err = abs_residual(buf.photo, scale_pred)
+    scale_sc = score(ctx, scale_pred, None, gap_region)
+    denom = scale_sc["l1_before"] - floor_abs
+    scale_ref = {"gap_closed": float(scale_sc["shrink"] / denom) if denom > 1e-9 else 0.0,
+                 "rgb_gain": scale_gain.round(4).tolist(), **scale_sc}
+    rows, extensions = [], {}
+    for name in tqdm(list(names), desc=desc, disable=quiet, dynamic_ncols=True):
+        eff = LIBRARY[name]
+        if time.perf_counter() > deadline or (eff.needs == "pathtraced" and ctx.layers is None):
+            why = "budget" if time.perf_counter() > deadline else "no path-traced layers"
+            rows.append({"name": name, "skipped": why, "signature": None, "supported": False,
+                         "gap_closed": 0.0, "shrink": 0.0, "shrink_se": 0.0})
+            continue
+        t1 = time.perf_counter()
+        sig = eff.signature(ctx)
+        ext = eff.extend(ctx)
+        sc = score(ctx, ext.prediction, ext.noise, gap_region)
+        denom = sc["l1_before"] - floor_abs
+        gap_closed = float(sc["shrink"] / denom) if denom > 1e-9 else 0.0
+        rg = None
+        if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
+            rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
+        if ext.prediction is not None and em.any():
+            beyond = {"beyond_scale_shrink": scale_sc["l1_after"] - sc["l1_after"],
+                      "beyond_scale_se": _paired_se(scale_err - abs_residual(buf.photo, ext.prediction), em),
+                      "beyond_scale_gap_closed": gap_closed - scale_ref["gap_closed"]}
+        else:  # noise: explains variance, not the mean, and has no scale to compare with
+            beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
+        rows.append({"name": name, "signature": sig.score, "supported": bool(sig.supported), "signature_stats": sig.stats,
+                     **sc, "gap_closed": gap_closed, "region_gap_closed": rg, **beyond, "params": ext.params,
+                     "seconds": time.perf_counter() - t1})
+        extensions[name] = ext
+    rows.sort(key=lambda r: -r["shrink"])
+    return rows, extensions, scale_ref
 
 
 def _jsonable(o):

@@ -758,8 +758,20 @@ class Subsurface(Effect):
         # The smallest radius tried stands for any blur up to it, so it is never wider.
         like_edge = spill["significant"] and sigma <= max(self.RADIUS_OVER_EDGE_BLUR * spill["edge_sigma_px"],
                                                           self.SIGMAS[0])
-        return Signature(c, c > CORRELATION_SUPPORT and not like_edge,
-                         {"interior_correlation_with_diffusion": c, "diffusion_sigma_px": sigma,
+        # A fit to photos of a translucent object bakes the diffusion into its albedo, which
+        # takes the blur's correlation away (own-fit `knot` subsurface 1x: 0.105). What it
+        # cannot bake is a look that changes with the side the object is seen from: light
+        # through thin parts shows from the far side of the light, so the whole object is
+        # brighter or darker from one side by more than the reflectance model predicts. Per-view
+        # gains that spread beyond a fitted model's own error and that the viewpoint predicts
+        # (that one: 0.13 stops, R^2 0.96; the own-fit clean, interreflection, tone-curve and
+        # near-light captures: 0.014-0.018 stops) support the diffusion as well.
+        _, spread, r2 = Exposure.gain_spread(ctx)
+        view_dependent = spread > Exposure.GAIN_STD_STOPS and follows_viewpoint(r2)
+        return Signature(c, (c > CORRELATION_SUPPORT or view_dependent) and not like_edge,
+                         {"interior_correlation_with_diffusion": c, "view_dependent_look": view_dependent,
+                          "per_view_stops_std": spread, "gain_view_direction_r2": r2,
+                          "diffusion_sigma_px": sigma,
                           "light_outside_silhouette": spill["fraction"], "light_outside_silhouette_p": spill["p"],
                           "views_with_light_outside_silhouette": spill["views_positive"],
                           "silhouette_blur_sigma_px": spill["edge_sigma_px"]})
