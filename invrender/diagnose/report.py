@@ -104,7 +104,8 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
             r["name"], r["signature"], r["supported"], r["l1_before"], r["l1_after"], r["heldout_psnr_before"],
             r["heldout_psnr_after"], r["gap_closed"], r.get("beyond_scale_gap_closed"), r.get("region_gap_closed")])
             + "</tr>")
-    parts.append("</table><h2>Views</h2><p>photo · model · |residual| · where (same colour scale)</p>")
+    parts.append("</table><h2>Views</h2><p>photo · model · |residual| · where (same colour scale; where = "
+                 + html.escape(str(report["where"].get("map_source", ""))) + ")</p>")
     err = np.abs(buf.photo - ctx.base).mean(-1)
     scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
     worst = list(np.argsort([-float(err[v][ctx.split.domain[v]].mean()) for v in range(buf.n_views)])[:2])
