@@ -269,10 +269,11 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     floor_abs = float(np.sqrt(2 / np.pi * floor_variance(ctx, ctx.base[em])).mean()) if em.any() else 0.0
 
     # ---- which / how far
-    rows, extensions, scale_ref = run_effects(ctx, cfg.effects, cfg, gap_region, floor_abs, deadline, quiet)
+    rows, extensions, scale_ref = run_effects(ctx, cfg, gap_region, floor_abs, deadline, quiet)
     decision = verdict(rows, cfg)
 
-    # ---- where map: the verdict's predicted change where it changes the image, else the residual
+    # ---- where map: the verdict's own map (Extension.where), else its predicted change of the
+    # image, else (none) the residual
     ext = extensions.get(decision["effect"])
     if ext is not None and ext.where is not None:
         where = ext.where
@@ -309,9 +310,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     return report
 
 
-def run_effects(ctx: Context, names, cfg: DiagnoseConfig, gap_region: np.ndarray, floor_abs: float,
-                 deadline: float, quiet: bool = True, desc: str = "effects") -> tuple[list[dict], dict, dict]:
-    """Each effect of *names* on *ctx*: its signature, its extension fitted on the training
+def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor_abs: float,
+                deadline: float, quiet: bool = True) -> tuple[list[dict], dict, dict]:
+    """Each effect of ``cfg.effects`` on *ctx*: its signature, its extension fitted on the training
     pixels and scored on the held-out ones, against the light/material scale refit alone.
     Returns (rows sorted by held-out shrink, extensions by name, the scale refit's row)."""
     from tqdm import tqdm
@@ -327,7 +328,7 @@ def run_effects(ctx: Context, names, cfg: DiagnoseConfig, gap_region: np.ndarray
     scale_ref = {"gap_closed": float(scale_sc["shrink"] / denom) if denom > 1e-9 else 0.0,
                  "rgb_gain": scale_gain.round(4).tolist(), **scale_sc}
     rows, extensions = [], {}
-    for name in tqdm(list(names), desc=desc, disable=quiet, dynamic_ncols=True):
+    for name in tqdm(list(cfg.effects), desc="effects", disable=quiet, dynamic_ncols=True):
         eff = LIBRARY[name]
         if time.perf_counter() > deadline or (eff.needs == "pathtraced" and ctx.layers is None):
             why = "budget" if time.perf_counter() > deadline else "no path-traced layers"

@@ -370,9 +370,14 @@ class Exposure(Effect):
     @staticmethod
     def gain_spread(ctx: Context, obj: np.ndarray | None = None) -> tuple[np.ndarray, float, float]:
         """(per-view log2 gains ``[V]``, their std, :func:`view_direction_r2` of them) of an
-        object layer (default: the base one) against the photos."""
+        object layer (default: the base one, computed once) against the photos."""
+        if obj is None and "gain_spread" in ctx.cache:
+            return ctx.cache["gain_spread"]
         stops = np.log2(np.maximum(_per_view_gains(ctx, False, obj)[:, 0], 1e-6))
-        return stops, float(np.std(stops)), view_direction_r2(ctx, stops)
+        out = stops, float(np.std(stops)), view_direction_r2(ctx, stops)
+        if obj is None:
+            ctx.cache["gain_spread"] = out
+        return out
 
     def signature(self, ctx):
         stops, s, r2 = self.gain_spread(ctx)
