@@ -919,11 +919,11 @@ class Interreflection(Effect):
         for c in range(3):
             A = np.stack([ctx.obj[..., c][tm], ind[..., c][tm]], -1)
             coef[c] = l1_lstsq(A, t[..., c][tm], nonneg=(1,))
-        obj = ctx.obj * coef[:, 0] + ind * coef[:, 1]
-        return Extension(ctx.image(obj), {"rgb_gain": coef[:, 0].round(4).tolist(),
-                                          "indirect_weight": coef[:, 1].round(4).tolist(),
-                                          "bounces": "see pathtraced layers"},
-                         where=change_beyond_gain(ctx, ctx.image(obj), coef[:, 0]))
+        pred = ctx.image(ctx.obj * coef[:, 0] + ind * coef[:, 1])
+        return Extension(pred, {"rgb_gain": coef[:, 0].round(4).tolist(),
+                                "indirect_weight": coef[:, 1].round(4).tolist(),
+                                "bounces": "see pathtraced layers"},
+                         where=change_beyond_gain(ctx, pred, coef[:, 0]))
 
 
 class Anisotropy(Effect):
@@ -1064,11 +1064,11 @@ class NearLight(Effect):
         b = ctx.buf
         s = np.zeros_like(ctx.obj)
         s[b.hit] = self._shading(ctx, pos, b.hit, shadows=True)
-        obj = ctx.obj * coef[:, 0] + ctx.cov * s * coef[:, 1]
-        return Extension(ctx.image(obj), {"position_norm": pos.round(4).tolist(),
-                                          "intensity_rgb": coef[:, 1].round(5).tolist(),
-                                          "rgb_gain": coef[:, 0].round(4).tolist()},
-                         where=change_beyond_gain(ctx, ctx.image(obj), coef[:, 0]))
+        pred = ctx.image(ctx.obj * coef[:, 0] + ctx.cov * s * coef[:, 1])
+        return Extension(pred, {"position_norm": pos.round(4).tolist(),
+                                "intensity_rgb": coef[:, 1].round(5).tolist(),
+                                "rgb_gain": coef[:, 0].round(4).tolist()},
+                         where=change_beyond_gain(ctx, pred, coef[:, 0]))
 
 
 LIBRARY: dict[str, Effect] = {e.name: e for e in [
