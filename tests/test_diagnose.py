@@ -211,6 +211,41 @@ def test_a_capture_off_by_an_overall_scale_answers_none(tmp_path):
             assert r["beyond_scale_gap_closed"] < 0.05, r["name"]
 
 
+def test_a_response_curve_the_fit_absorbed_shows_in_the_shape_of_the_noise(tmp_path):
+    """A fit to photos through a compressive response has absorbed the curve's mean
+    (f(rho E) = rho' E: here the model's radiance is f(x)); what it cannot absorb is the
+    sensor noise shaped by the curve's slope, amplified in the darks and flattened in the
+    highlights. Those photos answer ``tone_curve``; shot noise, which grows with the
+    intensity as a linear sensor's does, answers ``noise``."""
+    import dataclasses
+
+    from invrender.diagnose.core import analyse
+    from invrender.synthetic.effects import tone_curve
+
+    buf, rng = fake_buffers()
+    x = buf.radiance
+    absorbed = dataclasses.replace(buf, radiance=tone_curve(x, 1.5), radiance_unshadowed=tone_curve(x, 1.5),
+                                   diffuse=tone_curve(x, 1.5))
+    bg = (1.0 - buf.coverage[..., None]) * buf.background
+    sensor = rng.normal(size=x.shape) * np.sqrt(0.008 * x)
+    through_curve = buf.coverage[..., None] * tone_curve(np.maximum(x + sensor, 0), 1.5) + bg
+    rep = analyse(with_photo(absorbed, through_curve), tmp_path / "curve", _cfg(), quiet=True)
+    row = next(r for r in rep["effects"] if r["name"] == "tone_curve")
+    lo, hi = row["signature_stats"]["noise_log_slopes_dark_bright"]
+    assert row["signature_stats"]["noise_shaped_by_response"] and hi < 0.5 < lo - hi, (lo, hi)
+    assert row["signature"] < 0.03  # the mean alone does not show the curve
+    assert rep["verdict"]["effect"] == "tone_curve", [(r["name"], round(r["gap_closed"], 3), r["supported"])
+                                                      for r in rep["effects"]]
+
+    y = absorbed.composite()
+    linear = y + rng.normal(size=y.shape) * np.sqrt(0.012 * np.maximum(y, 0))
+    rep = analyse(with_photo(absorbed, linear), tmp_path / "linear", _cfg(), quiet=True)
+    row = next(r for r in rep["effects"] if r["name"] == "tone_curve")
+    assert not row["signature_stats"]["noise_shaped_by_response"], row["signature_stats"]["noise_log_slopes_dark_bright"]
+    assert rep["verdict"]["effect"] == "noise", [(r["name"], round(r["gap_closed"], 3), r["supported"])
+                                                 for r in rep["effects"]]
+
+
 def test_noise_where_map_follows_the_noise_not_the_models_smooth_error(tmp_path):
     """Shot noise on photos that also hold an error of the model that is smooth at the pixel
     scale (one side 40 % brighter): the ``noise`` verdict's map is E|noise| given the

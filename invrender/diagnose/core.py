@@ -108,13 +108,24 @@ def _paired_se(diff: np.ndarray, mask: np.ndarray) -> float:
 
 def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) -> dict:
     """Held-out L1 / PSNR of a prediction (``noise``: a :class:`NoiseModel` that explains
-    part of the residual instead of changing the mean)."""
+    part of the residual instead of changing the mean; with a prediction as well, the noise
+    is explained on top of the prediction's residual)."""
     em = ctx.split.eval_mask()
     photo, base = ctx.buf.photo, ctx.base
     err0 = abs_residual(photo, base)
     l1_0 = float(err0[em].mean())
     mse0 = float(((photo - base)[em] ** 2).mean())
-    if noise is not None:
+    if noise is not None and pred is not None:
+        err1 = abs_residual(photo, pred)
+        x = np.maximum(pred[em], 0.0)
+        explained_abs = noise.expected_abs(x).mean() - np.sqrt(2 / np.pi * floor_variance(ctx, x)).mean()
+        l1_1 = float(err1[em].mean() - max(explained_abs, 0.0))
+        explained_var = noise.variance(x).mean() - floor_variance(ctx, x).mean()
+        mse_p = float(((photo - pred)[em] ** 2).mean())
+        psnr1 = _psnr_srgb(photo, pred, em) - 10 * np.log10(max(mse_p - max(explained_var, 0.0), 1e-12) / max(mse_p, 1e-12))
+        se = _paired_se(err0 - err1, em)
+        region1 = float(err1[gap_region].mean()) if gap_region is not None and gap_region.any() else None
+    elif noise is not None:
         explained_abs = noise.expected_abs(base[em]).mean() - np.sqrt(2 / np.pi * floor_variance(ctx, base[em])).mean()
         explained_var = noise.variance(base[em]).mean() - floor_variance(ctx, base[em]).mean()
         l1_1 = float(l1_0 - max(explained_abs, 0.0))

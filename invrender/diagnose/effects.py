@@ -96,6 +96,8 @@ class Extension:
     """``[V, H, W, 3]`` the model's image with the effect; None for ``noise`` (mean unchanged)."""
     params: dict
     noise: NoiseModel | None = None
+    """Noise the extension explains beyond the floor (``noise``; a response curve whose slope
+    shows in the photos' noise), scored as the expected |noise| it adds."""
     where: np.ndarray | None = None
     """``[V, H, W]`` where the effect lies: for ``noise`` (which leaves the mean alone) the
     expected |extra noise|, for an effect that adds light or moves the image the change
@@ -418,6 +420,27 @@ class ToneCurve(Effect):
     KNOTS = 8
     NONLINEAR_GAIN = 0.03
     """A monotone curve must leave 3 % less training L1 residual than a plain gain."""
+    NOISE_BRIGHT_SLOPE = 0.5
+    NOISE_SLOPE_DROP = 0.5
+    """... or the photos' noise must show the curve's slope: the log-log slope of the noise
+    variance against intensity (:meth:`NoiseProfile.log_slopes`) below ``NOISE_BRIGHT_SLOPE``
+    over the brighter half of the pixels, and lower by ``NOISE_SLOPE_DROP`` than over the
+    darker half. A shot-limited sensor's noise, and Monte Carlo noise, grows about linearly
+    or faster at the bright end (slope 0.85-1.6 on every validation capture but the tone
+    curves, docs/benchmarks.md); a read-noise-limited one is flat throughout (no drop). A
+    compressive curve flattens the noise where it bends (tone-curve captures: 0.02-0.16 at
+    the bright end, 1.0-1.4 lower than at the dark end)."""
+
+    @classmethod
+    def noise_shaped(cls, ctx) -> tuple[bool, tuple[float, float] | None]:
+        """Whether the measured noise shows a compressive response, and its (dark, bright)
+        log-log slopes (None where the noise is not measurable)."""
+        prof = measured_noise(ctx).profile
+        slopes = prof.log_slopes() if prof is not None else None
+        if slopes is None:
+            return False, None
+        lo, hi = slopes
+        return bool(hi < cls.NOISE_BRIGHT_SLOPE and lo - hi > cls.NOISE_SLOPE_DROP), slopes
 
     def _fit(self, ctx):
         """Monotone piecewise-linear response in log radiance, log y = a + sum_j s_j seg_j(log x)
@@ -474,9 +497,14 @@ class ToneCurve(Effect):
         # 0.012-0.015 (docs/benchmarks.md).
         _, spread, r2 = Exposure.gain_spread(ctx, ctx.cov * self._curved(ctx))
         view_dependent = spread > Exposure.GAIN_STD_STOPS and follows_viewpoint(r2)
-        return Signature(s, s > self.NONLINEAR_GAIN and not view_dependent,
+        # What a fit cannot absorb is the noise: a response curve shapes the sensor's noise by
+        # its slope f', amplified in the darks and compressed in the highlights, so the noise
+        # no longer grows with the intensity as a linear sensor's (or Monte Carlo) noise does.
+        noise_shaped, slopes = self.noise_shaped(ctx)
+        return Signature(s, (s > self.NONLINEAR_GAIN or noise_shaped) and not view_dependent,
                          {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,
-                          "per_view_stops_std_after_curve": spread, "gain_after_curve_view_direction_r2": r2})
+                          "per_view_stops_std_after_curve": spread, "gain_after_curve_view_direction_r2": r2,
+                          "noise_log_slopes_dark_bright": slopes, "noise_shaped_by_response": noise_shaped})
 
     def _curved(self, ctx):
         """``[V, H, W, 3]`` the model's radiance through the fitted curve (computed once)."""
@@ -485,10 +513,17 @@ class ToneCurve(Effect):
         return ctx.cache["tone_radiance"]
 
     def extend(self, ctx):
+        """The curve on the model's radiance; where the photos' noise shows the curve's slope
+        (:meth:`noise_shaped`), the curve also explains that noise: photo = f(x + n), whose
+        noise f'(x) n is the measured one, beyond the floor as for ``noise``. A fit to the
+        curved photos has absorbed the mean, f(rho E) = rho' E, but not the noise."""
         _, knots, w, a = self._fit(ctx)
-        return Extension(ctx.image(ctx.cov * self._curved(ctx)), {"log_knots": knots.round(4).tolist(),
-                                                    "log_slopes": w.round(4).tolist(), "log_offset": float(a),
-                                                    "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0"})
+        shaped, _ = self.noise_shaped(ctx)
+        return Extension(ctx.image(ctx.cov * self._curved(ctx)),
+                         {"log_knots": knots.round(4).tolist(), "log_slopes": w.round(4).tolist(), "log_offset": float(a),
+                          "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0",
+                          "explains_noise": shaped},
+                         noise=measured_noise(ctx) if shaped else None)
 
 
 class Vignetting(Effect):

@@ -184,12 +184,45 @@ IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
 
 
 @dataclass
+class NoiseProfile:
+    """The white-noise variance of a residual per intensity bin (what :func:`fit_noise` fits)."""
+
+    intensity: np.ndarray
+    """``[bins]`` median linear radiance of each bin's pixels."""
+    variance: np.ndarray
+    """``[bins]`` white-noise variance in the bin (``4 (v1 - v2) / 3``, see :func:`fit_noise`)."""
+    weight: np.ndarray
+    """``[bins]`` pixel-channels in the bin."""
+
+    def log_slopes(self) -> tuple[float, float] | None:
+        """Slopes of log variance against log intensity over the darker and the brighter half
+        of the bins; None unless the noise is measurable (positive) in at least 6 bins.
+
+        A linear sensor's noise variance ``read + shot x`` has a log-log slope that rises
+        with x, from 0 (read noise) towards 1 (shot noise); Monte Carlo noise rises too. A
+        compressive response f turns it into ``f'(x)^2 var(x)``, whose slope falls by
+        ``2 d log f' / d log x`` where the curve bends: a slope that falls with intensity is
+        the response, not the sensor (radiometric calibration from noise, Matsushita and Lin
+        2007)."""
+        ok = (self.weight > 0) & np.isfinite(self.variance) & (self.variance > 0) & (self.intensity > 0)
+        if ok.sum() < 6:
+            return None
+        lx, lv = np.log(self.intensity[ok]), np.log(self.variance[ok])
+        n = len(lx) // 2
+        lo = np.polyfit(lx[:n], lv[:n], 1)[0]
+        hi = np.polyfit(lx[n:], lv[n:], 1)[0]
+        return float(lo), float(hi)
+
+
+@dataclass
 class NoiseModel:
     """Heteroscedastic per-channel noise ``var(x) = read + shot * x`` of linear radiance x."""
 
     read: float
     shot: float
     n_pixels: int
+    profile: NoiseProfile | None = None
+    """The binned measurement the model was fitted to (None where too few pixels)."""
 
     def variance(self, x: np.ndarray) -> np.ndarray:
         return np.maximum(self.read + self.shot * np.maximum(x, 0.0), 0.0)
@@ -254,8 +287,9 @@ def fit_noise(residual: np.ndarray, intensity: np.ndarray, valid: np.ndarray, bi
     _, v2, ws2 = _binned(x2, sq2, edges) if sq2.size >= 100 else (None, np.full(bins, np.nan), np.zeros(bins))
     white = np.where(ws2 > 0, np.maximum(4.0 * (v1 - v2) / 3.0, 0.0), v1)
     keep = (ws > 0) & np.isfinite(white)
+    profile = NoiseProfile(xs, white, np.where(keep, ws, 0.0))
     if keep.sum() < 2:
-        return NoiseModel(float(np.nanmean(white)) if keep.any() else 0.0, 0.0, int(sq1.size))
+        return NoiseModel(float(np.nanmean(white)) if keep.any() else 0.0, 0.0, int(sq1.size), profile)
     xs, white, ws = xs[keep], white[keep], ws[keep]
     A = np.stack([np.ones(len(xs)), xs], -1)
     W = np.sqrt(ws)
@@ -263,7 +297,7 @@ def fit_noise(residual: np.ndarray, intensity: np.ndarray, valid: np.ndarray, bi
     read, shot = float(coef[0]), float(coef[1])
     if shot < 0:  # no intensity dependence: constant variance
         read, shot = float(np.average(white, weights=ws)), 0.0
-    return NoiseModel(max(read, 0.0), shot, int(sq1.size))
+    return NoiseModel(max(read, 0.0), shot, int(sq1.size), profile)
 
 
 def quantisation_variance(x_linear: np.ndarray) -> np.ndarray:
