@@ -234,6 +234,8 @@ def test_a_response_curve_the_fit_absorbed_shows_in_the_shape_of_the_noise(tmp_p
     lo, hi = row["signature_stats"]["noise_log_slopes_dark_bright"]
     assert row["signature_stats"]["noise_shaped_by_response"] and hi < 0.5 < lo - hi, (lo, hi)
     assert row["signature"] < 0.03  # the mean alone does not show the curve
+    assert rep["noise"]["log_slopes_dark_bright"] == pytest.approx([lo, hi])
+    assert "<h2>Noise</h2>" in (tmp_path / "curve" / "report.html").read_text()
     assert rep["verdict"]["effect"] == "tone_curve", [(r["name"], round(r["gap_closed"], 3), r["supported"])
                                                       for r in rep["effects"]]
 

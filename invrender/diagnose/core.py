@@ -24,7 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvRenderError
-from .effects import EFFECT_NAMES, LIBRARY, Context, floor_variance, refit_gain
+from .effects import EFFECT_NAMES, LIBRARY, Context, floor_variance, measured_noise, refit_gain
 from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
 
 
@@ -309,6 +309,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
                 "view_ids": buf.view_ids, "heldout_views": [buf.view_ids[v] for v in split.held]},
         "where": {"regions": where_rows, "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
                   "map_source": where_source, "residual_maps": "residual/"},
+        "noise": noise_summary(ctx),
         "effects": rows,
         "scale_refit": scale_ref,
         "verdict": decision,
@@ -319,6 +320,22 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     (out / "report.json").write_text(json.dumps(report, indent=1))
     write_html(out / "report.html", report, ctx, where)
     return report
+
+
+def noise_summary(ctx: Context) -> dict:
+    """The measured pixel-scale noise of the training residual: the fitted ``read + shot x``,
+    the binned white-noise variance it was fitted to, beside the floor's variance at the same
+    intensities, and the profile's log-log slopes (what the ``tone_curve`` signature reads)."""
+    nm = measured_noise(ctx)
+    out = {"read_variance": nm.read, "shot_variance_per_unit": nm.shot, "profile": None, "log_slopes_dark_bright": None}
+    prof = nm.profile
+    if prof is not None:
+        ok = (prof.weight > 0) & np.isfinite(prof.intensity) & np.isfinite(prof.variance)
+        x = prof.intensity[ok]
+        out["profile"] = {"intensity": x.round(5).tolist(), "white_variance": prof.variance[ok].tolist(),
+                          "floor_variance": floor_variance(ctx, x).tolist(), "pixel_channels": prof.weight[ok].astype(int).tolist()}
+        out["log_slopes_dark_bright"] = prof.log_slopes()
+    return out
 
 
 def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor_abs: float,

@@ -609,10 +609,19 @@ class Noise(Effect):
 
 
 def measured_noise(ctx: Context) -> NoiseModel:
-    """The noise of the training residual at the pixel scale (see :func:`fit_noise`)."""
+    """The noise of the training residual at the pixel scale (see :func:`fit_noise`). In 8-bit
+    photos, pixels within 2 % of white are left out: clipped highlights have no noise, which
+    would read as a response curve that flattens the bright end."""
     if "noise" not in ctx.cache:
-        ctx.cache["noise"] = fit_noise(ctx.residual, ctx.base, ctx.split.train_mask() & ctx.buf.hit)
+        valid = ctx.split.train_mask() & ctx.buf.hit
+        if not ctx.buf.hdr:
+            valid &= ctx.buf.photo.max(-1) < SATURATED
+        ctx.cache["noise"] = fit_noise(ctx.residual, ctx.base, valid)
     return ctx.cache["noise"]
+
+
+SATURATED = 0.98
+"""Linear value at or above which an 8-bit photo's pixel counts as clipped."""
 
 
 def nominal_variance(ctx: Context, x: np.ndarray) -> np.ndarray:

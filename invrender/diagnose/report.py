@@ -63,6 +63,47 @@ def _fmt(x, nd=4) -> str:
     return html.escape(str(x))
 
 
+def _noise_section(noise: dict | None) -> str:
+    """The measured noise profile as an inline log-log SVG plot (white-noise variance and the
+    floor's against linear intensity) with the fitted model and the slopes."""
+    if not noise or not noise.get("profile") or len(noise["profile"]["intensity"]) < 2:
+        return ""
+    prof = noise["profile"]
+    x = np.asarray(prof["intensity"], float)
+    series = [("measured white noise", np.asarray(prof["white_variance"], float), "#d6604d"),
+              ("floor", np.asarray(prof["floor_variance"], float), "#4393c3"),
+              ("read + shot x", noise["read_variance"] + noise["shot_variance_per_unit"] * x, "#999999")]
+    ys = np.concatenate([s[1][s[1] > 0] for s in series if (s[1] > 0).any()])
+    if ys.size == 0 or (x <= 0).any():
+        return ""
+    w, h, pad = 360, 220, 40
+    lx0, lx1 = np.log10(x.min()), np.log10(x.max()) + 1e-9
+    ly0, ly1 = np.log10(ys.min()), np.log10(ys.max()) + 1e-9
+
+    def pt(xv, yv):
+        return (pad + (np.log10(xv) - lx0) / (lx1 - lx0) * (w - 2 * pad),
+                h - pad - (np.log10(yv) - ly0) / (ly1 - ly0) * (h - 2 * pad))
+
+    svg = [f"<svg width='{w}' height='{h}' style='border:1px solid #ccc'>",
+           f"<text x='{w / 2}' y='{h - 8}' font-size='11' text-anchor='middle'>linear intensity (log)</text>",
+           f"<text x='12' y='{h / 2}' font-size='11' transform='rotate(-90 12 {h / 2})' text-anchor='middle'>variance (log)</text>"]
+    for k, (name, y, col) in enumerate(series):
+        keep = y > 0
+        if keep.sum() < 2:
+            continue
+        pts = " ".join(f"{a:.1f},{b:.1f}" for a, b in (pt(xv, yv) for xv, yv in zip(x[keep], y[keep])))
+        svg.append(f"<polyline points='{pts}' fill='none' stroke='{col}' stroke-width='2'/>")
+        svg.append(f"<text x='{pad + 4}' y='{14 + 13 * k}' font-size='11' fill='{col}'>{html.escape(name)}</text>")
+    svg.append("</svg>")
+    slopes = noise.get("log_slopes_dark_bright")
+    text = ("" if not slopes else f" Log-log slope over the darker half {slopes[0]:.2f}, over the brighter half "
+            f"{slopes[1]:.2f}: a linear sensor's noise (and Monte Carlo noise) grows about linearly or faster at the "
+            "bright end; a response curve flattens it there.")
+    return ("<h2>Noise</h2><p>Pixel-scale white noise of the training residual per intensity bin, against the floor. "
+            f"Fitted: var = {noise['read_variance']:.3g} + {noise['shot_variance_per_unit']:.3g} x.{html.escape(text)}</p>"
+            + "".join(svg))
+
+
 def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
     from ..data.image_io import linear_to_srgb
 
@@ -104,7 +145,9 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
             r["name"], r["signature"], r["supported"], r["l1_before"], r["l1_after"], r["heldout_psnr_before"],
             r["heldout_psnr_after"], r["gap_closed"], r.get("beyond_scale_gap_closed"), r.get("region_gap_closed")])
             + "</tr>")
-    parts.append("</table><h2>Views</h2><p>photo · model · |residual| · where (same colour scale; where = "
+    parts.append("</table>")
+    parts.append(_noise_section(report.get("noise")))
+    parts.append("<h2>Views</h2><p>photo · model · |residual| · where (same colour scale; where = "
                  + html.escape(str(report["where"].get("map_source", ""))) + ")</p>")
     err = np.abs(buf.photo - ctx.base).mean(-1)
     scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
