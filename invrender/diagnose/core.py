@@ -107,47 +107,31 @@ def _paired_se(diff: np.ndarray, mask: np.ndarray) -> float:
 
 
 def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) -> dict:
-    """Held-out L1 / PSNR of a prediction (``noise``: a :class:`NoiseModel` that explains
-    part of the residual instead of changing the mean; with a prediction as well, the noise
-    is explained on top of the prediction's residual)."""
+    """Held-out L1 / PSNR of a prediction (None: the mean image is unchanged). ``noise``: a
+    :class:`NoiseModel` that explains part of the residual as noise beyond the floor, on top
+    of the prediction's residual: its expected |noise| less the floor's comes off the L1, its
+    variance less the floor's off the squared error (the PSNR scales by that ratio)."""
     em = ctx.split.eval_mask()
     photo, base = ctx.buf.photo, ctx.base
+    mean = base if pred is None else pred
     err0 = abs_residual(photo, base)
+    err1 = abs_residual(photo, mean)
     l1_0 = float(err0[em].mean())
-    mse0 = float(((photo - base)[em] ** 2).mean())
-    if noise is not None and pred is not None:
-        err1 = abs_residual(photo, pred)
-        x = np.maximum(pred[em], 0.0)
-        explained_abs = noise.expected_abs(x).mean() - np.sqrt(2 / np.pi * floor_variance(ctx, x)).mean()
-        l1_1 = float(err1[em].mean() - max(explained_abs, 0.0))
-        explained_var = noise.variance(x).mean() - floor_variance(ctx, x).mean()
-        mse_p = float(((photo - pred)[em] ** 2).mean())
-        psnr1 = _psnr_srgb(photo, pred, em) - 10 * np.log10(max(mse_p - max(explained_var, 0.0), 1e-12) / max(mse_p, 1e-12))
-        se = _paired_se(err0 - err1, em)
-        region1 = float(err1[gap_region].mean()) if gap_region is not None and gap_region.any() else None
-    elif noise is not None:
-        explained_abs = noise.expected_abs(base[em]).mean() - np.sqrt(2 / np.pi * floor_variance(ctx, base[em])).mean()
-        explained_var = noise.variance(base[em]).mean() - floor_variance(ctx, base[em]).mean()
-        l1_1 = float(l1_0 - max(explained_abs, 0.0))
-        mse1 = float(max(mse0 - max(explained_var, 0.0), 1e-12))
-        from ..data.image_io import linear_to_srgb
-
-        # PSNR in sRGB: scale the sRGB error by the linear MSE ratio
-        a, b = linear_to_srgb(np.clip(photo[em], 0, 1)), linear_to_srgb(np.clip(base[em], 0, 1))
-        mse_s = float(((a - b) ** 2).mean()) * mse1 / max(mse0, 1e-12)
-        psnr1 = float(10 * np.log10(1.0 / max(mse_s, 1e-12)))
-        region1 = None
-        se = 0.0
-    else:
-        err1 = abs_residual(photo, pred)
-        l1_1 = float(err1[em].mean())
-        psnr1 = _psnr_srgb(photo, pred, em)
-        se = _paired_se(err0 - err1, em)
-        region1 = float(err1[gap_region].mean()) if gap_region is not None and gap_region.any() else None
+    l1_1 = float(err1[em].mean())
+    psnr1 = _psnr_srgb(photo, mean, em)
+    if noise is not None:
+        x = np.maximum(mean[em], 0.0)
+        floor_var = floor_variance(ctx, x)
+        l1_1 -= max(float(noise.expected_abs(x).mean() - np.sqrt(2 / np.pi * floor_var).mean()), 0.0)
+        mse = float(((photo - mean)[em] ** 2).mean())
+        explained_var = max(float(noise.variance(x).mean() - floor_var.mean()), 0.0)
+        psnr1 += float(10 * np.log10(max(mse, 1e-12) / max(mse - explained_var, 1e-12)))
+    has_region = gap_region is not None and gap_region.any()
     return {"l1_before": l1_0, "l1_after": l1_1, "heldout_psnr_before": _psnr_srgb(photo, base, em),
-            "heldout_psnr_after": psnr1, "shrink": l1_0 - l1_1, "shrink_se": se,
-            "region_l1_before": float(err0[gap_region].mean()) if gap_region is not None and gap_region.any() else None,
-            "region_l1_after": region1}
+            "heldout_psnr_after": psnr1, "shrink": l1_0 - l1_1,
+            "shrink_se": _paired_se(err0 - err1, em) if pred is not None else 0.0,
+            "region_l1_before": float(err0[gap_region].mean()) if has_region else None,
+            "region_l1_after": float(err1[gap_region].mean()) if has_region and pred is not None else None}
 
 
 def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:

@@ -426,10 +426,11 @@ class ToneCurve(Effect):
     variance against intensity (:meth:`NoiseProfile.log_slopes`) below ``NOISE_BRIGHT_SLOPE``
     over the brighter half of the pixels, and lower by ``NOISE_SLOPE_DROP`` than over the
     darker half. A shot-limited sensor's noise, and Monte Carlo noise, grows about linearly
-    or faster at the bright end (slope 0.85-1.6 on every validation capture but the tone
-    curves, docs/benchmarks.md); a read-noise-limited one is flat throughout (no drop). A
-    compressive curve flattens the noise where it bends (tone-curve captures: 0.02-0.16 at
-    the bright end, 1.0-1.4 lower than at the dark end)."""
+    or faster at the bright end; a read-noise-limited one is flat throughout (no drop).
+    Measured (docs/benchmarks.md): the clean, noise and other captures 0.99-1.7 at the bright
+    end; shared-fit subsurface captures 0.39-0.69, but rising from the dark end (0.23-0.35),
+    where the volume's own noise is flat; tone-curve captures -0.05 to -0.02, 1.0-2.0 lower
+    than at the dark end. A compressive curve flattens the noise where it bends."""
 
     @classmethod
     def noise_shaped(cls, ctx) -> tuple[bool, tuple[float, float] | None]:
