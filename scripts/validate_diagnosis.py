@@ -244,18 +244,25 @@ def absorbed_stats(rep: dict) -> dict:
 
 
 def rescore(res: dict, out: Path, mode: str) -> dict:
-    """A stored case result with its verdict recomputed from the report's effect rows (and the
-    true effect's share of the gap, shared mode, where the residual maps hold the scored pixels)."""
+    """A stored case result with everything its stored report and maps determine recomputed:
+    the verdict (with the current rule), the true effect's gap closed, the localisation IoU,
+    and in shared mode the true effect's share of the gap. Only the timings stay as stored, so
+    a result written by another run into the same OUT cannot leave stale figures."""
     from invrender.diagnose.core import verdict
 
-    diag = out / "diagnoses" / res["case"]
+    diag, case = out / "diagnoses" / res["case"], out / "cases" / res["case"]
     rep = json.loads((diag / "report.json").read_text())
-    if mode == "shared" and res["effect"] != "none":
-        res = {**res, "gap_share_true_effect": true_effect_share(diag, out / "cases" / res["case"], rep)}
+    effect = res["effect"]
+    if mode == "shared" and effect != "none":
+        res = {**res, "gap_share_true_effect": true_effect_share(diag, case, rep)}
     v = verdict(rep["effects"], DiagnoseConfig())
     ranked = [r["name"] for r in rep["effects"] if r.get("supported") and r["gap_closed"] > 0]
+    true_row = next((r for r in rep["effects"] if r["name"] == effect), None)
     return {**res, "predicted": v["effect"], "top2": ranked[:2] if v["effect"] != "none" else ["none"],
-            "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"], **absorbed_stats(rep)}
+            "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"],
+            "gap_closed_true": true_row["gap_closed"] if true_row else None,
+            "localisation_iou": localisation(diag, case, rep["gap"]["heldout_views"]) if effect != "none" else None,
+            "gap_psnr": rep["gap"]["psnr"], **absorbed_stats(rep)}
 
 
 def summarise(results: list[dict], mode: str, seconds: float | None, args, rescored: str | None = None,

@@ -427,10 +427,11 @@ class ToneCurve(Effect):
     over the brighter half of the pixels, and lower by ``NOISE_SLOPE_DROP`` than over the
     darker half. A shot-limited sensor's noise, and Monte Carlo noise, grows about linearly
     or faster at the bright end; a read-noise-limited one is flat throughout (no drop).
-    Measured (docs/benchmarks.md): the clean, noise and other captures 0.99-1.7 at the bright
-    end; shared-fit subsurface captures 0.39-0.69, but rising from the dark end (0.23-0.35),
-    where the volume's own noise is flat; tone-curve captures -0.05 to -0.02, 1.0-2.0 lower
-    than at the dark end. A compressive curve flattens the noise where it bends."""
+    Measured (docs/benchmarks.md): clean, noise, interreflection, near-light and own-fit
+    subsurface captures 0.99-1.7 at the bright end; shared-fit subsurface captures 0.39-0.69,
+    but rising from the dark end (0.23-0.35); tone-curve captures at 1x -0.11 to -0.02, 1.0-2.0
+    lower than at the dark end (at 0.5x, own fit: 0.73, 0.64 lower, not detected). A
+    compressive curve flattens the noise where it bends."""
 
     @classmethod
     def noise_shaped(cls, ctx) -> tuple[bool, tuple[float, float] | None]:
