@@ -439,10 +439,8 @@ class ToneCurve(Effect):
         log-log slopes (None where the noise is not measurable)."""
         prof = measured_noise(ctx).profile
         slopes = prof.log_slopes() if prof is not None else None
-        if slopes is None:
-            return False, None
-        lo, hi = slopes
-        return bool(hi < cls.NOISE_BRIGHT_SLOPE and lo - hi > cls.NOISE_SLOPE_DROP), slopes
+        shaped = slopes is not None and slopes[1] < cls.NOISE_BRIGHT_SLOPE and slopes[0] - slopes[1] > cls.NOISE_SLOPE_DROP
+        return bool(shaped), slopes
 
     def _fit(self, ctx):
         """Monotone piecewise-linear response in log radiance, log y = a + sum_j s_j seg_j(log x)
@@ -500,8 +498,9 @@ class ToneCurve(Effect):
         _, spread, r2 = Exposure.gain_spread(ctx, ctx.cov * self._curved(ctx))
         view_dependent = spread > Exposure.GAIN_STD_STOPS and follows_viewpoint(r2)
         # What a fit cannot absorb is the noise: a response curve shapes the sensor's noise by
-        # its slope f', amplified in the darks and compressed in the highlights, so the noise
-        # no longer grows with the intensity as a linear sensor's (or Monte Carlo) noise does.
+        # its slope f', amplified in the darks and compressed in the highlights, so at the bright
+        # end the noise no longer grows with the intensity as a linear sensor's (or Monte
+        # Carlo) noise does.
         noise_shaped, slopes = self.noise_shaped(ctx)
         return Signature(s, (s > self.NONLINEAR_GAIN or noise_shaped) and not view_dependent,
                          {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,

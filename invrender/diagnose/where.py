@@ -199,11 +199,12 @@ class NoiseProfile:
         of the bins; None unless the noise is measurable (positive) in at least 6 bins.
 
         A linear sensor's noise variance ``read + shot x`` has a log-log slope that rises
-        with x, from 0 (read noise) towards 1 (shot noise); Monte Carlo noise rises too. A
-        compressive response f turns it into ``f'(x)^2 var(x)``, whose slope falls by
-        ``2 d log f' / d log x`` where the curve bends: a slope that falls with intensity is
-        the response, not the sensor (radiometric calibration from noise, Matsushita and Lin
-        2007)."""
+        with x, from 0 (read noise) towards 1 (shot noise). Monte Carlo noise need not rise
+        (a scene's dark pixels can be far less noisy than shot noise would make them), but
+        it grows about linearly or faster at the bright end. A compressive response f turns
+        the variance into ``f'(x)^2 var(x)``, whose slope falls by ``2 d log f' / d log x``
+        where the curve bends: a slope that flattens at the bright end is the response, not
+        the sensor (radiometric calibration from noise, Matsushita and Lin 2007)."""
         ok = (self.weight > 0) & np.isfinite(self.variance) & (self.variance > 0) & (self.intensity > 0)
         if ok.sum() < 6:
             return None
