@@ -429,7 +429,7 @@ class ToneCurve(Effect):
     or faster at the bright end; a read-noise-limited one is flat throughout (no drop).
     Measured (docs/benchmarks.md): clean, noise, interreflection, near-light and own-fit
     subsurface captures 0.99-1.7 at the bright end; shared-fit subsurface captures 0.39-0.69,
-    but rising from the dark end (0.23-0.35); tone-curve captures at 1x -0.11 to -0.02, 1.0-2.0
+    but rising from the dark end (0.23-0.35); tone-curve captures at 1x -0.53 to -0.02, 1.0-2.0
     lower than at the dark end (at 0.5x, own fit: 0.73, 0.64 lower, not detected). A
     compressive curve flattens the noise where it bends."""
 
