@@ -6,6 +6,7 @@ import dataclasses
 import json
 
 import numpy as np
+import pytest
 
 
 
@@ -174,3 +175,12 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     print(f"reprojection error: written {written:.3f} px, refined {refined:.3f} px")
     assert written > 0.5  # the effect moved the cameras
     assert refined < 0.6 * written, (written, refined)
+
+    # the diagnosis renders the training views through the refined cameras, as the fit saw
+    # them, and another capture of the object through its own written ones
+    from invrender.diagnose.buffers import with_fitted_poses
+
+    train = list(range(vs.n_views))
+    assert reprojection_px(with_fitted_poses(tmp_path / "run", vs, train, model).c2w) == pytest.approx(refined, rel=1e-6)
+    other = dataclasses.replace(vs, root=tmp_path / "another-capture")
+    assert with_fitted_poses(tmp_path / "run", other, train, model).c2w is other.c2w

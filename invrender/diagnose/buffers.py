@@ -132,7 +132,27 @@ def load_fitted_run(run: str | Path, dataset=None) -> FittedRun:
 
     cfg, vs, train, held, model = run_views_and_geometry(Path(run), dataset)
     mc, phys = load_material(run, model)
+    vs = with_fitted_poses(Path(run), vs, train, model)
     return FittedRun(Path(run), cfg, vs, list(train), list(held), model, mc, phys)
+
+
+def with_fitted_poses(run: Path, vs, train, model):
+    """*vs* with its training views' poses as the fit refined them (``fit --train-cameras``),
+    when *vs* is the capture the run was fitted to; else *vs* unchanged. The model was fitted
+    through the refined cameras, so rendering those views from the written ones would put the
+    fit's own pose corrections into the residual. Held-out views keep their written poses:
+    the fit never saw them."""
+    import dataclasses
+    import json
+
+    if not model.rig.refine:
+        return vs
+    fitted_on = json.loads((run / "config.json").read_text()).get("dataset")
+    if fitted_on is None or Path(fitted_on).resolve() != Path(vs.root).resolve():
+        return vs
+    c2w = np.array(vs.c2w, copy=True)
+    c2w[list(train)] = model.rig.corrected_c2w()
+    return dataclasses.replace(vs, c2w=c2w)
 
 
 def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14) -> ModelBuffers:
