@@ -318,6 +318,18 @@ class Adam:
             self.params[k], self.m[k], self.v[k] = new, m, v
         dr.eval(self.params, self.m, self.v)
 
+    def replace(self, key: str, value) -> None:
+        """Set parameter *key* to *value* (same type and shape), keeping its moments: a
+        projection of the parameter after a step (e.g. a gauge fix)."""
+        import drjit as dr
+
+        p = self.params[key]
+        new = type(p)(value)
+        if dr.width(new) != dr.width(p):
+            raise ValueError(f"Adam.replace({key!r}): {dr.width(new)} values for a parameter of {dr.width(p)}")
+        dr.enable_grad(new)
+        self.params[key] = new
+
     def state_numpy(self) -> dict[str, np.ndarray]:
         out = {"adam.t": np.array(self.t)}
         for k in self.params:

@@ -312,6 +312,7 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
                  "--effects", "exposure,white_balance,vignetting,interreflection,pose_error"]) == 0
     rep = json.loads((out / "report.json").read_text())
     assert rep["verdict"]["effect"] == "exposure"
+    assert rep["training_poses"] == "written"  # fitted without --train-cameras
     row = next(r for r in rep["effects"] if r["name"] == "exposure")
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
     assert next(r for r in rep["effects"] if r["name"] == "interreflection").get("skipped") is None

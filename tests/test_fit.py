@@ -134,6 +134,45 @@ def test_run_configs_written_before_a_model_field_load_with_the_old_model():
     assert new_in - old_in == 3 * (1 + 2 * d["renderer"]["reflection_frequencies"]) + 1
 
 
+def test_pose_refinement_gauge_fix_removes_the_rigs_common_motion_and_keeps_each_views_own():
+    """A refined rig = the written rig moved as a whole (scaled, rotated, shifted) plus
+    small per-view errors: the gauge fix takes away exactly the whole-rig motion."""
+    from scipy.spatial.transform import Rotation
+
+    from invrender.camera.pinhole import remove_rig_motion
+
+    rng = np.random.default_rng(0)
+    n = 24
+    dirs = rng.normal(size=(n, 3))
+    centre = 3.0 * dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    R = np.stack([Rotation.random(random_state=i).as_matrix() for i in range(n)])
+    own_w, own_t = rng.normal(scale=0.01, size=(n, 3)), rng.normal(scale=0.02, size=(n, 3))
+    own_w -= own_w.mean(0)
+    own_t -= own_t.mean(0)
+    # the per-view errors, then the whole rig scaled by 1.03, turned 2 degrees, shifted
+    R_own = R @ Rotation.from_rotvec(own_w).as_matrix()
+    c_own = centre + own_t
+    Q = Rotation.from_rotvec(np.radians(2.0) * np.array([0.6, 0.8, 0.0])).as_matrix()
+    t = np.array([0.05, -0.02, 0.08])
+    R_ref = Q @ R_own
+    c_ref = 1.03 * c_own @ Q.T + t
+    omega = Rotation.from_matrix(np.transpose(R, (0, 2, 1)) @ R_ref).as_rotvec()
+    omega_new, tau_new, removed = remove_rig_motion(R, centre, omega, c_ref - centre, reach=3.0)
+    assert removed["scale"] == pytest.approx(1 / 1.03, rel=2e-3)
+    # the per-view turns (0.57 degrees each) average to about 0.1 degrees in the world frame
+    assert removed["rotation_deg"] == pytest.approx(2.0, abs=0.3)
+    # what is left does not depend on the whole-rig motion: the same as from the per-view
+    # errors alone (to 1 % of their size: the orientation term is not scaled with the rig),
+    # which keep most of their size
+    omega_own, tau_own, _ = remove_rig_motion(R, centre, own_w, own_t, reach=3.0)
+    assert np.abs(tau_new - tau_own).max() < 0.01 * np.abs(own_t).max()
+    assert np.abs(omega_new - omega_own).max() < 0.01 * np.abs(own_w).max()
+    assert np.linalg.norm(tau_own) > 0.7 * np.linalg.norm(own_t)
+    # and applying the fix again removes (next to) nothing
+    _, _, again = remove_rig_motion(R, centre, omega_new, tau_new, reach=3.0)
+    assert again["scale"] == pytest.approx(1.0, abs=1e-6) and again["rotation_deg"] < 0.01
+
+
 def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     """``fit.train_cameras`` on the synthetic ``pose_error`` effect (cameras written with
     about 2 degrees of error): the refined cameras reproject the true surface much closer to

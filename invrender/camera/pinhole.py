@@ -30,6 +30,51 @@ def _rodrigues(w):
     return I + a * K + b * (K @ K)
 
 
+def rig_similarity(R_src: np.ndarray, c_src: np.ndarray, R_dst: np.ndarray, c_dst: np.ndarray,
+                   reach: float = 1.0) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (scale s, rotation Q ``[3, 3]``, translation t) that best maps the camera
+    rig (R_src ``[n, 3, 3]`` camera-to-world rotations, c_src ``[n, 3]`` centres) onto the rig
+    (R_dst, c_dst): least squares over the centres (s Q c_src + t against c_dst) and the
+    orientations (Q R_src against R_dst, weighted by *reach*^2: a turn of the camera by a
+    small angle a moves what it sees at distance *reach* by about reach a). Umeyama's
+    solution (1991) with the orientations' cross-covariance added to the centres', so that a
+    rig whose centres are (nearly) collinear still fixes the rotation."""
+    ms, md = c_src.mean(0), c_dst.mean(0)
+    a, b = c_src - ms, c_dst - md
+    cross = b.T @ a / len(a)
+    H = cross + reach**2 * np.einsum("nij,nkj->ik", R_dst, R_src) / len(a)
+    U, _, Vt = np.linalg.svd(H)
+    Q = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
+    s = float(np.trace(Q.T @ cross) / max((a**2).sum(1).mean(), 1e-30))
+    return s, Q, md - s * Q @ ms
+
+
+def remove_rig_motion(R: np.ndarray, centre: np.ndarray, omega: np.ndarray, tau: np.ndarray,
+                      reach: float = 1.0) -> tuple[np.ndarray, np.ndarray, dict]:
+    """Fix the gauge of pose refinement. Photos cannot tell a rig that moved as a whole
+    (rotated, shifted or scaled together with the object) from one that stayed: left free,
+    the corrections drift together (on the real head, every camera 0.095 units back: the
+    object 2.5 % larger against the written cameras, whose poses the held-out views keep).
+    The similarity that best maps the refined rig back onto the written one
+    (:func:`rig_similarity`) is applied to the refined rig, so the corrections keep no
+    common motion and the written cameras fix the frame and its scale.
+
+    R ``[n, 3, 3]`` and centre ``[n, 3]``: the written poses; omega, tau ``[n, 3]``: the
+    corrections (``R' = R exp([omega]x)``, ``c' = c + tau``). Returns the new (omega, tau)
+    and the removed motion (``scale``, ``rotation_deg``, ``translation``)."""
+    from scipy.spatial.transform import Rotation
+
+    R_ref = R @ Rotation.from_rotvec(omega).as_matrix()
+    c_ref = centre + tau
+    s, Q, t = rig_similarity(R_ref, c_ref, R, centre, reach)
+    c_new = s * c_ref @ Q.T + t
+    R_new = Q @ R_ref
+    omega_new = Rotation.from_matrix(np.transpose(R, (0, 2, 1)) @ R_new).as_rotvec()
+    removed = {"scale": s, "rotation_deg": float(np.degrees(Rotation.from_matrix(Q).magnitude())),
+               "translation": float(np.linalg.norm(t))}
+    return omega_new, c_new - centre, removed
+
+
 class CameraRig:
     """Intrinsics and poses of n views, with optional per-view pose corrections."""
 
@@ -80,6 +125,13 @@ class CameraRig:
             c = c + self._vec(self.tau, view)
         d = dr.normalize(R @ d_cam)
         return c, d
+
+    def fix_gauge(self, omega: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
+        """:func:`remove_rig_motion` for this rig's written poses; *omega*, *tau* ``[n, 3]``."""
+        R = np.array(self.R).reshape(-1, 3, 3).astype(np.float64)
+        c = np.array(self.center).reshape(-1, 3).astype(np.float64)
+        return remove_rig_motion(R, c, np.asarray(omega, np.float64).reshape(-1, 3),
+                                 np.asarray(tau, np.float64).reshape(-1, 3), float(np.linalg.norm(c, axis=1).mean()))
 
     def corrected_c2w(self) -> np.ndarray:
         """Camera-to-world matrices with the fitted corrections applied, ``[n, 4, 4]``."""

@@ -124,6 +124,9 @@ class FittedRun:
     """``MaterialFitConfig`` of the material stage."""
     phys: object
     """``PhysicalRenderer`` (SVBRDF + SG light)."""
+    training_poses: str = "written"
+    """``refined``: the training views are rendered through the poses the fit refined
+    (``fit --train-cameras``, :func:`with_fitted_poses`); ``written``: as the capture has them."""
 
 
 def load_fitted_run(run: str | Path, dataset=None) -> FittedRun:
@@ -132,8 +135,9 @@ def load_fitted_run(run: str | Path, dataset=None) -> FittedRun:
 
     cfg, vs, train, held, model = run_views_and_geometry(Path(run), dataset)
     mc, phys = load_material(run, model)
-    vs = with_fitted_poses(Path(run), vs, train, model)
-    return FittedRun(Path(run), cfg, vs, list(train), list(held), model, mc, phys)
+    posed = with_fitted_poses(Path(run), vs, train, model)
+    return FittedRun(Path(run), cfg, posed, list(train), list(held), model, mc, phys,
+                     training_poses="refined" if posed is not vs else "written")
 
 
 def with_fitted_poses(run: Path, vs, train, model):

@@ -230,7 +230,8 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
         t_pt = time.perf_counter() - t1
     report = analyse(buf, out, cfg, layers=layers, shadow_fn=_shadow_fn(fitted),
                      shadows_modelled=bool(fitted.material.shadows), quiet=quiet, deadline=deadline,
-                     info={"run": str(run), "dataset": str(dataset) if dataset is not None else None},
+                     info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
+                           "training_poses": fitted.training_poses},
                      timings={"render_model": t_render, "pathtrace": t_pt})
     return report
 

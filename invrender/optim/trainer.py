@@ -74,7 +74,9 @@ class FitConfig:
     camera_lr: float = 1e-3
     """Learning rate of the pose corrections (``train_cameras``)."""
     train_cameras: bool = False
-    """Refine per-view rotation and translation (IDR's --train_cameras)."""
+    """Refine per-view rotation and translation (IDR's --train_cameras). After every step
+    the corrections' common motion (a similarity of the whole rig) is removed, so the written
+    cameras keep fixing the frame and scale of the fit."""
     rgb_weight: float = 1.0
     """Weight of the L1 colour loss (on sRGB values)."""
     rgb_boundary_px: int = 1
@@ -451,6 +453,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             warm = min(1.0, (it + 1) / max(1, fc.warmup))
             lr = fc.lr * warm * fc.lr_final_factor ** (it / max(1, fc.iters - 1))
             opt.step(lr)
+            if fc.train_cameras:
+                fix_camera_gauge(model.rig, opt)
             model.load_params(opt.params)
             it += 1
             if compile_s is None:  # compilation (or kernel-cache loads) + one step
@@ -499,6 +503,18 @@ def save_npz(path: Path, arrays: dict) -> None:
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
+
+
+def fix_camera_gauge(rig, opt) -> dict:
+    """After a step of pose refinement, remove the corrections' common motion
+    (:func:`invrender.camera.pinhole.remove_rig_motion`): the written cameras fix the frame
+    and scale of the fit, which photos alone leave free. Returns the motion removed."""
+    ns = jit()
+    om, ta = opt.params["cam/camera.omega"], opt.params["cam/camera.tau"]
+    om_new, ta_new, removed = rig.fix_gauge(np.array(om), np.array(ta))
+    opt.replace("cam/camera.omega", ns.Float(om_new.astype(np.float32).ravel()))
+    opt.replace("cam/camera.tau", ns.Float(ta_new.astype(np.float32).ravel()))
+    return removed
 
 
 def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng, o, d):
