@@ -193,7 +193,8 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     data = tmp_path / "posed"
     synth(spec, data, views=16, res=32, spp=32, effects=["pose_error=2.0"], quiet=True)
     cfg = _tiny(400)
-    cfg.fit = dataclasses.replace(cfg.fit, train_cameras=True)
+    # 400 steps: the rate a short schedule needs (the default, 1e-4, is for 3000 steps)
+    cfg.fit = dataclasses.replace(cfg.fit, train_cameras=True, camera_lr=1e-3)
     cfg.data = dataclasses.replace(cfg.data, holdout_every=0)
     fit(data, tmp_path / "run", cfg, quiet=True)
     vs = load_dataset(data)
