@@ -520,3 +520,43 @@ def test_a_look_that_changes_with_the_viewpoint_supports_diffusion_and_not_expos
     assert not exposure.supported
     sss, exposure = signatures(rng.normal(0, 0.3, n))
     assert not sss.stats["view_dependent_look"] and exposure.supported
+
+
+def test_a_refined_fit_is_diagnosed_through_its_training_poses_and_its_held_out_views_through_the_written(tmp_path):
+    """``with_fitted_poses``: a run fitted with ``--train-cameras`` is rendered, on its own
+    capture, through the refined poses of its training views (the rig holds those, in
+    training order); held-out views and other captures keep the written poses."""
+    from types import SimpleNamespace
+
+    from scipy.spatial.transform import Rotation
+
+    from invrender.camera.pinhole import CameraRig
+    from invrender.data.viewset import ViewSet
+    from invrender.diagnose.buffers import with_fitted_poses
+    from invrender.variant import jit
+
+    ns = jit()
+    rng = np.random.default_rng(1)
+    n, train, held = 6, [0, 1, 2, 4, 5], [3]
+    c2w = np.tile(np.eye(4), (n, 1, 1))
+    c2w[:, :3, :3] = Rotation.random(n, random_state=2).as_matrix()
+    c2w[:, :3, 3] = rng.normal(size=(n, 3))
+    K = np.tile(np.array([[40.0, 0, 16], [0, 40.0, 16], [0, 0, 1]]), (n, 1, 1))
+    capture = tmp_path / "capture"
+    vs = ViewSet(np.zeros((n, 4, 4, 3), np.float32), np.ones((n, 4, 4), bool), K, c2w, np.eye(4),
+                 list(range(n)), [capture / f"{i}.exr" for i in range(n)], "idr", capture)
+    rig = CameraRig(K[train], c2w[train], refine=True)
+    omega, tau = rng.normal(scale=0.02, size=(5, 3)), rng.normal(scale=0.05, size=(5, 3))
+    rig.omega, rig.tau = ns.Float(omega.astype(np.float32).ravel()), ns.Float(tau.astype(np.float32).ravel())
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"dataset": str(capture)}))
+    posed = with_fitted_poses(run, vs, train, SimpleNamespace(rig=rig))
+    np.testing.assert_allclose(posed.c2w[train], rig.corrected_c2w(), atol=1e-6)
+    np.testing.assert_array_equal(posed.c2w[held], c2w[held])
+    np.testing.assert_allclose(posed.c2w[train][:, :3, 3], c2w[train][:, :3, 3] + tau, atol=1e-6)
+    assert not np.allclose(posed.c2w[train], c2w[train], atol=1e-3)
+    # another capture of the object, or a run fitted without refinement: the written poses
+    other = ViewSet(vs.images, vs.masks, K, c2w, np.eye(4), vs.view_ids, vs.image_paths, "idr", tmp_path / "other")
+    assert with_fitted_poses(run, other, train, SimpleNamespace(rig=rig)) is other
+    assert with_fitted_poses(run, vs, train, SimpleNamespace(rig=CameraRig(K[train], c2w[train]))) is vs

@@ -216,6 +216,12 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     assert written > 0.5  # the effect moved the cameras
     assert refined < 0.6 * written, (written, refined)
 
+    # the fit removed the rig's common motion: fixing the gauge again takes out next to nothing
+    _, _, left = model.rig.fix_gauge(np.array(model.rig.omega), np.array(model.rig.tau))
+    assert abs(left["scale"] - 1.0) < 1e-4 and left["rotation_deg"] < 0.01, left
+    logged = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert all("camera_gauge_removed" in rec for rec in logged)
+
     # the diagnosis renders the training views through the refined cameras, as the fit saw
     # them, and another capture of the object through its own written ones
     from invrender.diagnose.buffers import with_fitted_poses

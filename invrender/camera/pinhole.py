@@ -45,7 +45,9 @@ def rig_similarity(R_src: np.ndarray, c_src: np.ndarray, R_dst: np.ndarray, c_ds
     H = cross + reach**2 * np.einsum("nij,nkj->ik", R_dst, R_src) / len(a)
     U, _, Vt = np.linalg.svd(H)
     Q = U @ np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))]) @ Vt
-    s = float(np.trace(Q.T @ cross) / max((a**2).sum(1).mean(), 1e-30))
+    var = float((a**2).sum(1).mean())
+    # one camera (or all at one place) fixes no scale
+    s = float(np.trace(Q.T @ cross) / var) if var > 1e-12 else 1.0
     return s, Q, md - s * Q @ ms
 
 

@@ -418,6 +418,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
 
     bar = tqdm(total=fc.iters, initial=start_it, desc="fit", disable=quiet, unit="it", dynamic_ncols=True)
     it = start_it
+    gauge_removed = [0.0, 0.0, 0.0]  # log scale, degrees, translation, summed between log records
     last_psnr = float("nan")
     compile_s = None
     try:
@@ -459,7 +460,9 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             lr = fc.lr * warm * fc.lr_final_factor ** (it / max(1, fc.iters - 1))
             opt.step(lr)
             if fc.train_cameras:
-                fix_camera_gauge(model.rig, opt)
+                g = fix_camera_gauge(model.rig, opt)
+                gauge_removed = [gauge_removed[0] + math.log(g["scale"]), gauge_removed[1] + g["rotation_deg"],
+                                 gauge_removed[2] + g["translation"]]
             model.load_params(opt.params)
             it += 1
             if compile_s is None:  # compilation (or kernel-cache loads) + one step
@@ -473,6 +476,10 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
                 rec = {"iter": it, "loss": scalar(loss), "rgb": scalar(l_rgb), "mask": scalar(l_mask),
                        "eikonal": scalar(l_eik), "psnr_batch": last_psnr, "alpha": alpha, "lr": lr,
                        "level": lv.factor, "elapsed_s": time.perf_counter() - t_start}
+                if fc.train_cameras:  # the whole-rig motion the gauge fix took out since the last record
+                    rec["camera_gauge_removed"] = {"log_scale": gauge_removed[0], "rotation_deg": gauge_removed[1],
+                                                   "translation": gauge_removed[2]}
+                    gauge_removed = [0.0, 0.0, 0.0]
                 history.append(rec)
                 with open(log_path, "a") as fh:
                     fh.write(json.dumps(rec) + "\n")
