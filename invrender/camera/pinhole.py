@@ -87,6 +87,9 @@ class CameraRig:
         self.Kinv = ns.Float(Kinv.reshape(-1))
         self.R = ns.Float(c2w[:, :3, :3].astype(np.float32).reshape(-1))
         self.center = ns.Float(c2w[:, :3, 3].astype(np.float32).reshape(-1))
+        # the written poses on the host, as the Dr.Jit arrays hold them (float32)
+        self._R_host = c2w[:, :3, :3].astype(np.float32).astype(np.float64)
+        self._centre_host = c2w[:, :3, 3].astype(np.float32).astype(np.float64)
         self.refine = refine
         self.omega = ns.Float(np.zeros(3 * self.n_views, np.float32))
         self.tau = ns.Float(np.zeros(3 * self.n_views, np.float32))
@@ -130,8 +133,7 @@ class CameraRig:
 
     def fix_gauge(self, omega: np.ndarray, tau: np.ndarray) -> tuple[np.ndarray, np.ndarray, dict]:
         """:func:`remove_rig_motion` for this rig's written poses; *omega*, *tau* ``[n, 3]``."""
-        R = np.array(self.R).reshape(-1, 3, 3).astype(np.float64)
-        c = np.array(self.center).reshape(-1, 3).astype(np.float64)
+        R, c = self._R_host, self._centre_host
         return remove_rig_motion(R, c, np.asarray(omega, np.float64).reshape(-1, 3),
                                  np.asarray(tau, np.float64).reshape(-1, 3), float(np.linalg.norm(c, axis=1).mean()))
 
@@ -139,8 +141,7 @@ class CameraRig:
         """Camera-to-world matrices with the fitted corrections applied, ``[n, 4, 4]``."""
         from scipy.spatial.transform import Rotation
 
-        R = np.array(self.R).reshape(-1, 3, 3).astype(np.float64)
-        c = np.array(self.center).reshape(-1, 3).astype(np.float64)
+        R, c = self._R_host, self._centre_host
         out = np.tile(np.eye(4), (self.n_views, 1, 1))
         om = np.array(self.omega).reshape(-1, 3)
         ta = np.array(self.tau).reshape(-1, 3)
