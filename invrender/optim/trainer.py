@@ -73,11 +73,11 @@ class FitConfig:
     """Linear learning-rate warm-up steps."""
     camera_lr: float = 1e-4
     """Learning rate of the pose corrections (``train_cameras``; IDR's ``learning_rate_cam``).
-    Over the presets' 3000 steps, 1e-4 and 1e-3 remove the same share of a synthetic 2 degree
-    pose error (to 0.72 and 0.75 px from 1.98), but on the accurately posed real head 1e-3
-    moves every camera by 2.6 px and costs 3.8 dB of held-out PSNR, 1e-4 0.6 dB
-    (docs/benchmarks.md, "Camera refinement"). Short runs need more: 1e-4 over 400 steps
-    leaves 1.58 px."""
+    Over 3000 steps (the default preset's), 1e-4 and 1e-3 remove the same share of a
+    synthetic 2 degree pose error (to 0.72 and 0.75 px from 1.98), but on the accurately
+    posed real head 1e-3 moves every camera by 2.6 px and costs 3.8 dB of held-out PSNR,
+    1e-4 0.6 dB (docs/benchmarks.md, "Camera refinement"). Short runs need more: 1e-4 over
+    400 steps leaves 1.58 px."""
     train_cameras: bool = False
     """Refine per-view rotation and translation (IDR's --train_cameras). After every step
     the corrections' common motion (a similarity of the whole rig) is removed, so the written
