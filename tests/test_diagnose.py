@@ -10,22 +10,23 @@ import numpy as np
 import pytest
 
 
-def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0):
-    """A lit sphere-like disc in front of a background: model buffers with exact G-buffers."""
+def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0, offsets=None):
+    """A lit sphere-like disc in front of a background: model buffers with exact G-buffers.
+    *offsets*: ``[n_views, 2]`` pixels by which each view sees the disc off the image centre
+    (default: centred in every view; the hit points are the disc's own coordinates)."""
     from invrender.diagnose.buffers import ModelBuffers
 
     rng = np.random.default_rng(seed)
-    yy, xx = np.mgrid[0:size, 0:size] + 0.5
-    c = size / 2
-    r = np.hypot(xx - c, yy - c) / (0.36 * size)
-    cov1 = np.clip((1.0 - r) * 0.36 * size + 0.5, 0, 1).astype(np.float32)
-    cov = np.broadcast_to(cov1, (n_views, size, size)).copy()
-    hit = cov > 0.5
-    nz = np.sqrt(np.clip(1 - r**2, 0, 1))
-    normal = np.stack([(xx - c) / (0.36 * size), (yy - c) / (0.36 * size), -nz], -1) * (r < 1)[..., None]
-    normal = np.broadcast_to(normal, (n_views, size, size, 3)).astype(np.float32).copy()
-    shading = []
+    yy0, xx0 = np.mgrid[0:size, 0:size] + 0.5
+    offsets = np.zeros((n_views, 2)) if offsets is None else np.asarray(offsets, float)
+    cov, normal, shading, p_norm = [], [], [], []
     for v in range(n_views):
+        xx, yy = xx0 - offsets[v, 0], yy0 - offsets[v, 1]
+        c = size / 2
+        r = np.hypot(xx - c, yy - c) / (0.36 * size)
+        cov.append(np.clip((1.0 - r) * 0.36 * size + 0.5, 0, 1))
+        nz = np.sqrt(np.clip(1 - r**2, 0, 1))
+        normal.append(np.stack([(xx - c) / (0.36 * size), (yy - c) / (0.36 * size), -nz], -1) * (r < 1)[..., None])
         ang = 2 * np.pi * v / n_views
         light = np.array([np.cos(ang), -0.6, -np.sin(ang) - 0.5])
         light /= np.linalg.norm(light)
@@ -33,7 +34,12 @@ def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0):
         stripes = 0.5 + 0.4 * np.sin((xx + 3 * v) / 3.0)
         albedo = np.stack([0.3 + 0.5 * stripes, 0.4 * np.ones_like(stripes), 0.7 - 0.4 * stripes], -1)
         shading.append(albedo * diff[..., None])
+        p_norm.append(np.stack([(xx - c) / size, (yy - c) / size, np.zeros_like(xx)], -1))
+    cov = np.stack(cov).astype(np.float32)
+    hit = cov > 0.5
+    normal = np.stack(normal).astype(np.float32)
     radiance = (np.stack(shading) * hit[..., None]).astype(np.float32)
+    xx = xx0
     bg = (0.2 + 0.1 * np.sin(xx / 5.0)[..., None] * np.array([1.0, 0.8, 0.6]))
     background = np.broadcast_to(bg, (n_views, size, size, 3)).astype(np.float32).copy()
     view_dir = np.broadcast_to(np.array([0, 0, 1.0], np.float32), (n_views, size, size, 3)).copy()
@@ -41,8 +47,7 @@ def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0):
     buf = ModelBuffers(
         photo=np.zeros_like(radiance), mask=cov >= 0.5, radiance=radiance, radiance_unshadowed=radiance,
         diffuse=radiance, specular=np.zeros_like(radiance), coverage=cov, hit=hit,
-        p_norm=np.concatenate([(xx - c)[..., None] / size, (yy - c)[..., None] / size, np.zeros((size, size, 1))], -1)[None]
-        .repeat(n_views, 0).astype(np.float32),
+        p_norm=np.stack(p_norm).astype(np.float32),
         normal=normal, view_dir=view_dir, depth=zeros + 2.0, albedo=np.full_like(radiance, 0.5), roughness=zeros + 0.5,
         metallic=zeros, ambient_occlusion=zeros + 1.0, background=background, view_ids=list(range(n_views)),
         train=[1, 2, 3, 5], held=[0, 4], K=np.tile(np.eye(3), (n_views, 1, 1)), c2w=np.tile(np.eye(4), (n_views, 1, 1)),
@@ -53,6 +58,9 @@ def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0):
 
     return dataclasses.replace(buf, photo=np.maximum(photo, 0)), rng
 
+
+RIG_OFFSETS = [(6, 0), (-6, 4), (0, -6), (5, 5), (-5, -4), (4, -6)]
+"""Pixels by which each of the 6 fake views sees the disc off the image centre."""
 
 IMAGE_EFFECTS = ("exposure", "white_balance", "tone_curve", "vignetting", "noise", "pose_error", "defocus", "subsurface")
 
@@ -147,7 +155,9 @@ def test_injected_effect_is_found(effect, tmp_path):
     the held-out gap and is localised where it changes the image."""
     from invrender.diagnose.core import analyse
 
-    buf, rng = fake_buffers()
+    # a lens darkens whatever is imaged far out: only a rig that sees the object at different
+    # image positions tells that from the object's own look (the other effects need no such rig)
+    buf, rng = fake_buffers(offsets=RIG_OFFSETS if effect == "vignetting" else None)
     rep = analyse(inject(buf, rng, effect), tmp_path, _cfg(), quiet=True)
     assert rep["verdict"]["effect"] == effect, [(r["name"], round(r["gap_closed"], 3), r["supported"]) for r in rep["effects"]]
     row = next(r for r in rep["effects"] if r["name"] == effect)
@@ -155,6 +165,40 @@ def test_injected_effect_is_found(effect, tmp_path):
     assert row["heldout_psnr_after"] > row["heldout_psnr_before"]
     shrinks = [r["shrink"] for r in rep["effects"] if not r.get("skipped")]
     assert shrinks == sorted(shrinks, reverse=True)
+
+
+def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
+    """The same radial darkening, once attached to the image (a lens: a point is darker when
+    imaged far out) and once to the object (darker towards the disc's rim in every view, as a
+    model's own error or a baked albedo would be), seen by a rig that images the disc at
+    different positions. Both fit a radial gain in the image; only the first darkens the same
+    surface points as they move out, and only it is vignetting."""
+    from invrender.diagnose.core import analyse
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers(offsets=RIG_OFFSETS)
+    size = buf.hit.shape[1]
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    r2_image = ((xx - size / 2) ** 2 + (yy - size / 2) ** 2) / (2 * (size / 2) ** 2)
+    rho2 = (buf.p_norm[..., 0] ** 2 + buf.p_norm[..., 1] ** 2) / (2 * 0.5 ** 2)  # the same scale, on the disc
+    stats = {}
+    for name, gain in (("image", 1.0 - 1.2 * r2_image[None]), ("object", 1.0 - 1.2 * rho2)):
+        img = buf.composite(buf.radiance * gain[..., None])
+        img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
+        b = with_photo(buf, img)
+        ctx = Context(b, make_split(b), 0.07, 0.003)
+        stats[name] = LIBRARY["vignetting"].signature(ctx)
+        rep = analyse(b, tmp_path / name, _cfg(), quiet=True)
+        row = next(r for r in rep["effects"] if r["name"] == "vignetting")
+        if name == "image":
+            assert rep["verdict"]["effect"] == "vignetting", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
+        else:
+            assert not row["supported"] and rep["verdict"]["effect"] != "vignetting"
+    # both give the image-space radial fit a falloff; the surface-relative slope tells them apart
+    assert stats["image"].stats["falloff_at_object_edge"] > 0.03 and stats["object"].stats["falloff_at_object_edge"] > 0.03
+    assert stats["image"].stats["relative_slope_t"] < -10 and stats["image"].supported
+    assert abs(stats["object"].stats["relative_slope_t"]) < 3 and not stats["object"].supported
 
 
 def test_clean_capture_answers_none_and_report_schema(tmp_path):

@@ -72,13 +72,18 @@ def test_resume_continues_bit_for_bit(blob_capture, tmp_path):
     assert sorted(a.files) == sorted(b.files)
     for k in a.files:
         assert np.array_equal(a[k], b[k]), k
+    # the Python API's step override applies to a new run too (it had applied only on resume)
+    m = fit(blob_capture, tmp_path / "short", cfg, quiet=True, iters_override=10)
+    assert m["iterations"] == 10
+    assert json.loads((tmp_path / "short" / "config.json").read_text())["config"]["fit"]["iters"] == 10
 
 
 def test_cli_fit_and_eval(blob_capture, tmp_path, capsys):
     from invrender.cli import main
 
     run = tmp_path / "cli"
-    assert main(["fit", str(blob_capture), "--out", str(run), "--preset", "tiny", "--iters", "20", "--quiet"]) == 0
+    assert main(["fit", str(blob_capture), "--out", str(run), "--preset", "tiny", "--iters", "20",
+                 "--material-iters", "20", "--quiet"]) == 0
     assert main(["eval", str(run), str(blob_capture), "--spp", "1", "--json"]) == 0
     out = capsys.readouterr().out
     res = json.loads(out[out.index("{"):])

@@ -44,13 +44,16 @@ class DiagnoseConfig:
     """Shot-like variance per unit linear radiance a nominal capture may have. With
     ``nominal_noise`` it covers the Monte Carlo noise of a 64-spp path-traced capture
     (measured on scenes/knot.toml: variance 0.0019-0.0055 x from dark to bright pixels)."""
-    min_gap_closed: float = 0.05
+    min_gap_closed: float = 0.02
     """The verdict's effect must close at least this fraction of the held-out gap. The gap
     includes the base model's own error, most of it even on a clean capture (default scene:
-    held-out L1 0.029 against a floor of 0.016), so a real effect that the fit has partly
-    absorbed may close only a few percent of it. 0.05 was chosen on the validation cases
-    (docs/benchmarks.md): at 0.1 the own-fit vignetting case (0.054, now 0.067) was missed;
-    no clean case passes at either value."""
+    held-out L1 0.028 against a floor of 0.016), so a real effect that the fit has partly
+    absorbed may close only a few percent of it: own-fit `knot` vignetting 0.5x closes 0.030
+    (2.8 standard errors). On three clean diagnoses of the default scene (two own fits, one
+    capture against the other's fit) the supported effects close at most 0.001 and the
+    unsupported ones up to 0.024, which is why support is required first (docs/diagnosis.md).
+    It had been 0.05, which missed the weak own-fit cases. The same fraction as
+    ``min_beyond_scale``."""
     significance: float = 2.0
     """... and shrink the held-out residual by this many standard errors (over 8 x 8 blocks)."""
     min_beyond_scale: float = 0.02

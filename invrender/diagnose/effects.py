@@ -552,10 +552,90 @@ class Vignetting(Effect):
         ctx.cache["vig"] = (g, a, b, r2, rmax)
         return ctx.cache["vig"]
 
+    RELATIVE_T = 3.0
+    """The surface-relative radial slope must be negative by this many cluster-robust
+    standard errors (the image darkens outwards for the same surface point)."""
+
+    def relative_falloff(self, ctx) -> dict:
+        """The radial falloff measured within each surface point, across the views that see it.
+
+        A lens darkens a surface point when the point is imaged far from the centre, whatever
+        the point; the model's own errors (and whatever part of a vignetting the fit baked into
+        its albedo) belong to the surface point. So the log-ratio photo / model of each training
+        pixel, and its r^2, are taken relative to their means over the pixels that see the same
+        surface cell (32^3 voxels of the normalised frame) and over the view, and the slope of
+        one on the other is fitted by least squares with n.v and (n.v)^2 (likewise centred:
+        grazing views of a point lie towards the outline) as controls. Its standard error is
+        cluster-robust over 8 x 8 pixel tiles of each view. A clean capture's radial trend
+        comes from where its model errors sit on the object, and has no such slope."""
+        if "vig_rel" in ctx.cache:
+            return ctx.cache["vig_rel"]
+        buf = ctx.buf
+        v, h, w = buf.hit.shape
+        m = ctx.split.train_mask() & _interior(ctx)
+        x = luminance(ctx.obj)[m]
+        y = luminance(ctx.target_obj)[m]
+        ok = (x > 1e-3) & (y > 1e-3)
+        out = {"slope_r2": 0.0, "t": 0.0, "pixels": 0}
+        if ok.sum() < 1000:
+            ctx.cache["vig_rel"] = out
+            return out
+        r2 = np.broadcast_to(image_radius(h, w) ** 2, m.shape)[m][ok]
+        ndv = np.abs((buf.normal * buf.view_dir).sum(-1))[m][ok]
+        lr = np.log(y[ok] / x[ok])
+        ijk = np.clip(((buf.p_norm[m][ok] + 1.0) * 16).astype(np.int64), 0, 31)
+        cell = (ijk[:, 0] * 32 + ijk[:, 1]) * 32 + ijk[:, 2]
+        view = np.broadcast_to(np.arange(v)[:, None, None], m.shape)[m][ok]
+        tile = (view * ((h + 7) // 8) + np.broadcast_to(np.arange(h)[None, :, None] // 8, m.shape)[m][ok]) \
+            * ((w + 7) // 8) + np.broadcast_to(np.arange(w)[None, None, :] // 8, m.shape)[m][ok]
+        seen_views = np.zeros(32 ** 3, np.int64)
+        np.add.at(seen_views, np.unique(cell * v + view) // v, 1)
+        keep = seen_views[cell] >= 2
+        cols = [lr, r2, ndv, ndv * ndv]
+
+        def centred(a, groups):
+            for gid in groups:
+                n = np.bincount(gid, minlength=gid.max() + 1).astype(np.float64)
+                a = a - (np.bincount(gid, a, minlength=len(n)) / np.maximum(n, 1))[gid]
+            return a
+
+        _, cell_k = np.unique(cell[keep], return_inverse=True)
+        _, view_k = np.unique(view[keep], return_inverse=True)
+        # alternate the two centrings to the two-way fixed effects (a few sweeps converge)
+        cs = [c[keep] for c in cols]
+        for _ in range(4):
+            cs = [centred(c, (cell_k, view_k)) for c in cs]
+        # a control that no view changes for the same point (a fixed rig) drops out; without
+        # any spread of r^2 within the points there is nothing to measure
+        spread = [float(np.sqrt(np.mean(c * c))) for c in cs[1:]]
+        if spread[0] < 1e-4 or len(cs[0]) < 1000:
+            ctx.cache["vig_rel"] = out
+            return out
+        yy = cs[0]
+        X = np.stack([c for c, sd in zip(cs[1:], spread) if sd >= 1e-4], -1)
+        xtx = X.T @ X
+        beta = np.linalg.solve(xtx, X.T @ yy)
+        u = yy - X @ beta
+        _, tile_k = np.unique(tile[keep], return_inverse=True)
+        score = np.stack([np.bincount(tile_k, X[:, j] * u) for j in range(X.shape[1])], -1)
+        inv = np.linalg.inv(xtx)
+        se = float(np.sqrt(max((inv @ (score.T @ score) @ inv)[0, 0], 1e-30)))
+        out = {"slope_r2": float(beta[0]), "t": float(beta[0] / se), "pixels": int(keep.sum())}
+        ctx.cache["vig_rel"] = out
+        return out
+
     def signature(self, ctx):
         g, a, b, r2, rmax = self._fit(ctx)
         fall = float(abs(a * rmax**2 + b * rmax**4))
-        return Signature(fall, fall > self.FALLOFF, {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall})
+        # the same surface points, seen further out, must be darker: by more than FALLOFF
+        # across the object's radial range, and significantly
+        rel = self.relative_falloff(ctx)
+        rel_fall = float(-rel["slope_r2"] * rmax**2)
+        supported = fall > self.FALLOFF and rel_fall > self.FALLOFF and rel["t"] < -self.RELATIVE_T
+        return Signature(fall, supported, {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall,
+                                           "relative_slope_r2": rel["slope_r2"], "relative_slope_t": rel["t"],
+                                           "relative_falloff_at_object_edge": rel_fall,
+                                           "relative_pixels": rel["pixels"]})
 
     def extend(self, ctx):
         g, a, b, r2, _ = self._fit(ctx)

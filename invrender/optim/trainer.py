@@ -319,8 +319,10 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         stop_at_iter: int | None = None) -> dict:
     """Fit geometry (+ neural appearance) to *dataset* (a path or a ViewSet) into run dir *out*.
 
-    ``stop_at_iter`` ends this session early at that step (checkpointed, resumable), as a
-    Ctrl-C would. Returns the final metrics dict (also written to ``metrics.json``)."""
+    ``iters_override`` sets the number of steps (of *cfg*, or of the saved config when
+    resuming; the learning-rate and coarse-to-fine schedules follow it). ``stop_at_iter``
+    ends this session early at that step (checkpointed, resumable), as a Ctrl-C would.
+    Returns the final metrics dict (also written to ``metrics.json``)."""
     import drjit as dr
 
     from ..data import load_dataset
@@ -341,6 +343,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             (out / "config.json").write_text(json.dumps(saved, indent=1))
         dataset = dataset if dataset is not None else saved["dataset"]
     cfg = cfg or RunConfig()
+    if not resume and iters_override is not None:  # a new run: the override replaces the config's steps
+        cfg = apply_overrides(cfg, iters=iters_override)
     if not resume and out.exists() and any(out.iterdir()):
         raise InvRenderError(f"{out} exists and is not empty; use --resume to continue it or choose another --out")
     vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
