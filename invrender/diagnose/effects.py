@@ -568,61 +568,63 @@ class Vignetting(Effect):
         grazing views of a point lie towards the outline) as controls. Its standard error is
         cluster-robust over 8 x 8 pixel tiles of each view. A clean capture's radial trend
         comes from where its model errors sit on the object, and has no such slope."""
-        if "vig_rel" in ctx.cache:
-            return ctx.cache["vig_rel"]
+        if "vig_rel" not in ctx.cache:
+            ctx.cache["vig_rel"] = self._relative_slope(ctx)
+        return ctx.cache["vig_rel"]
+
+    @staticmethod
+    def _relative_slope(ctx) -> dict:
         buf = ctx.buf
         v, h, w = buf.hit.shape
         m = ctx.split.train_mask() & _interior(ctx)
         x = luminance(ctx.obj)[m]
         y = luminance(ctx.target_obj)[m]
         ok = (x > 1e-3) & (y > 1e-3)
-        out = {"slope_r2": 0.0, "t": 0.0, "pixels": 0}
+        none = {"slope_r2": 0.0, "t": 0.0, "pixels": 0}
         if ok.sum() < 1000:
-            ctx.cache["vig_rel"] = out
-            return out
-        r2 = np.broadcast_to(image_radius(h, w) ** 2, m.shape)[m][ok]
+            return none
+
+        def at_pixels(a):  # a per-view / per-row / per-column array at the pixels used
+            return np.broadcast_to(a, m.shape)[m][ok]
+
+        r2 = at_pixels(image_radius(h, w) ** 2)
         ndv = np.abs((buf.normal * buf.view_dir).sum(-1))[m][ok]
         lr = np.log(y[ok] / x[ok])
         ijk = np.clip(((buf.p_norm[m][ok] + 1.0) * 16).astype(np.int64), 0, 31)
         cell = (ijk[:, 0] * 32 + ijk[:, 1]) * 32 + ijk[:, 2]
-        view = np.broadcast_to(np.arange(v)[:, None, None], m.shape)[m][ok]
-        tile = (view * ((h + 7) // 8) + np.broadcast_to(np.arange(h)[None, :, None] // 8, m.shape)[m][ok]) \
-            * ((w + 7) // 8) + np.broadcast_to(np.arange(w)[None, None, :] // 8, m.shape)[m][ok]
-        seen_views = np.zeros(32 ** 3, np.int64)
+        view = at_pixels(np.arange(v)[:, None, None])
+        tile = (view * ((h + 7) // 8) + at_pixels(np.arange(h)[None, :, None] // 8)) * ((w + 7) // 8) \
+            + at_pixels(np.arange(w)[None, None, :] // 8)
+        seen_views = np.zeros(32 ** 3, np.int64)  # views that see each cell
         np.add.at(seen_views, np.unique(cell * v + view) // v, 1)
         keep = seen_views[cell] >= 2
-        cols = [lr, r2, ndv, ndv * ndv]
-
-        def centred(a, groups):
-            for gid in groups:
-                n = np.bincount(gid, minlength=gid.max() + 1).astype(np.float64)
-                a = a - (np.bincount(gid, a, minlength=len(n)) / np.maximum(n, 1))[gid]
-            return a
-
         _, cell_k = np.unique(cell[keep], return_inverse=True)
         _, view_k = np.unique(view[keep], return_inverse=True)
-        # alternate the two centrings to the two-way fixed effects (a few sweeps converge)
-        cs = [c[keep] for c in cols]
+
+        def centred(a):
+            for gid in (cell_k, view_k):
+                n = np.bincount(gid).astype(np.float64)
+                a = a - (np.bincount(gid, a) / np.maximum(n, 1))[gid]
+            return a
+
+        # alternate the two centrings towards the two-way fixed effects (a few sweeps converge)
+        cs = [c[keep] for c in (lr, r2, ndv, ndv * ndv)]
         for _ in range(4):
-            cs = [centred(c, (cell_k, view_k)) for c in cs]
+            cs = [centred(c) for c in cs]
         # a control that no view changes for the same point (a fixed rig) drops out; without
         # any spread of r^2 within the points there is nothing to measure
         spread = [float(np.sqrt(np.mean(c * c))) for c in cs[1:]]
         if spread[0] < 1e-4 or len(cs[0]) < 1000:
-            ctx.cache["vig_rel"] = out
-            return out
+            return none
         yy = cs[0]
         X = np.stack([c for c, sd in zip(cs[1:], spread) if sd >= 1e-4], -1)
-        xtx = X.T @ X
-        beta = np.linalg.solve(xtx, X.T @ yy)
+        inv = np.linalg.inv(X.T @ X)
+        beta = inv @ (X.T @ yy)
         u = yy - X @ beta
         _, tile_k = np.unique(tile[keep], return_inverse=True)
         score = np.stack([np.bincount(tile_k, X[:, j] * u) for j in range(X.shape[1])], -1)
-        inv = np.linalg.inv(xtx)
         se = float(np.sqrt(max((inv @ (score.T @ score) @ inv)[0, 0], 1e-30)))
-        out = {"slope_r2": float(beta[0]), "t": float(beta[0] / se), "pixels": int(keep.sum())}
-        ctx.cache["vig_rel"] = out
-        return out
+        return {"slope_r2": float(beta[0]), "t": float(beta[0] / se), "pixels": int(keep.sum())}
 
     def signature(self, ctx):
         g, a, b, r2, rmax = self._fit(ctx)
