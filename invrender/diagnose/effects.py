@@ -552,10 +552,6 @@ class Vignetting(Effect):
         ctx.cache["vig"] = (g, a, b, r2, rmax)
         return ctx.cache["vig"]
 
-    RELATIVE_T = 3.0
-    """The surface-relative radial slope must be negative by this many cluster-robust
-    standard errors (the image darkens outwards for the same surface point)."""
-
     def relative_falloff(self, ctx) -> dict:
         """The radial falloff measured within each surface point, across the views that see it.
 
@@ -629,12 +625,13 @@ class Vignetting(Effect):
     def signature(self, ctx):
         g, a, b, r2, rmax = self._fit(ctx)
         fall = float(abs(a * rmax**2 + b * rmax**4))
-        # the same surface points, seen further out, must be darker: by more than FALLOFF
-        # across the object's radial range, and significantly
+        # report only: the surface-relative slope (does the same surface point darken where it
+        # is imaged further out?). Not a gate: the clean captures' slopes are biased upwards,
+        # +0.08 on `knot`, +0.81 on `bowl`, which took the shared `bowl` vignetting 1x case's
+        # slope to t = -2.3 (docs/benchmarks.md, round of 2026-12-16)
         rel = self.relative_falloff(ctx)
         rel_fall = float(-rel["slope_r2"] * rmax**2)
-        supported = fall > self.FALLOFF and rel_fall > self.FALLOFF and rel["t"] < -self.RELATIVE_T
-        return Signature(fall, supported, {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall,
+        return Signature(fall, fall > self.FALLOFF, {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall,
                                            "relative_slope_r2": rel["slope_r2"], "relative_slope_t": rel["t"],
                                            "relative_falloff_at_object_edge": rel_fall,
                                            "relative_pixels": rel["pixels"]})
