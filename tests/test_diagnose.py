@@ -20,9 +20,9 @@ def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0, offsets=None):
     yy0, xx0 = np.mgrid[0:size, 0:size] + 0.5
     offsets = np.zeros((n_views, 2)) if offsets is None else np.asarray(offsets, float)
     cov, normal, shading, p_norm = [], [], [], []
+    c = size / 2
     for v in range(n_views):
         xx, yy = xx0 - offsets[v, 0], yy0 - offsets[v, 1]
-        c = size / 2
         r = np.hypot(xx - c, yy - c) / (0.36 * size)
         cov.append(np.clip((1.0 - r) * 0.36 * size + 0.5, 0, 1))
         nz = np.sqrt(np.clip(1 - r**2, 0, 1))
@@ -39,8 +39,7 @@ def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0, offsets=None):
     hit = cov > 0.5
     normal = np.stack(normal).astype(np.float32)
     radiance = (np.stack(shading) * hit[..., None]).astype(np.float32)
-    xx = xx0
-    bg = (0.2 + 0.1 * np.sin(xx / 5.0)[..., None] * np.array([1.0, 0.8, 0.6]))
+    bg = (0.2 + 0.1 * np.sin(xx0 / 5.0)[..., None] * np.array([1.0, 0.8, 0.6]))
     background = np.broadcast_to(bg, (n_views, size, size, 3)).astype(np.float32).copy()
     view_dir = np.broadcast_to(np.array([0, 0, 1.0], np.float32), (n_views, size, size, 3)).copy()
     zeros = np.zeros((n_views, size, size), np.float32)
@@ -155,9 +154,7 @@ def test_injected_effect_is_found(effect, tmp_path):
     the held-out gap and is localised where it changes the image."""
     from invrender.diagnose.core import analyse
 
-    # a lens darkens whatever is imaged far out: only a rig that sees the object at different
-    # image positions tells that from the object's own look (the other effects need no such rig)
-    buf, rng = fake_buffers(offsets=RIG_OFFSETS if effect == "vignetting" else None)
+    buf, rng = fake_buffers()
     rep = analyse(inject(buf, rng, effect), tmp_path, _cfg(), quiet=True)
     assert rep["verdict"]["effect"] == effect, [(r["name"], round(r["gap_closed"], 3), r["supported"]) for r in rep["effects"]]
     row = next(r for r in rep["effects"] if r["name"] == effect)
@@ -187,13 +184,11 @@ def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
         img = buf.composite(buf.radiance * gain[..., None])
         img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
         b = with_photo(buf, img)
-        ctx = Context(b, make_split(b), 0.07, 0.003)
-        stats[name] = LIBRARY["vignetting"].signature(ctx)
-        rep = analyse(b, tmp_path / name, _cfg(), quiet=True)
-        row = next(r for r in rep["effects"] if r["name"] == "vignetting")
+        stats[name] = LIBRARY["vignetting"].signature(Context(b, make_split(b), 0.07, 0.003))
         if name == "image":
-            assert row["supported"]
+            rep = analyse(b, tmp_path / name, _cfg(), quiet=True)
             assert rep["verdict"]["effect"] == "vignetting", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
+            assert stats[name].supported
     # both give the image-space radial fit a falloff; the surface-relative slope (reported,
     # not a gate) tells them apart
     assert stats["image"].stats["falloff_at_object_edge"] > 0.03 and stats["object"].stats["falloff_at_object_edge"] > 0.03
