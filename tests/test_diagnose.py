@@ -599,3 +599,62 @@ def test_a_refined_fit_is_diagnosed_through_its_training_poses_and_its_held_out_
     other = ViewSet(vs.images, vs.masks, K, c2w, np.eye(4), vs.view_ids, vs.image_paths, "idr", tmp_path / "other")
     assert with_fitted_poses(run, other, train, SimpleNamespace(rig=rig)) is other
     assert with_fitted_poses(run, vs, train, SimpleNamespace(rig=CameraRig(K[train], c2w[train]))) is vs
+
+
+def test_near_light_found_from_its_highlights_when_the_albedo_absorbed_its_diffuse_light(tmp_path):
+    """A fit under one lighting bakes a near light's diffuse irradiance into the albedo and
+    leaves its highlights. With only the light's specular part added to the photos, the
+    extension finds the light in its direction from its highlights' mirror rays, with a
+    diffuse weight near 0, and closes most of the held-out gap. (On this fixture's two
+    held-out views the highlight lies in a few 8 x 8 blocks, too few for the verdict's
+    significance test.) With both parts added, the answer is ``near_light``, the light in
+    its place, both weights its intensity."""
+    import dataclasses
+
+    from invrender.diagnose import DiagnoseConfig
+    from invrender.diagnose.core import analyse
+    from invrender.diagnose.effects import Context, NearLight
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers(seed=5)
+    buf = dataclasses.replace(buf, roughness=np.full_like(buf.roughness, 0.25))
+    ctx = Context(buf, make_split(buf), 0.0, 0.0)
+    pos, intensity = np.array([0.8, -0.7, -1.05]), 0.6
+    diffuse, specular = np.zeros_like(buf.radiance), np.zeros_like(buf.radiance)
+    diffuse[buf.hit], specular[buf.hit] = NearLight()._shading(ctx, pos, buf.hit)
+    cfg = DiagnoseConfig(effects=("near_light", "exposure", "white_balance", "vignetting", "noise"), pixel_filter_sigma=0.0)
+    for name, added in (("specular", 3 * specular), ("both", diffuse + specular)):
+        img = buf.composite(buf.radiance + intensity * added)
+        img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
+        rep = analyse(with_photo(buf, img), tmp_path / name, cfg, quiet=True)
+        row = next(r for r in rep["effects"] if r["name"] == "near_light")
+        assert row["supported"] and row["gap_closed"] > 0.5, (name, row)
+        found = np.array(row["params"]["position_norm"])
+        angle = np.degrees(np.arccos(found @ pos / np.linalg.norm(found) / np.linalg.norm(pos)))
+        assert angle < 10, (name, found)
+        w_specular, w_diffuse = np.mean(row["params"]["intensity_rgb"]), np.mean(row["params"]["diffuse_intensity_rgb"])
+        if name == "specular":
+            assert w_diffuse < 0.02 * w_specular, row["params"]
+        else:
+            assert rep["verdict"]["effect"] == "near_light", rep["verdict"]
+            assert np.linalg.norm(found - pos) < 0.15, found
+            assert w_specular == pytest.approx(intensity, rel=0.15) and w_diffuse == pytest.approx(intensity, rel=0.15)
+
+
+def test_l1_lstsq_keeps_every_nonneg_column_at_or_above_zero():
+    """Two columns held non-negative whose unconstrained fits are both negative: both end at
+    0 (clipping one and refitting must not leave the other negative), and the free column
+    takes the least-absolute-deviations fit of what is left."""
+    from invrender.diagnose.effects import l1_lstsq
+
+    rng = np.random.default_rng(3)
+    a, b = rng.uniform(0.5, 1.0, 500), rng.uniform(0.0, 1.0, 500)
+    c = 0.7 * b + 0.3 * rng.uniform(0.0, 1.0, 500)
+    y = 2.0 * a - 0.4 * b - 0.4 * c + rng.normal(size=500) * 1e-3
+    A = np.stack([a, b, c], -1)
+    free = np.linalg.lstsq(A, y, rcond=None)[0]
+    assert free[1] < 0 and free[2] < 0
+    x = l1_lstsq(A, y, nonneg=(1, 2))
+    assert x[1] >= 0 and x[2] >= 0
+    assert x[1] == 0 and x[2] == 0
+    assert x[0] == pytest.approx(l1_lstsq(a[:, None], y)[0], rel=1e-6)

@@ -126,18 +126,20 @@ def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable)
 def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = ()) -> np.ndarray:
     """Least absolute deviations ``argmin_x sum |A x - y|`` by iteratively reweighted least
     squares: the fits minimise the residual the diagnosis scores (L1), so a few badly
-    modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0 (by
-    refitting without them when negative)."""
+    modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0: the most
+    negative of them is set to 0 and the rest refitted, until none is negative."""
 
     def solve(A, y, w):
         sw = np.sqrt(w)[:, None]
-        x, *_ = np.linalg.lstsq(A * sw, y * sw[:, 0], rcond=None)
-        for j in nonneg:
-            if x[j] < 0:
-                keep = [k for k in range(A.shape[1]) if k != j]
-                x = np.zeros(A.shape[1])
-                x[keep], *_ = np.linalg.lstsq(A[:, keep] * sw, y * sw[:, 0], rcond=None)
-        return x
+        free = list(range(A.shape[1]))
+        while True:
+            x = np.zeros(A.shape[1])
+            if free:
+                x[free], *_ = np.linalg.lstsq(A[:, free] * sw, y * sw[:, 0], rcond=None)
+            negative = [j for j in nonneg if j in free and x[j] < 0]
+            if not negative:
+                return x
+            free.remove(min(negative, key=lambda j: x[j]))
 
     return _irls_l1(A, y, iters, solve)
 
@@ -1104,16 +1106,27 @@ class Shadowing(Effect):
 
 
 class NearLight(Effect):
+    """A point light near the object: the fitted BRDF lit from a position found by search,
+    with inverse-square falloff and shadow rays against the SDF.
+
+    Its diffuse and specular parts get their own non-negative intensity. Under one lighting
+    a fit to the photos bakes most of a near light's diffuse irradiance into the albedo
+    (rho' E_env = rho (E_env + E_near), the same in every view), and what it leaves is the
+    light's highlights, which move with the viewpoint. The diffuse part's weight is then
+    near 0 and the specular part's is the light's intensity; where the fit did not absorb
+    the light (a fit to other captures of the object), both weights are the intensity."""
+
     name = "near_light"
     EXPLAINED = 0.03
     """The fitted point light must leave 3 % less training L1 residual than a plain gain."""
 
-    def _shading(self, ctx, pos, m, shadows=False):
-        """``[N, 3]`` radiance from a unit-intensity point light at *pos* (normalised
-        coordinates) at the pixels *m*: the fitted BRDF, inverse-square falloff."""
+    def _shading(self, ctx, pos, m, shadows=False) -> tuple[np.ndarray, np.ndarray]:
+        """Diffuse and specular radiance ``[N, 3]`` each from a unit-intensity point light at
+        *pos* (normalised coordinates) at the pixels *m*: the fitted BRDF, inverse-square
+        falloff."""
         import drjit as dr
 
-        from ..appearance.brdf import BRDFParams, eval_cos
+        from ..appearance.brdf import BRDFParams, eval_terms
         from ..variant import jit
 
         ns = jit()
@@ -1129,11 +1142,53 @@ class NearLight(Effect):
         p = BRDFParams(base_color=a3(b.albedo[m]), roughness=ns.Float(b.roughness[m].astype(np.float32)),
                        metallic=ns.Float(b.metallic[m].astype(np.float32)))
         with dr.suspend_grad():
-            f = np.array(eval_cos(p, a3(b.normal[m]), a3(-b.view_dir[m]), a3(wo)), np.float32).T
-        out = f / d2[:, None]
+            terms = eval_terms(p, a3(b.normal[m]), a3(-b.view_dir[m]), a3(wo))
+            diffuse = np.array(terms.diffuse, np.float32).T / d2[:, None]
+            specular = np.array(terms.specular, np.float32).T / d2[:, None]
         if shadows and ctx.shadow_fn is not None:
-            occluded = ctx.shadow_fn(x + 0.01 * b.normal[m], wo, np.sqrt(d2))
-            out = out * (~occluded)[:, None]
+            lit = ~ctx.shadow_fn(x + 0.01 * b.normal[m], wo, np.sqrt(d2))
+            diffuse, specular = diffuse * lit[:, None], specular * lit[:, None]
+        return diffuse, specular
+
+    @staticmethod
+    def _mirror_ray_candidates(ctx, train: np.ndarray, top: float = 0.02) -> list[np.ndarray]:
+        """Light positions (normalised coordinates) along the mirror rays of the pixels the
+        model leaves darkest. A point light's highlights lie where the view ray, mirrored
+        about the normal, points at the light, so the light lies along those rays x + t r:
+        their least-squares meeting point (reweighted towards the rays that pass close) where
+        it lies in front of the surfaces, and points along their mean direction from their
+        mean origin. This starts the search where a coarse grid of positions would miss a
+        narrow highlight. Empty where the residual has no bright interior pixels."""
+        b = ctx.buf
+        tm = train & b.hit & _interior(ctx)  # away from the silhouette, whose errors are the model's
+        res = luminance(ctx.residual)[tm]
+        n_top = max(20, int(top * len(res)))
+        if len(res) < n_top:
+            return []
+        pick = np.argsort(res)[-n_top:]
+        pick = pick[res[pick] > 0]
+        if len(pick) < 3:
+            return []
+        x, n, v = b.p_norm[tm][pick], b.normal[tm][pick], b.view_dir[tm][pick]
+        r = v - 2.0 * (v * n).sum(-1, keepdims=True) * n
+        r /= np.maximum(np.linalg.norm(r, axis=-1, keepdims=True), 1e-8)
+        mean_r = r.mean(0)
+        out = []
+        if np.linalg.norm(mean_r) > 0.3:
+            mean_r /= np.linalg.norm(mean_r)
+            out += [x.mean(0) + t * mean_r for t in (0.5, 1.0, 1.6, 2.5, 4.0)]
+        proj = np.eye(3)[None] - r[:, :, None] * r[:, None, :]  # [N, 3, 3] off-ray part
+        w = np.ones(len(x))
+        p = np.zeros(3)
+        for _ in range(5):
+            A = (w[:, None, None] * proj).sum(0)
+            rhs = (w[:, None, None] * proj @ x[:, :, None]).sum(0)[:, 0]
+            p = np.linalg.lstsq(A, rhs, rcond=None)[0]
+            off = np.linalg.norm((proj @ (p - x)[:, :, None])[..., 0], axis=-1)
+            w = 1.0 / np.maximum(off, 0.05)
+        # rays from one convex highlight diverge from a point behind the surface: not the light
+        if np.isfinite(p).all() and (((p - x) * r).sum(-1) > 0).mean() > 0.5 and np.linalg.norm(p) < 10.0:
+            out.append(p)
         return out
 
     def _fit(self, ctx):
@@ -1154,16 +1209,17 @@ class NearLight(Effect):
         cov = b.coverage[ms][:, None]
 
         def solve(pos, shadows=False):
-            s = cov * self._shading(ctx, pos, ms, shadows)
-            coef = np.zeros((3, 2))
+            s_diffuse, s_specular = (cov * s for s in self._shading(ctx, pos, ms, shadows))
+            coef = np.zeros((3, 3))  # per channel: gain, diffuse weight, specular weight
             err = 0.0
             for c in range(3):
-                A = np.stack([obj[:, c], s[:, c]], -1)
-                coef[c] = l1_lstsq(A, t[:, c], iters=4, nonneg=(1,))
+                A = np.stack([obj[:, c], s_diffuse[:, c], s_specular[:, c]], -1)
+                coef[c] = l1_lstsq(A, t[:, c], iters=4, nonneg=(1, 2))
                 err += float(np.abs(A @ coef[c] - t[:, c]).mean())
             return err, coef
 
         cands = [r * d for r in (1.3, 1.8, 2.6, 4.0) for d in fibonacci_sphere(48)]
+        cands += self._mirror_ray_candidates(ctx, ctx.split.train_mask())
         scored = sorted(((solve(c)[0], i) for i, c in enumerate(cands)))
         best = None
         for _, i in scored[:3]:
@@ -1186,11 +1242,12 @@ class NearLight(Effect):
     def extend(self, ctx):
         pos, coef, _ = self._fit(ctx)
         b = ctx.buf
-        s = np.zeros_like(ctx.obj)
-        s[b.hit] = self._shading(ctx, pos, b.hit, shadows=True)
-        pred = ctx.image(ctx.obj * coef[:, 0] + ctx.cov * s * coef[:, 1])
+        s_diffuse, s_specular = np.zeros_like(ctx.obj), np.zeros_like(ctx.obj)
+        s_diffuse[b.hit], s_specular[b.hit] = self._shading(ctx, pos, b.hit, shadows=True)
+        pred = ctx.image(ctx.obj * coef[:, 0] + ctx.cov * (s_diffuse * coef[:, 1] + s_specular * coef[:, 2]))
         return Extension(pred, {"position_norm": pos.round(4).tolist(),
-                                "intensity_rgb": coef[:, 1].round(5).tolist(),
+                                "intensity_rgb": coef[:, 2].round(5).tolist(),
+                                "diffuse_intensity_rgb": coef[:, 1].round(5).tolist(),
                                 "rgb_gain": coef[:, 0].round(4).tolist()},
                          where=change_beyond_gain(ctx, pred, coef[:, 0]))
 
