@@ -129,3 +129,43 @@ def test_envmap_light_type(tmp_path):
     spec.light.path = str(tmp_path / "missing.exr")
     with pytest.raises(InvRenderError, match="no such file"):
         environment_map(spec)
+
+
+def test_model_rays_are_the_capture_sensors_rays(knot_capture):
+    """The rays the model traces through each pixel centre (the dataset's ``cameras.npz``,
+    loaded and normalised, through :class:`CameraRig`) are the rays Mitsuba's perspective
+    sensor of the synthesis shoots through it, in direction and origin: no half-pixel,
+    field-of-view or axis difference between the captures and the model, anywhere in the
+    frame."""
+    import drjit as dr
+
+    import invrender  # noqa: F401
+    from invrender.camera.pinhole import CameraRig
+    from invrender.data import load_dataset
+    from invrender.render.scene import MI_TO_CV
+    from invrender.variant import jit, set_variant
+
+    mi = set_variant()
+    ns = jit()
+    meta = json.loads((knot_capture / "gt" / "scene.json").read_text())
+    vs = load_dataset(str(knot_capture))
+    h, w = vs.resolution
+    rig = CameraRig(vs.K, vs.c2w)
+    row, col = (a.ravel().astype(np.float32) for a in np.mgrid[0:h, 0:w])
+    for view in (0, 5):
+        o, d = rig.rays(dr.full(ns.UInt32, view, h * w), ns.Float(col), ns.Float(row))
+        d_model = np.array(d).T
+        sensor = mi.load_dict({"type": "perspective", "fov": meta["scene"]["camera"]["fov_deg"], "fov_axis": "x",
+                               "to_world": mi.ScalarTransform4f(np.array(meta["c2w_true"][view]) @ MI_TO_CV),
+                               "film": {"type": "hdrfilm", "width": w, "height": h}})
+        ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f((col + 0.5) / w, (row + 0.5) / h), mi.Point2f(0.5))
+        d_mi = np.array(ray.d).T
+        # the angle between unit vectors (|d1 - d2| in radians; arccos is inexact near 0 in
+        # float32): a half-pixel shift here is 0.6 degrees
+        angle = np.degrees(np.linalg.norm(d_model - d_mi, axis=-1))
+        assert angle.max() < 0.005, (view, angle.max())
+        # Mitsuba starts its rays at the near clip plane: its origins lie on the model's rays
+        gap = np.array(ray.o).T - vs.to_world(np.array(o).T)  # [H W, 3] world units
+        off_ray = np.linalg.norm(gap - (gap * d_model).sum(-1, keepdims=True) * d_model, axis=-1)
+        distance = np.linalg.norm(np.array(meta["c2w_true"][view])[:3, 3] - meta["bounding_sphere"]["center"])
+        assert off_ray.max() < 1e-5 * distance, off_ray.max()
