@@ -1179,7 +1179,6 @@ class NearLight(Effect):
             out += [x.mean(0) + t * mean_r for t in (0.5, 1.0, 1.6, 2.5, 4.0)]
         proj = np.eye(3)[None] - r[:, :, None] * r[:, None, :]  # [N, 3, 3] off-ray part
         w = np.ones(len(x))
-        p = np.zeros(3)
         for _ in range(5):
             A = (w[:, None, None] * proj).sum(0)
             rhs = (w[:, None, None] * proj @ x[:, :, None]).sum(0)[:, 0]
