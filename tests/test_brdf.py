@@ -58,3 +58,40 @@ def test_brdf_matches_mitsuba_principled(case):
     assert np.isfinite(ours).all()
     print(f"max relative error {err.max():.2e}")
     assert err.max() < 1e-3, (err.max(), np.unravel_index(err.argmax(), err.shape))
+
+
+@pytest.mark.parametrize("case", CASES[:3])
+@pytest.mark.parametrize("anisotropic", [0.5, 1.0])
+def test_anisotropic_brdf_matches_mitsuba_principled(case, anisotropic):
+    """The anisotropic lobe (the diagnosis's `anisotropy` extension) against Mitsuba's
+    principled with ``anisotropic`` set; the tangent is the shading frame's ``s``."""
+    import drjit as dr
+    import mitsuba as mi
+
+    from invrender.appearance.brdf import BRDFParams, eval_cos
+    from invrender.variant import jit
+
+    ns = jit()
+    base, rough, metal, spec = case
+    rng = np.random.default_rng(11)
+    n = 4000
+    wi, wo = _directions(rng, n), _directions(rng, n)
+    bsdf = mi.load_dict({"type": "principled", "base_color": {"type": "rgb", "value": list(base)},
+                         "roughness": rough, "metallic": metal, "specular": spec, "anisotropic": anisotropic})
+    si = dr.zeros(mi.SurfaceInteraction3f, n)
+    si.wi = mi.Vector3f(wi.T)
+    si.sh_frame = mi.Frame3f(mi.Vector3f(0, 0, 1))
+    tangent = np.array(si.sh_frame.s).T[0]
+    assert np.allclose(np.abs(tangent), [1, 0, 0])
+    ref = np.array(bsdf.eval(mi.BSDFContext(), si, mi.Vector3f(wo.T))).T
+
+    p = BRDFParams(ns.Array3f(*base) + ns.Array3f(dr.zeros(ns.Float, n)), ns.Float(rough) + dr.zeros(ns.Float, n),
+                   ns.Float(metal) + dr.zeros(ns.Float, n))
+    args = (p, ns.Array3f(0, 0, 1), ns.Array3f(wi.T.astype(np.float32)), ns.Array3f(wo.T.astype(np.float32)))
+    ours = np.array(eval_cos(*args, specular=spec, tangent=ns.Array3f(*map(float, tangent)), anisotropic=anisotropic)).T
+    iso = np.array(eval_cos(*args, specular=spec)).T
+    err = np.abs(ours - ref) / np.maximum(np.abs(ref), 1e-2)
+    assert np.isfinite(ours).all()
+    assert err.max() < 1e-3, (err.max(), np.unravel_index(err.argmax(), err.shape))
+    # and the anisotropy matters at these directions (the test would notice an ignored tangent)
+    assert (np.abs(iso - ref) / np.maximum(np.abs(ref), 1e-2)).max() > 0.1

@@ -658,3 +658,59 @@ def test_l1_lstsq_keeps_every_nonneg_column_at_or_above_zero():
     assert x[1] >= 0 and x[2] >= 0
     assert x[1] == 0 and x[2] == 0
     assert x[0] == pytest.approx(l1_lstsq(a[:, None], y)[0], rel=1e-6)
+
+
+def _highlight_buffers(seed: int = 7):
+    """:func:`fake_buffers` with a highlight per view (an isotropic blob in the specular
+    layer) and the change an anisotropic lobe would make to it about three axes: the blob
+    stretched along x, along y or along the diagonal, with its energy kept."""
+    import dataclasses
+
+    buf, rng = fake_buffers(seed=seed)
+    n, size = buf.n_views, buf.radiance.shape[1]
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+
+    def blob(cx, cy, sx, sy, rot=0.0):
+        u = np.cos(rot) * (xx - cx) + np.sin(rot) * (yy - cy)
+        w = -np.sin(rot) * (xx - cx) + np.cos(rot) * (yy - cy)
+        return np.exp(-0.5 * ((u / sx) ** 2 + (w / sy) ** 2)) * 9.0 / (sx * sy)
+
+    spec = np.zeros_like(buf.radiance)
+    change = np.zeros((3, *buf.radiance.shape), np.float32)
+    for v in range(n):
+        cx, cy = size / 2 + rng.uniform(-6, 6), size / 2 + rng.uniform(-6, 6)
+        iso = 0.25 * blob(cx, cy, 3.0, 3.0)
+        spec[v] = iso[..., None]
+        for i, rot in enumerate((0.0, np.pi / 2, np.pi / 4)):
+            change[i, v] = (0.25 * blob(cx, cy, 6.0, 1.5, rot) - iso)[..., None]
+    hit = buf.hit[..., None]
+    spec, change = spec * hit, change * hit
+    radiance = buf.radiance + spec
+    return dataclasses.replace(buf, radiance=radiance, radiance_unshadowed=radiance, specular=spec,
+                               anisotropic_change=change, anisotropic_axes=np.eye(3)), rng
+
+
+def test_anisotropy_is_found_from_reshaped_highlights_and_not_from_a_brighter_one(tmp_path):
+    """Photos whose highlights are stretched about the second axis answer ``anisotropy``, with
+    that axis and a weight near the true one; photos whose highlights are only brighter (a
+    specular level the fit got wrong) do not."""
+    from invrender.diagnose import DiagnoseConfig
+    from invrender.diagnose.core import analyse
+
+    buf, rng = _highlight_buffers()
+    cfg = DiagnoseConfig(effects=("anisotropy", "exposure", "white_balance", "vignetting", "noise", "defocus"),
+                         pixel_filter_sigma=0.0)
+    for name, radiance in (("stretched", buf.radiance + 0.9 * buf.anisotropic_change[1]),
+                           ("brighter", buf.radiance + 0.6 * buf.specular)):
+        img = buf.composite(radiance)
+        img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
+        rep = analyse(with_photo(buf, img), tmp_path / name, cfg, quiet=True)
+        row = next(r for r in rep["effects"] if r["name"] == "anisotropy")
+        if name == "stretched":
+            assert rep["verdict"]["effect"] == "anisotropy", rep["verdict"]
+            assert row["params"]["axis_world"] == [0.0, 1.0, 0.0]
+            assert row["params"]["weight"] == pytest.approx(0.9, rel=0.1)
+            assert row["gap_closed"] > 0.6
+        else:
+            assert not row["supported"], row["signature_stats"]
+            assert rep["verdict"]["effect"] != "anisotropy"

@@ -1,6 +1,8 @@
 """The one BRDF of invrender: Mitsuba's ``principled`` BSDF restricted to reflection
-(no sheen, clearcoat, transmission, anisotropy or spec tint), written in Dr.Jit so it is
-differentiable and runs wherever the renderer runs.
+(no sheen, clearcoat, transmission or spec tint), written in Dr.Jit so it is
+differentiable and runs wherever the renderer runs. The fitted model is isotropic; the
+``anisotropic`` option (with a tangent field) exists for the diagnosis, which asks how much
+brushed anisotropy would change the image.
 
 With ``wi`` towards the viewer and ``wo`` towards the light (Mitsuba's naming: ``wi`` is the
 direction the path arrived from), ``h = normalize(wi + wo)``, ``alpha = max(1e-3, roughness^2)``:
@@ -13,6 +15,10 @@ direction the path arrived from), ``h = normalize(wi + wo)``, ``alpha = max(1e-3
   with retro-reflection, which Mitsuba's principled BSDF uses. With ``roughness -> 0`` and
   near-normal angles it is Lambert; the difference is a grazing-angle term.
 - ``D``: GGX (Trowbridge-Reitz); ``G``: the separable Smith masking-shadowing for GGX.
+  Anisotropic (principled's ``anisotropic`` = ``a`` in [0, 1]): ``aspect = sqrt(1 - 0.9 a)``,
+  ``alpha_u = max(1e-3, roughness^2 / aspect)`` along the tangent, ``alpha_v = max(1e-3,
+  roughness^2 aspect)`` along the bitangent, ``D`` and the Smith ``G1`` with the alpha
+  projected on each direction's azimuth (Heitz 2014).
 - ``F = (1 - metallic) F_dielectric(eta) + metallic * Schlick(F0 = base_color)``, where
   ``F_dielectric`` is the exact unpolarised Fresnel reflectance of a dielectric with
   ``eta = 2 / (1 - sqrt(0.08 specular)) - 1`` (``specular = 0.5`` -> ``eta = 1.5``, F0 = 4 %).
@@ -102,6 +108,36 @@ def ggx_alpha(roughness):
     return dr.maximum(roughness * roughness, ALPHA_MIN)
 
 
+def ggx_alphas(roughness, anisotropic: float):
+    """``(alpha_u, alpha_v)`` of Mitsuba principled's anisotropic GGX (``anisotropic`` in [0, 1])."""
+    import drjit as dr
+
+    if not 0.0 <= anisotropic <= 1.0:
+        raise ValueError(f"anisotropic {anisotropic}: must lie in [0, 1]")
+    aspect = math.sqrt(1.0 - 0.9 * anisotropic)
+    r2 = roughness * roughness
+    return dr.maximum(r2 / aspect, ALPHA_MIN), dr.maximum(r2 * aspect, ALPHA_MIN)
+
+
+def ggx_d_aniso(h_local, alpha_u, alpha_v):
+    """Anisotropic GGX ``D(h)`` of a half-vector ``(h . t, h . b, h . n)`` (0 below the horizon)."""
+    import drjit as dr
+
+    x, y, z = h_local
+    q = (x / alpha_u) ** 2 + (y / alpha_v) ** 2 + z * z
+    return dr.select(z > 0.0, 1.0 / (math.pi * alpha_u * alpha_v * q * q), 0.0)
+
+
+def smith_g1_aniso(v_local, cos_vh, alpha_u, alpha_v):
+    """Smith masking of anisotropic GGX for a direction ``(v . t, v . b, v . n)``."""
+    import drjit as dr
+
+    x, y, z = v_local
+    tan2_alpha2 = ((alpha_u * x) ** 2 + (alpha_v * y) ** 2) / dr.maximum(z * z, 1e-12)
+    g = 2.0 / (1.0 + dr.sqrt(1.0 + tan2_alpha2))
+    return dr.select(cos_vh * z > 0.0, g, 0.0)
+
+
 @dataclass
 class BRDFTerms:
     """The two lobes of :func:`eval_cos`, each already multiplied by ``cos(theta_o)``."""
@@ -116,10 +152,13 @@ class BRDFTerms:
         return self.diffuse + self.specular
 
 
-def eval_terms(p: BRDFParams, normal, wi, wo, specular: float = 0.5) -> BRDFTerms:
+def eval_terms(p: BRDFParams, normal, wi, wo, specular: float = 0.5, tangent=None,
+               anisotropic: float = 0.0) -> BRDFTerms:
     """Diffuse and specular parts of ``f(wi, wo) cos(theta_o)``; all vectors world-space unit
     ``Array3f [N]``; ``wi`` towards the viewer, ``wo`` towards the light. Zero unless both
-    directions are above the surface."""
+    directions are above the surface. With a unit ``tangent`` (perpendicular to ``normal``)
+    the specular lobe is anisotropic GGX with principled's ``anisotropic`` weight, rougher
+    along the tangent (Mitsuba's ``dp/du``)."""
     import drjit as dr
 
     ns = jit()
@@ -142,13 +181,24 @@ def eval_terms(p: BRDFParams, normal, wi, wo, specular: float = 0.5) -> BRDFTerm
     F_die = fresnel_dielectric(cos_d, eta)
     w_d = schlick_weight(cos_d)
     F = ns.Array3f((1.0 - p.metallic) * F_die) + p.metallic * (p.base_color + (1.0 - p.base_color) * w_d)
-    D = ggx_d(cos_h, alpha)
-    G = smith_g1(cos_i, dr.dot(wi, h), alpha) * smith_g1(cos_o, dr.dot(wo, h), alpha)
+    if tangent is None:
+        D = ggx_d(cos_h, alpha)
+        G = smith_g1(cos_i, dr.dot(wi, h), alpha) * smith_g1(cos_o, dr.dot(wo, h), alpha)
+    else:
+        bitangent = dr.cross(normal, tangent)
+        a_u, a_v = ggx_alphas(p.roughness, anisotropic)
+
+        def local(d):
+            return dr.dot(d, tangent), dr.dot(d, bitangent), dr.dot(d, normal)
+
+        D = ggx_d_aniso(local(h), a_u, a_v)
+        G = (smith_g1_aniso(local(wi), dr.dot(wi, h), a_u, a_v)
+             * smith_g1_aniso(local(wo), dr.dot(wo, h), a_u, a_v))
     spec = F * (D * G / (4.0 * dr.maximum(cos_i, 1e-8)))
     zero = ns.Array3f(0.0)
     return BRDFTerms(dr.select(valid, diffuse, zero), dr.select(valid & (cos_h > 0.0), spec, zero))
 
 
-def eval_cos(p: BRDFParams, normal, wi, wo, specular: float = 0.5):
+def eval_cos(p: BRDFParams, normal, wi, wo, specular: float = 0.5, tangent=None, anisotropic: float = 0.0):
     """``f(wi, wo) * cos(theta_o)``, ``Array3f [N]`` (Mitsuba's ``BSDF.eval`` convention)."""
-    return eval_terms(p, normal, wi, wo, specular).total
+    return eval_terms(p, normal, wi, wo, specular, tangent, anisotropic).total

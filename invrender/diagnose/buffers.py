@@ -73,6 +73,12 @@ class ModelBuffers:
     """The photos were read from float images (no 8-bit quantisation)."""
     timings: dict = field(default_factory=dict)
     """Seconds spent per part."""
+    anisotropic_change: np.ndarray | None = None
+    """``[A, V, H, W, 3]`` how much the object radiance would change were its specular lobe
+    anisotropic (principled's ``anisotropic`` = :data:`PROBE_ANISOTROPIC`), brushed around
+    each axis of ``anisotropic_axes`` (:mod:`invrender.render.anisotropic`); None: not rendered."""
+    anisotropic_axes: np.ndarray | None = None
+    """``[A, 3]`` the object's principal axes (largest extent first), normalised frame."""
 
     @property
     def n_views(self) -> int:
@@ -159,10 +165,34 @@ def with_fitted_poses(run: Path, vs, train, model):
     return dataclasses.replace(vs, c2w=c2w)
 
 
-def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14) -> ModelBuffers:
-    """Render every view of the captures with the run's physical model."""
+PROBE_ANISOTROPIC = 0.8
+"""Principled's ``anisotropic`` weight of the probe lobe behind ``anisotropic_change`` (the
+extension scales the change, so only its shape matters: 0.8 makes ``alpha_u / alpha_v`` 3.6)."""
+
+
+def principal_axes(model, resolution: int = 64) -> tuple[np.ndarray, np.ndarray]:
+    """(centroid ``[3]``, principal axes ``[3, 3]`` as rows, largest extent first) of the
+    fitted SDF's zero level set (marching cubes at *resolution*), normalised frame."""
+    from ..errors import InvRenderError
+    from ..geometry.mesh import extract_mesh, network_numpy_sdf
+
+    try:
+        verts, _ = extract_mesh(network_numpy_sdf(model.sdf), resolution, bound=1.0, lipschitz=2.0)
+    except ValueError as e:
+        raise InvRenderError(f"cannot find the fitted surface's axes: {e}") from None
+    centre = verts.mean(0)
+    _, _, vt = np.linalg.svd(verts - centre, full_matrices=False)
+    return centre, vt
+
+
+def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
+                   anisotropy: bool = True) -> ModelBuffers:
+    """Render every view of the captures with the run's physical model; with *anisotropy*
+    also the change an anisotropic specular lobe would make (``anisotropic_change``)."""
     import drjit as dr
     from tqdm import tqdm
+
+    from ..render.anisotropic import azimuthal_tangent, specular_quadrature
 
     from ..camera.pinhole import CameraRig
     from ..geometry.trace import sphere_trace
@@ -180,6 +210,9 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14)
     bufs.update({k: np.zeros((n_v, h, w), np.float32) for k in
                  ("coverage", "depth", "roughness", "metallic", "ambient_occlusion")})
     hit_all = np.zeros((n_v, h, w), bool)
+    centre, axes = principal_axes(model) if anisotropy else (None, None)
+    aniso = np.zeros((len(axes), *shape3), np.float32) if anisotropy else None
+    t_aniso = 0.0
     light = phys.light.light()
     spec_level = phys.svbrdf.cfg.specular
     cap: dict = {}
@@ -202,7 +235,8 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14)
             elem = dr.arange(ns.UInt32, n_pts * m)
             cosw = dr.maximum(dr.dot(dr.gather(ns.Array3f, normal, elem // m), dr.gather(ns.Array3f, dirs, elem % m)), 0.0)
             ao = dr.block_sum(cosw * samples, m) / dr.maximum(dr.block_sum(cosw, m), 1e-8)
-            cap.update(p=p, sh=sh, sh0=sh0, ao=ao, x=x, normal=normal, view_dir=view_dir)
+            cap.update(p=p, sh=sh, sh0=sh0, ao=ao, x=x, normal=normal, view_dir=view_dir,
+                       vis=vis if mc.shadows else None)
             return sh.total
 
     rec = Recorder()
@@ -240,6 +274,14 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14)
                 put("metallic", p.metallic)
                 put("ambient_occlusion", cap["ao"])
                 bufs["depth"][v, yy, xx] = np.array(out.t, np.float32)[hi]
+                if aniso is not None and len(hi):
+                    t2 = time.perf_counter()
+                    tangents = [azimuthal_tangent(cap["x"], cap["normal"], a, centre) for a in axes]
+                    iso, changed = specular_quadrature(light, p, cap["normal"], -cap["view_dir"], tangents,
+                                                       PROBE_ANISOTROPIC, spec_level, visibility=cap["vis"])
+                    for i, c in enumerate(changed):
+                        aniso[i, v, yy, xx] = c - iso
+                    t_aniso += time.perf_counter() - t2
                 cov = np.zeros(len(pix), np.float32)
                 for dx, dy in sub:
                     o2, d2 = rig.rays(view_idx, ns.Float(col + dx), ns.Float(row + dy))
@@ -249,6 +291,8 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14)
     bad = np.zeros(hit_all.shape, bool)
     for arr in bufs.values():
         bad |= ~np.isfinite(arr).reshape(*hit_all.shape, -1).all(-1)
+    if aniso is not None:
+        bad |= ~np.isfinite(aniso).all(axis=(0, -1))
     if bad.any():  # a shading failure must not poison the least-squares fits downstream
         import warnings
 
@@ -261,9 +305,13 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14)
         bufs[name] = _fill_nearest(bufs[name], hit_all)
     for name in ("roughness", "metallic", "ambient_occlusion", "depth"):
         bufs[name] = _fill_nearest(bufs[name][..., None], hit_all)[..., 0]
+    if aniso is not None:
+        aniso[:, bad] = 0.0
+        aniso = np.stack([_fill_nearest(a, hit_all) for a in aniso])
     return ModelBuffers(**_photo_fields(vs, covered), hit=hit_all, view_ids=list(vs.view_ids),
                         train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(),
-                        timings={"render": t_render}, **bufs)
+                        timings={"render": t_render, "anisotropic_quadrature": t_aniso},
+                        anisotropic_change=aniso, anisotropic_axes=axes, **bufs)
 
 
 def _photo_fields(vs, covered: np.ndarray) -> dict:
@@ -295,10 +343,13 @@ def pixel_filtered(buf: ModelBuffers, sigma: float) -> ModelBuffers:
     s3, s2 = (0, sigma, sigma, 0), (0, sigma, sigma)
     den = ndimage.gaussian_filter(buf.coverage, s2, mode="nearest")[..., None]
     inside = (buf.coverage[..., None] > 0) & (den > 1e-4)
-    out = {}
-    for name in ("radiance", "radiance_unshadowed", "diffuse", "specular"):
-        layer = ndimage.gaussian_filter(getattr(buf, name) * buf.coverage[..., None], s3, mode="nearest")
-        out[name] = np.where(inside, layer / np.maximum(den, 1e-4), getattr(buf, name)).astype(np.float32)
+    def filtered(layer):
+        num = ndimage.gaussian_filter(layer * buf.coverage[..., None], s3, mode="nearest")
+        return np.where(inside, num / np.maximum(den, 1e-4), layer).astype(np.float32)
+
+    out = {name: filtered(getattr(buf, name)) for name in ("radiance", "radiance_unshadowed", "diffuse", "specular")}
+    if buf.anisotropic_change is not None:
+        out["anisotropic_change"] = np.stack([filtered(a) for a in buf.anisotropic_change])
     return dataclasses.replace(buf, **out)
 
 

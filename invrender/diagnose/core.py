@@ -67,7 +67,7 @@ class DiagnoseConfig:
     """A nested simpler effect (exposure in white balance) wins if it closes this fraction of
     what the richer one closes."""
     pathtrace_spp: int = 32
-    """Samples per pixel of the Mitsuba layers (interreflection, anisotropy)."""
+    """Samples per pixel of the Mitsuba layers (interreflection)."""
     bounces: int = 3
     """Extra bounces of the interreflection extension."""
     pixel_filter_sigma: float = 0.5
@@ -221,7 +221,7 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     deadline = t0 + cfg.budget_minutes * 60.0
     out.mkdir(parents=True, exist_ok=True)
     fitted = load_fitted_run(run, dataset)
-    buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet)
+    buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects)
     t_render = time.perf_counter() - t0
     need_pt = any(LIBRARY[e].needs == "pathtraced" for e in cfg.effects)
     t_pt = 0.0
@@ -346,8 +346,10 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
     rows, extensions = [], {}
     for name in tqdm(list(cfg.effects), desc="effects", disable=quiet, dynamic_ncols=True):
         eff = LIBRARY[name]
-        if time.perf_counter() > deadline or (eff.needs == "pathtraced" and ctx.layers is None):
-            why = "budget" if time.perf_counter() > deadline else "no path-traced layers"
+        missing = {"pathtraced": ctx.layers is None and "no path-traced layers",
+                   "anisotropic": buf.anisotropic_change is None and "no anisotropic change rendered"}.get(eff.needs)
+        if time.perf_counter() > deadline or missing:
+            why = "budget" if time.perf_counter() > deadline else missing
             rows.append({"name": name, "skipped": why, "signature": None, "supported": False,
                          "gap_closed": 0.0, "shrink": 0.0, "shrink_se": 0.0})
             continue

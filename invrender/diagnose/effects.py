@@ -21,7 +21,7 @@ from typing import Callable
 
 import numpy as np
 
-from .buffers import ModelBuffers
+from .buffers import PROBE_ANISOTROPIC, ModelBuffers
 from ..nn import array3f
 from .where import NoiseModel, Split, fit_noise, image_radius, luminance, quantisation_variance
 
@@ -286,7 +286,8 @@ def light_outside_silhouette(ctx: Context) -> dict:
 class Effect:
     name: str = ""
     needs: str = ""
-    """``pathtraced`` when the extension needs the Mitsuba layers."""
+    """``pathtraced`` when the extension needs the Mitsuba layers, ``anisotropic`` when it
+    needs ``ModelBuffers.anisotropic_change``."""
     nests: str | None = None
     """A simpler effect this one contains (white balance contains exposure)."""
 
@@ -1052,34 +1053,80 @@ class Interreflection(Effect):
                          where=change_beyond_gain(ctx, pred, coef[:, 0]))
 
 
+ANISOTROPY_SUPPORT = 0.08
+"""Support threshold of the anisotropy signature (a partial correlation), below the generic
+:data:`CORRELATION_SUPPORT`: brushed anisotropy reshapes highlights that are a few percent of
+the image, so even a true one is a small part of the residual (1x on the `knot`, shared fit:
+0.11; the capture's true change correlates with the residual at 0.21 at best). Measured on
+the residuals of clean captures, 0.01 at most, and of the other effects' captures, 0.05 at
+most (docs/benchmarks.md). The extension has one weight beyond the gain and must still close
+the held-out gap beyond the scale refit to be the verdict."""
+
+
 class Anisotropy(Effect):
+    """Brushed anisotropy: the fitted specular lobe made anisotropic (Mitsuba principled's
+    ``anisotropic``), brushed around one of the object's principal axes. Its change of the
+    image, ``ModelBuffers.anisotropic_change`` (:mod:`invrender.render.anisotropic`), is
+    integrated without Monte Carlo noise: against the difference of two path-traced renders
+    (85 % noise at 32 spp) the correlation and the fitted weight were diluted sixfold."""
+
     name = "anisotropy"
-    needs = "pathtraced"
+    needs = "anisotropic"
+
+    def _change(self, ctx: Context, i: int) -> np.ndarray:
+        return ctx.cov * ctx.buf.anisotropic_change[i]
 
     def signature(self, ctx):
+        """The partial correlation of the residual with the change, per axis, controlling for
+        the model's object radiance and its specular part (what the extension's gain, or a
+        highlight of another strength, would explain; the change itself is largest where the
+        highlight is). The largest over the axes."""
         m = ctx.split.train_mask() & _interior(ctx)
+        n_axes = len(ctx.buf.anisotropic_change)
+        if not m.any():
+            return Signature(0.0, False, {"partial_correlation_per_axis": [0.0] * n_axes})
         res = luminance(ctx.residual)[m]
-        cs = [corr(res, luminance(ctx.layers.anisotropic[i] - ctx.layers.direct)[m]) if m.any() else 0.0
-              for i in range(3)]
-        c = float(max(cs))
-        return Signature(c, c > CORRELATION_SUPPORT, {"correlation_per_axis": [round(x, 4) for x in cs]})
+        controls = np.stack([np.ones(len(res)), luminance(ctx.obj)[m], luminance(ctx.cov * ctx.buf.specular)[m]], -1)
+
+        def beyond_controls(y):
+            return y - controls @ np.linalg.lstsq(controls, y, rcond=None)[0]
+
+        res_b = beyond_controls(res)
+        raw, partial = [], []
+        for i in range(n_axes):
+            change = luminance(self._change(ctx, i))[m]
+            raw.append(round(corr(res, change), 4))
+            partial.append(round(corr(res_b, beyond_controls(change)), 4))
+        c = float(max(partial))
+        return Signature(c, c > ANISOTROPY_SUPPORT, {"partial_correlation_per_axis": partial,
+                                                     "correlation_per_axis": raw})
 
     def extend(self, ctx):
-        """Object layer + beta x (anisotropic - isotropic direct light), per principal axis of
-        the tangent field; the axis and beta >= 0 by least squares on the training views."""
+        """Object layer x per-channel gain + beta x the anisotropic change about one principal
+        axis, beta >= 0 shared by the channels; the axis, the gains and beta by least absolute
+        deviations on the training views, the axis with the smallest training residual."""
         tm = ctx.split.train_mask() & (ctx.buf.coverage > 0)
-        r = ctx.target_obj - ctx.obj
+        t = ctx.target_obj[tm]  # [n, 3]
+        o = ctx.obj[tm]
+        n = len(t)
         best = None
-        for i in range(3):
-            d = ctx.layers.anisotropic[i] - ctx.layers.direct
-            beta = float(max(0.0, l1_lstsq(d[tm].reshape(-1, 1), r[tm].reshape(-1))[0]))
-            e = float(np.abs(r - beta * d)[tm].mean())
+        for i in range(len(ctx.buf.anisotropic_change)):
+            d = self._change(ctx, i)[tm]
+            A = np.zeros((3 * n, 4))
+            for c in range(3):
+                A[c * n:(c + 1) * n, c] = o[:, c]
+                A[c * n:(c + 1) * n, 3] = d[:, c]
+            y = t.T.reshape(-1)
+            coef = l1_lstsq(A, y, nonneg=(3,))
+            e = float(np.abs(A @ coef - y).mean())
             if best is None or e < best[0]:
-                best = (e, i, beta, ctx.obj + beta * d)
-        _, i, beta, obj = best
-        obj, g = refit_gain(ctx, obj)
-        return Extension(ctx.image(obj), {"axis_world": ctx.layers.axes[i].round(4).tolist(), "weight": beta,
-                                          "rgb_gain": g.round(4).tolist()})
+                best = (e, i, coef)
+        _, i, coef = best
+        gain, beta = coef[:3], float(coef[3])
+        pred = ctx.image(ctx.obj * gain + beta * self._change(ctx, i))
+        return Extension(pred, {"axis_world": ctx.buf.anisotropic_axes[i].round(4).tolist(), "weight": beta,
+                                "probe_anisotropic": PROBE_ANISOTROPIC, "rgb_gain": gain.round(4).tolist()},
+                         where=change_beyond_gain(ctx, pred, gain))
 
 
 class Shadowing(Effect):
