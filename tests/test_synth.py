@@ -143,6 +143,7 @@ def test_model_rays_are_the_capture_sensors_rays(knot_capture):
     from invrender.camera.pinhole import CameraRig
     from invrender.data import load_dataset
     from invrender.render.scene import MI_TO_CV
+    from invrender.synthetic.capture import capture_sensor
     from invrender.variant import jit, set_variant
 
     mi = set_variant()
@@ -155,9 +156,11 @@ def test_model_rays_are_the_capture_sensors_rays(knot_capture):
     for view in (0, 5):
         o, d = rig.rays(dr.full(ns.UInt32, view, h * w), ns.Float(col), ns.Float(row))
         d_model = np.array(d).T
-        sensor = mi.load_dict({"type": "perspective", "fov": meta["scene"]["camera"]["fov_deg"], "fov_axis": "x",
-                               "to_world": mi.ScalarTransform4f(np.array(meta["c2w_true"][view]) @ MI_TO_CV),
-                               "film": {"type": "hdrfilm", "width": w, "height": h}})
+        distance = np.linalg.norm(np.array(meta["c2w_true"][view])[:3, 3] - meta["bounding_sphere"]["center"])
+        # the synthesis's own sensor, posed at the view's true camera
+        sensor = capture_sensor(mi, np.array(meta["intrinsics"]), w, 1, distance)
+        sensor["to_world"] = mi.ScalarTransform4f(np.array(meta["c2w_true"][view]) @ MI_TO_CV)
+        sensor = mi.load_dict(sensor)
         ray, _ = sensor.sample_ray(0.0, 0.5, mi.Point2f((col + 0.5) / w, (row + 0.5) / h), mi.Point2f(0.5))
         d_mi = np.array(ray.d).T
         # the angle between unit vectors (|d1 - d2| in radians; arccos is inexact near 0 in
@@ -167,5 +170,4 @@ def test_model_rays_are_the_capture_sensors_rays(knot_capture):
         # Mitsuba starts its rays at the near clip plane: its origins lie on the model's rays
         gap = np.array(ray.o).T - vs.to_world(np.array(o).T)  # [H W, 3] world units
         off_ray = np.linalg.norm(gap - (gap * d_model).sum(-1, keepdims=True) * d_model, axis=-1)
-        distance = np.linalg.norm(np.array(meta["c2w_true"][view])[:3, 3] - meta["bounding_sphere"]["center"])
         assert off_ray.max() < 1e-5 * distance, off_ray.max()

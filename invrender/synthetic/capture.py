@@ -40,7 +40,8 @@ from .effects import (EFFECTS, apply_camera_effects, parse_effects, perturb_pose
 from .objects import ObjectMesh, build_object_mesh, material_at, spherical_uv_mesh
 from .spec import SceneSpec, load_scene_spec
 
-from ..render.scene import MI_TO_CV, attributed_mesh, principled_attribute_bsdf, roughness_metallic_aov_bsdf
+from ..render.scene import (MI_TO_CV, attributed_mesh, perspective_sensor, principled_attribute_bsdf,
+                            roughness_metallic_aov_bsdf)
 
 BOUNDING_MARGIN = 1.1
 """scale_mat radius = margin x the object's bounding radius (keeps the surface off the sphere)."""
@@ -99,6 +100,16 @@ def camera_rig(spec: SceneSpec, n_views: int, res: int, bound_center: np.ndarray
     return K, c2w, distance
 
 
+def capture_sensor(mi, K: np.ndarray, res: int, spp: int, distance: float) -> dict:
+    """The sensor every capture is rendered with: the intrinsics *K* written to
+    ``cameras.npz`` through :func:`invrender.render.scene.perspective_sensor` (the model's own
+    camera convention), a box pixel filter, clip planes around the orbit *distance*; its pose
+    is set per view. The ``defocus`` effect swaps it for a thin lens with the same field of view."""
+    sensor = perspective_sensor(mi, K, np.eye(4), res, res, spp)
+    sensor.update(near_clip=0.01 * distance, far_clip=10.0 * distance)
+    return sensor
+
+
 def _read_envmap(path: str, width: int, height: int) -> np.ndarray:
     from scipy import ndimage
 
@@ -148,11 +159,11 @@ class _Renderer:
     """Builds Mitsuba scenes for one capture and renders views by updating the sensor pose."""
 
     def __init__(self, spec: SceneSpec, mesh_world: ObjectMesh, uv: np.ndarray | None, mesh_obj_pts: np.ndarray,
-                 env: np.ndarray, res: int, spp: int):
+                 env: np.ndarray, res: int, spp: int, K: np.ndarray):
         from ..variant import set_variant
 
         self.mi = set_variant()
-        self.spec, self.res, self.spp = spec, res, spp
+        self.spec, self.res, self.spp, self.K = spec, res, spp, np.asarray(K, np.float64)
         self.mesh_world, self.uv, self.env = mesh_world, uv, env
         self.albedo, self.roughness, self.metallic = material_at(mesh_obj_pts, spec.material)
         self._scenes: dict[str, object] = {}
@@ -184,13 +195,7 @@ class _Renderer:
         if key in self._scenes:
             return self._scenes[key]
         mi = self.mi
-        sensor: dict = {
-            "type": "perspective", "fov": self.spec.camera.fov_deg, "fov_axis": "x",
-            "near_clip": 0.01 * distance, "far_clip": 10.0 * distance,
-            "film": {"type": "hdrfilm", "width": self.res, "height": self.res, "rfilter": {"type": "box"},
-                     "pixel_format": "rgba"},
-            "sampler": {"type": "independent", "sample_count": self.spp},
-        }
+        sensor = capture_sensor(mi, self.K, self.res, self.spp, distance)
         integrator: dict = {"type": "path", "max_depth": 2, "hide_emitters": True}
         bsdf, interior, with_uv = self.principled(), None, False
         emitters: dict = {"env": {"type": "envmap", "bitmap": mi.Bitmap(self.env), "scale": 1.0}}
@@ -199,6 +204,10 @@ class _Renderer:
             if "interreflection" in effects and on:
                 integrator["max_depth"] = 2 + max(1, int(round(effects["interreflection"])))
             if "defocus" in effects:
+                # Mitsuba's thin lens has no principal-point offset (the capture's is 0)
+                for key_pp in ("principal_point_offset_x", "principal_point_offset_y"):
+                    if abs(sensor.pop(key_pp)) > 1e-9:
+                        raise ValueError("defocus needs the principal point at the image centre")
                 sensor["type"] = "thinlens"
                 sensor["aperture_radius"] = (0.05 * effects["defocus"] if on else 1e-7) * distance
                 sensor["focus_distance"] = focus_distance
@@ -328,7 +337,7 @@ def synth(
             (tmp_dir / sub).mkdir(parents=True, exist_ok=True)
 
         t0 = time.perf_counter()
-        renderer = _Renderer(spec, mesh_world, uv, mesh_obj.vertices, env, res, spp)
+        renderer = _Renderer(spec, mesh_world, uv, mesh_obj.vertices, env, res, spp, K)
         mi = renderer.mi
         scene_effects = [e for e in effects if EFFECTS[e].kind == "scene" and e != "pose_error"]
         base = renderer.scene("base", {}, distance, distance, None)
