@@ -192,10 +192,9 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
     import drjit as dr
     from tqdm import tqdm
 
-    from ..render.anisotropic import azimuthal_tangent, specular_quadrature
-
     from ..camera.pinhole import CameraRig
     from ..geometry.trace import sphere_trace
+    from ..render.anisotropic import azimuthal_tangent, specular_quadrature
     from ..render.idr import render_rays
     from ..render.sg_shading import shade_sg
     from ..render.visibility import lobe_visibility, trace_visibility
@@ -343,6 +342,7 @@ def pixel_filtered(buf: ModelBuffers, sigma: float) -> ModelBuffers:
     s3, s2 = (0, sigma, sigma, 0), (0, sigma, sigma)
     den = ndimage.gaussian_filter(buf.coverage, s2, mode="nearest")[..., None]
     inside = (buf.coverage[..., None] > 0) & (den > 1e-4)
+
     def filtered(layer):
         num = ndimage.gaussian_filter(layer * buf.coverage[..., None], s3, mode="nearest")
         return np.where(inside, num / np.maximum(den, 1e-4), layer).astype(np.float32)

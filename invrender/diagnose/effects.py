@@ -1055,12 +1055,13 @@ class Interreflection(Effect):
 
 ANISOTROPY_SUPPORT = 0.08
 """Support threshold of the anisotropy signature (a partial correlation), below the generic
-:data:`CORRELATION_SUPPORT`: brushed anisotropy reshapes highlights that are a few percent of
-the image, so even a true one is a small part of the residual (1x on the `knot`, shared fit:
-0.11; the capture's true change correlates with the residual at 0.21 at best). Measured on
-the residuals of clean captures, 0.01 (`knot`) and 0.05 (`bowl`), and of the other effects'
-captures, 0.05 at most (docs/benchmarks.md). The extension has one weight beyond the gain and must still close
-the held-out gap beyond the scale refit to be the verdict."""
+:data:`CORRELATION_SUPPORT`: brushed anisotropy reshapes highlights that are a few percent
+of the image, so even a true one is a small part of the residual (1x on the `knot`, shared
+fit: 0.11; the capture's true change correlates with the residual at 0.21 at best).
+Measured on the residuals of clean captures, 0.01 (`knot`) and 0.05 (`bowl`), and of the
+other effects' captures, 0.05 at most (docs/benchmarks.md). The extension has one weight
+beyond the gain and must still close the held-out gap beyond the scale refit to be the
+verdict."""
 
 
 class Anisotropy(Effect):
