@@ -25,7 +25,7 @@ import math
 
 import numpy as np
 
-from ..appearance.brdf import BRDFParams, eval_terms, ggx_alphas
+from ..appearance.brdf import BRDFParams, eval_terms, ggx_alphas, ggx_d
 from ..light.sg import SGLight
 from ..variant import jit
 
@@ -105,9 +105,7 @@ def specular_quadrature(light: SGLight, p: BRDFParams, normal, view, tangents: l
         h = fs * (sin_t * dr.cos(phi)) + ft * (sin_t * dr.sin(phi)) + n * cos_t
         cos_vh = dr.dot(v, h)
         wo = 2.0 * cos_vh * h - v
-        a2 = a_s * a_s
-        den = cos_t * cos_t * (a2 - 1.0) + 1.0
-        pdf_h = a2 / (math.pi * den * den) * cos_t
+        pdf_h = ggx_d(cos_t, a_s) * cos_t
         weight = dr.select((cos_vh > 0.0) & (dr.dot(wo, n) > 0.0),
                            4.0 * cos_vh / dr.maximum(pdf_h, 1e-12) / n_samples, 0.0)
         # sum_k V_k G_k(wo) in a symbolic loop over the lobes (unrolled, 128 lobes took a
