@@ -233,6 +233,54 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
     assert tot / n == pytest.approx(on_disk["gap"]["heldout_l1"], rel=1e-4)
 
 
+class _Memoriser:
+    """An 'extension' that predicts the photos wherever it may fit (every training pixel and
+    the fit blocks of held-out views) and the model elsewhere: it has learnt nothing, so it
+    must close nothing on the pixels that score it."""
+
+    name, needs, nests = "memoriser", None, None
+
+    def signature(self, ctx):
+        from invrender.diagnose.effects import Signature
+
+        return Signature(1.0, True)
+
+    def extend(self, ctx):
+        from invrender.diagnose.effects import Extension
+
+        seen = ctx.split.train_mask() | ctx.split.fit_mask(range(ctx.buf.n_views))
+        return Extension(np.where(seen[..., None], ctx.buf.photo, ctx.base), {})
+
+
+@pytest.mark.parametrize("effect", ["exposure", "noise"])
+def test_other_photos_are_scored_on_every_view_by_cross_fitting(effect, tmp_path, monkeypatch):
+    """Photos the run was not fitted to (``independent``) are all held out of its fit: every
+    view is scored, each by the extension fitted on the other half of the views, so an
+    extension that only memorises what it was fitted on closes nothing, and a real effect is
+    scored on more pixels (a smaller standard error) than on the run's own held-out views."""
+    import dataclasses
+
+    from invrender.diagnose.core import analyse
+    from invrender.diagnose.effects import LIBRARY
+
+    monkeypatch.setitem(LIBRARY, "memoriser", _Memoriser())
+    cfg = dataclasses.replace(_cfg(), effects=("exposure", "white_balance", "vignetting", "noise", "memoriser"))
+    buf, rng = fake_buffers()
+    photos = inject(buf, rng, effect)
+    own = analyse(photos, tmp_path / "own", cfg, quiet=True)
+    other = analyse(dataclasses.replace(photos, independent=True), tmp_path / "other", cfg, quiet=True)
+    assert own["gap"]["heldout_views"] == [0, 4]
+    assert other["gap"]["heldout_views"] == list(range(buf.n_views)) and "cross-fitting" in other["gap"]["scoring"]
+    for rep in (own, other):
+        assert rep["verdict"]["effect"] == effect, [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
+        memo = next(r for r in rep["effects"] if r["name"] == "memoriser")
+        assert abs(memo["shrink"]) < 1e-9 and memo["l1_after"] == pytest.approx(memo["l1_before"])
+    row_own, row_other = (next(r for r in rep["effects"] if r["name"] == effect) for rep in (own, other))
+    assert row_other["gap_closed"] > 0.6
+    if effect == "exposure":  # noise explains variance, scored without a paired SE
+        assert row_other["shrink_se"] < 0.8 * row_own["shrink_se"]
+
+
 def test_a_capture_off_by_an_overall_scale_answers_none(tmp_path):
     """Photos 30 % brighter than the model everywhere (a stronger light, a lighter material):
     every extension's own light/material scale refit closes that gap, so none is shown
@@ -352,6 +400,8 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     rep = json.loads((out / "report.json").read_text())
     assert rep["verdict"]["effect"] == "exposure"
     assert rep["training_poses"] == "written"  # fitted without --train-cameras
+    # a copy of the capture is another capture: the fit saw none of its photos, every view scores
+    assert rep["gap"]["heldout_views"] == list(range(16)) and "cross-fitting" in rep["gap"]["scoring"]
     row = next(r for r in rep["effects"] if r["name"] == "exposure")
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
     assert next(r for r in rep["effects"] if r["name"] == "interreflection").get("skipped") is None
@@ -599,6 +649,35 @@ def test_a_refined_fit_is_diagnosed_through_its_training_poses_and_its_held_out_
     other = ViewSet(vs.images, vs.masks, K, c2w, np.eye(4), vs.view_ids, vs.image_paths, "idr", tmp_path / "other")
     assert with_fitted_poses(run, other, train, SimpleNamespace(rig=rig)) is other
     assert with_fitted_poses(run, vs, train, SimpleNamespace(rig=CameraRig(K[train], c2w[train]))) is vs
+
+
+def test_the_fitted_capture_is_its_directory_or_a_byte_identical_copy_of_its_photos(tmp_path):
+    """``is_fitted_capture`` decides which views may score an extension: a copy of the run's
+    photos is still the fitted capture; photos that differ in one byte are another capture."""
+    import shutil
+    from types import SimpleNamespace
+
+    from invrender.diagnose.buffers import is_fitted_capture
+
+    fitted = tmp_path / "capture"
+    (fitted / "image").mkdir(parents=True)
+    for i in range(3):
+        (fitted / "image" / f"{i:03d}.exr").write_bytes(bytes([i]) * 100)
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "config.json").write_text(json.dumps({"dataset": str(fitted)}))
+
+    def views(root):
+        return SimpleNamespace(root=root, image_paths=sorted((root / "image").glob("*.exr")))
+
+    assert is_fitted_capture(run, views(fitted))
+    copy = tmp_path / "copy"
+    shutil.copytree(fitted, copy)
+    assert is_fitted_capture(run, views(copy))
+    (copy / "image" / "001.exr").write_bytes(bytes([1]) * 99 + b"x")
+    assert not is_fitted_capture(run, views(copy))
+    (run / "config.json").write_text(json.dumps({}))
+    assert not is_fitted_capture(run, views(fitted))
 
 
 def test_near_light_found_from_its_highlights_when_the_albedo_absorbed_its_diffuse_light(tmp_path):

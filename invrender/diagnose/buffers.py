@@ -79,6 +79,12 @@ class ModelBuffers:
     each axis of ``anisotropic_axes`` (:mod:`invrender.render.anisotropic`); None: not rendered."""
     anisotropic_axes: np.ndarray | None = None
     """``[A, 3]`` the object's principal axes (largest extent first), normalised frame."""
+    independent: bool = False
+    """The run was fitted to other photos than these (another capture of the object, e.g.
+    under another effect): the fit saw none of them, so every view is held out of it, and
+    the diagnosis scores each extension on all views by two-fold cross-fitting
+    (:meth:`invrender.diagnose.where.Split.folds`). False: the run's own capture, whose
+    held-out views are the fit's."""
 
     @property
     def n_views(self) -> int:
@@ -133,6 +139,8 @@ class FittedRun:
     training_poses: str = "written"
     """``refined``: the training views are rendered through the poses the fit refined
     (``fit --train-cameras``, :func:`with_fitted_poses`); ``written``: as the capture has them."""
+    own_capture: bool = True
+    """*vs* is the capture the run was fitted to (:func:`is_fitted_capture`)."""
 
 
 def load_fitted_run(run: str | Path, dataset=None) -> FittedRun:
@@ -143,7 +151,37 @@ def load_fitted_run(run: str | Path, dataset=None) -> FittedRun:
     mc, phys = load_material(run, model)
     posed = with_fitted_poses(Path(run), vs, train, model)
     return FittedRun(Path(run), cfg, posed, list(train), list(held), model, mc, phys,
-                     training_poses="refined" if posed is not vs else "written")
+                     training_poses="refined" if posed is not vs else "written",
+                     own_capture=is_fitted_capture(Path(run), vs))
+
+
+def is_fitted_capture(run: Path, vs) -> bool:
+    """Whether the captures *vs* are those *run* was fitted to: the directory its
+    ``config.json`` records as ``dataset``, or photos byte for byte the same as that
+    directory's under the same names (a copy of it elsewhere)."""
+    import json
+
+    fitted_on = json.loads((Path(run) / "config.json").read_text()).get("dataset")
+    if fitted_on is None:
+        return False
+    root, here = Path(fitted_on).resolve(), Path(vs.root).resolve()
+    return root == here or _same_files(root, here, vs.image_paths)
+
+
+def _same_files(root: Path, here: Path, paths) -> bool:
+    """Every file of *paths* (under *here*) has a byte-identical twin at the same place under *root*."""
+    import filecmp
+
+    if not paths or not root.is_dir():
+        return False
+    for p in paths:
+        try:
+            twin = root / Path(p).resolve().relative_to(here)
+        except ValueError:
+            return False
+        if not twin.is_file() or not filecmp.cmp(p, twin, shallow=False):
+            return False
+    return True
 
 
 def with_fitted_poses(run: Path, vs, train, model):
@@ -153,12 +191,8 @@ def with_fitted_poses(run: Path, vs, train, model):
     fit's own pose corrections into the residual. Held-out views keep their written poses:
     the fit never saw them."""
     import dataclasses
-    import json
 
-    if not model.rig.refine:
-        return vs
-    fitted_on = json.loads((run / "config.json").read_text()).get("dataset")
-    if fitted_on is None or Path(fitted_on).resolve() != Path(vs.root).resolve():
+    if not model.rig.refine or not is_fitted_capture(run, vs):
         return vs
     c2w = np.array(vs.c2w, copy=True)
     c2w[list(train)] = model.rig.corrected_c2w()
@@ -309,6 +343,7 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
         aniso = np.stack([_fill_nearest(a, hit_all) for a in aniso])
     return ModelBuffers(**_photo_fields(vs, covered), hit=hit_all, view_ids=list(vs.view_ids),
                         train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(),
+                        independent=not fitted.own_capture,
                         timings={"render": t_render, "anisotropic_quadrature": t_aniso},
                         anisotropic_change=aniso, anisotropic_axes=axes, **bufs)
 

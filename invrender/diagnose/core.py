@@ -15,6 +15,7 @@ Pipeline (a progress bar per stage):
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import subprocess
 import time
@@ -24,7 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvRenderError
-from .effects import EFFECT_NAMES, LIBRARY, Context, floor_variance, measured_noise, refit_gain
+from .effects import (EFFECT_NAMES, LIBRARY, SPLIT_FREE_CACHE, Context, Extension, floor_variance, fold_context,
+                      measured_noise, refit_gain)
 from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
 
 
@@ -109,11 +111,51 @@ def _paired_se(diff: np.ndarray, mask: np.ndarray) -> float:
     return float(np.sqrt(np.average((d - np.average(d, weights=n)) ** 2, weights=n) / max(len(d) - 1, 1)))
 
 
+@dataclass
+class FoldNoise:
+    """Noise models of a cross-fitted extension: each scores the views of the fold it was not
+    fitted on (:meth:`invrender.diagnose.where.Split.folds`)."""
+
+    models: list
+    """One :class:`NoiseModel` per fold (:class:`FloorNoise` where that fold's extension
+    explains no noise)."""
+    fold_of_view: np.ndarray
+    """``[V]`` int: the fold that scores each view."""
+
+    def _per_pixel(self, x: np.ndarray, views: np.ndarray, what: str) -> np.ndarray:
+        out = np.zeros_like(x)
+        for k, m in enumerate(self.models):
+            sel = self.fold_of_view[views] == k
+            if sel.any():
+                out[sel] = getattr(m, what)(x[sel])
+        return out
+
+    def expected_abs(self, x: np.ndarray, views: np.ndarray) -> np.ndarray:
+        return self._per_pixel(x, views, "expected_abs")
+
+    def variance(self, x: np.ndarray, views: np.ndarray) -> np.ndarray:
+        return self._per_pixel(x, views, "variance")
+
+
+@dataclass
+class FloorNoise:
+    """The noise floor as a noise model: a fold that explains no noise beyond it."""
+
+    ctx: Context
+
+    def variance(self, x: np.ndarray) -> np.ndarray:
+        return floor_variance(self.ctx, x)
+
+    def expected_abs(self, x: np.ndarray) -> np.ndarray:
+        return np.sqrt(2.0 / np.pi * self.variance(x))
+
+
 def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) -> dict:
     """Held-out L1 / PSNR of a prediction (None: the mean image is unchanged). ``noise``: a
-    :class:`NoiseModel` that explains part of the residual as noise beyond the floor, on top
-    of the prediction's residual: its expected |noise| less the floor's comes off the L1, its
-    variance less the floor's off the squared error (the PSNR scales by that ratio)."""
+    :class:`NoiseModel` (or :class:`FoldNoise`) that explains part of the residual as noise
+    beyond the floor, on top of the prediction's residual: its expected |noise| less the
+    floor's comes off the L1, its variance less the floor's off the squared error (the PSNR
+    scales by that ratio)."""
     em = ctx.split.eval_mask()
     photo, base = ctx.buf.photo, ctx.base
     mean = base if pred is None else pred
@@ -124,10 +166,11 @@ def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) ->
     psnr1 = _psnr_srgb(photo, mean, em)
     if noise is not None:
         x = np.maximum(mean[em], 0.0)
+        args = (x, np.broadcast_to(np.nonzero(em)[0][:, None], x.shape)) if isinstance(noise, FoldNoise) else (x,)
         floor_var = floor_variance(ctx, x)
-        l1_1 -= max(float(noise.expected_abs(x).mean() - np.sqrt(2 / np.pi * floor_var).mean()), 0.0)
+        l1_1 -= max(float(noise.expected_abs(*args).mean() - np.sqrt(2 / np.pi * floor_var).mean()), 0.0)
         mse = float(((photo - mean)[em] ** 2).mean())
-        explained_var = max(float(noise.variance(x).mean() - floor_var.mean()), 0.0)
+        explained_var = max(float(noise.variance(*args).mean() - floor_var.mean()), 0.0)
         psnr1 += float(10 * np.log10(max(mse, 1e-12) / max(mse - explained_var, 1e-12)))
     has_region = gap_region is not None and gap_region.any()
     return {"l1_before": l1_0, "l1_after": l1_1, "heldout_psnr_before": _psnr_srgb(photo, base, em),
@@ -222,6 +265,7 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     out.mkdir(parents=True, exist_ok=True)
     fitted = load_fitted_run(run, dataset)
     buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects)
+    buf = dataclasses.replace(buf, independent=not fitted.own_capture)
     t_render = time.perf_counter() - t0
     need_pt = any(LIBRARY[e].needs == "pathtraced" for e in cfg.effects)
     t_pt = 0.0
@@ -294,7 +338,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         "config": asdict(cfg),
         "gap": {"psnr": _psnr_srgb(buf.photo, ctx.base, dom), "l1": float(err[dom].mean()), "per_view_l1": per_view,
                 "heldout_l1": float(err[em].mean()) if em.any() else None, "floor_l1": floor_abs,
-                "view_ids": buf.view_ids, "heldout_views": [buf.view_ids[v] for v in split.held]},
+                "view_ids": buf.view_ids, "heldout_views": [buf.view_ids[v] for v in split.held],
+                "scoring": ("two-fold cross-fitting over every view (the run was fitted to other photos)"
+                            if split.cross_fitted else "the run's held-out views")},
         "where": {"regions": where_rows, "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
                   "map_source": where_source, "residual_maps": "residual/"},
         "noise": noise_summary(ctx),
@@ -334,10 +380,12 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
     from tqdm import tqdm
 
     buf, em = ctx.buf, ctx.split.eval_mask()
+    folds = ctx.split.folds()
+    fold_ctxs = [fold_context(ctx, f) for f in folds] if ctx.split.cross_fitted else [ctx]
     # the reference every extension is measured against: the brief light/material refit
     # alone (a per-channel scale of the object layer, which each extension also fits)
-    scale_obj, scale_gain = refit_gain(ctx, ctx.obj)
-    scale_pred = ctx.image(scale_obj)
+    _, scale_gain = refit_gain(ctx, ctx.obj)
+    scale_pred = scored_prediction(ctx, [ctx.image(refit_gain(f, ctx.obj)[0]) for f in fold_ctxs], folds)
     scale_err = abs_residual(buf.photo, scale_pred)
     scale_sc = score(ctx, scale_pred, None, gap_region)
     denom = scale_sc["l1_before"] - floor_abs
@@ -355,16 +403,27 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
             continue
         t1 = time.perf_counter()
         sig = eff.signature(ctx)
-        ext = eff.extend(ctx)
-        sc = score(ctx, ext.prediction, ext.noise, gap_region)
+        ext = eff.extend(ctx)  # fitted on the training pixels: the reported parameters and map
+        scored = ext
+        if len(fold_ctxs) > 1:  # cross-fitted: each view scored by the fold not fitted on it
+            for f in fold_ctxs:
+                f.cache.update({k: v for k, v in ctx.cache.items() if k in SPLIT_FREE_CACHE})
+            fx = [eff.extend(f) for f in fold_ctxs]
+            pred = None if ext.prediction is None else scored_prediction(ctx, [e.prediction for e in fx], folds)
+            noise = None
+            if any(e.noise is not None for e in fx):
+                noise = FoldNoise([e.noise if e.noise is not None else FloorNoise(ctx) for e in fx],
+                                  _fold_of_view(ctx, folds))
+            scored = Extension(pred, {}, noise=noise)
+        sc = score(ctx, scored.prediction, scored.noise, gap_region)
         denom = sc["l1_before"] - floor_abs
         gap_closed = float(sc["shrink"] / denom) if denom > 1e-9 else 0.0
         rg = None
         if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
             rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
-        if ext.prediction is not None and em.any():
+        if scored.prediction is not None and em.any():
             beyond = {"beyond_scale_shrink": scale_sc["l1_after"] - sc["l1_after"],
-                      "beyond_scale_se": _paired_se(scale_err - abs_residual(buf.photo, ext.prediction), em),
+                      "beyond_scale_se": _paired_se(scale_err - abs_residual(buf.photo, scored.prediction), em),
                       "beyond_scale_gap_closed": gap_closed - scale_ref["gap_closed"]}
         else:  # noise: explains variance, not the mean, and has no scale to compare with
             beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
@@ -374,6 +433,24 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
         extensions[name] = ext
     rows.sort(key=lambda r: -r["shrink"])
     return rows, extensions, scale_ref
+
+
+def _fold_of_view(ctx: Context, folds) -> np.ndarray:
+    out = np.full(ctx.buf.n_views, -1)
+    for k, f in enumerate(folds):
+        out[list(f.held)] = k
+    return out
+
+
+def scored_prediction(ctx: Context, preds: list[np.ndarray], folds) -> np.ndarray:
+    """``[V, H, W, 3]`` the image each view is scored on: from the prediction of the fold
+    that holds it out (one fold: that prediction); views no fold holds out keep the base."""
+    if len(preds) == 1:
+        return preds[0]
+    out = ctx.base.copy()
+    for pred, f in zip(preds, folds):
+        out[list(f.held)] = pred[list(f.held)]
+    return out
 
 
 def _jsonable(o):

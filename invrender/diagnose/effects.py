@@ -83,6 +83,19 @@ class Context:
         return self.buf.photo - (1.0 - self.cov) * self.buf.background
 
 
+SPLIT_FREE_CACHE = ("obj", "base", "residual", "interior", "blur_stack", "view_directions")
+"""Keys of ``Context.cache`` that do not depend on the split (everything else is fitted on
+its training pixels and must not be shared between the folds of a cross-fitted split)."""
+
+
+def fold_context(ctx: Context, split: Split) -> Context:
+    """*ctx* with another split (a fold of :meth:`Split.folds`): the split-free cache shared,
+    the rest of it its own."""
+    import dataclasses
+
+    return dataclasses.replace(ctx, split=split, cache={k: v for k, v in ctx.cache.items() if k in SPLIT_FREE_CACHE})
+
+
 @dataclass
 class Signature:
     score: float

@@ -134,7 +134,8 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
                      f"<span class='bar' style='width:{200 * r['residual_share']:.0f}px'></span><br>"
                      f"<span class='bar2' style='width:{200 * r['area_share']:.0f}px'></span></td></tr>")
     parts.append("</table><h2>Which, and how far</h2><p>Sorted by held-out shrink of the L1 residual. "
-                 "Gap closed = (L_base - L_with) / (L_base - L_floor).</p><table><tr><th>effect</th><th>signature</th>"
+                 "Gap closed = (L_base - L_with) / (L_base - L_floor). Scored on "
+                 + html.escape(str(gap.get("scoring", "the run's held-out views"))) + ".</p><table><tr><th>effect</th><th>signature</th>"
                  "<th>supported</th><th>L1 before</th><th>L1 after</th><th>PSNR before</th><th>PSNR after</th>"
                  "<th>gap closed</th><th>beyond the scale refit</th><th>in gap region</th></tr>")
     for r in report["effects"]:
@@ -152,7 +153,9 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
     err = np.abs(buf.photo - ctx.base).mean(-1)
     scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
     worst = list(np.argsort([-float(err[v][ctx.split.domain[v]].mean()) for v in range(buf.n_views)])[:2])
-    for v in list(dict.fromkeys(list(ctx.split.held) + worst)):
+    held = list(ctx.split.held)
+    shown = held[::max(1, len(held) // 4)][:4]  # cross-fitted: every view is held out; show 4 of them
+    for v in list(dict.fromkeys(shown + worst)):
         tag = "held out" if v in ctx.split.held else "worst"
         parts.append(f"<div><b>view {buf.view_ids[v]}</b> ({tag})<br>")
         parts.append(_img(linear_to_srgb(np.clip(buf.photo[v], 0, 1)), "photo"))

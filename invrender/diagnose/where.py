@@ -27,7 +27,14 @@ class Split:
     pose) of a held-out view are fitted on the view's *fit* checkerboard blocks and scored
     on its *eval* blocks, as NeRF-W scores appearance codes on the half of an image they
     were not optimised on. Every extension is scored on the same pixels: the eval blocks of
-    the held-out views."""
+    the held-out views.
+
+    On photos the run was not fitted to (``ModelBuffers.independent``) every view is held
+    out of the run's fit, and the split holds them all: each extension is then fitted once on
+    all views (its reported parameters and map) and scored by two-fold cross-fitting
+    (:meth:`folds`): fitted on half of the views, scored on the eval blocks of the other
+    half, and the other way round. That scores it on eight times the pixels of the run's 4
+    held-out views out of 32, seen from all sides."""
 
     domain: np.ndarray
     """``[V, H, W]`` bool: the object and a margin around it (the only pixels the model predicts)."""
@@ -35,6 +42,17 @@ class Split:
     """``[H, W]`` bool: the checkerboard half used to fit per-view parameters of held-out views."""
     train: list[int]
     held: list[int]
+    cross_fitted: bool = False
+    """Every view is both fitted and scored, by the two-fold cross-fitting of :meth:`folds`."""
+
+    def folds(self) -> list["Split"]:
+        """The splits that score an extension: itself, or with :attr:`cross_fitted` two
+        folds, each fitting on every other view (interleaved by position) and scoring the rest."""
+        if not self.cross_fitted:
+            return [self]
+        views = sorted(set(self.train) | set(self.held))
+        halves = [views[0::2], views[1::2]]
+        return [Split(self.domain, self.fit_block, train=halves[1 - k], held=halves[k]) for k in range(2)]
 
     def fit_pixels(self, v: int) -> np.ndarray:
         return self.domain[v] & (self.fit_block if v in self.held else True)
@@ -70,6 +88,9 @@ def make_split(buf: ModelBuffers, margin_px: int = 3) -> Split:
     h, w = domain.shape[1:]
     yy, xx = np.mgrid[0:h, 0:w]
     fit_block = ((yy // BLOCK_PX + xx // BLOCK_PX) % 2) == 0
+    if buf.independent and buf.n_views >= 4:
+        views = list(range(buf.n_views))
+        return Split(domain, fit_block, views, views, cross_fitted=True)
     held = list(buf.held) if buf.held else [buf.train[-1]]
     train = [v for v in buf.train if v not in held]
     return Split(domain, fit_block, train, held)
