@@ -25,8 +25,8 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import InvRenderError
-from .effects import (EFFECT_NAMES, LIBRARY, SPLIT_FREE_CACHE, Context, Extension, floor_variance, fold_context,
-                      measured_noise, refit_gain)
+from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_variance, fold_context, measured_noise,
+                      refit_gain)
 from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
 
 
@@ -381,7 +381,7 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
 
     buf, em = ctx.buf, ctx.split.eval_mask()
     folds = ctx.split.folds()
-    fold_ctxs = [fold_context(ctx, f) for f in folds] if ctx.split.cross_fitted else [ctx]
+    fold_ctxs = [fold_context(ctx, f) for f in folds] if ctx.split.cross_fitted else [ctx]  # the scale refit's
     # the reference every extension is measured against: the brief light/material refit
     # alone (a per-channel scale of the object layer, which each extension also fits)
     _, scale_gain = refit_gain(ctx, ctx.obj)
@@ -405,10 +405,8 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
         sig = eff.signature(ctx)
         ext = eff.extend(ctx)  # fitted on the training pixels: the reported parameters and map
         scored = ext
-        if len(fold_ctxs) > 1:  # cross-fitted: each view scored by the fold not fitted on it
-            for f in fold_ctxs:
-                f.cache.update({k: v for k, v in ctx.cache.items() if k in SPLIT_FREE_CACHE})
-            fx = [eff.extend(f) for f in fold_ctxs]
+        if ctx.split.cross_fitted:  # each view scored by the fold not fitted on it
+            fx = [eff.extend(fold_context(ctx, f)) for f in folds]
             pred = None if ext.prediction is None else scored_prediction(ctx, [e.prediction for e in fx], folds)
             noise = None
             if any(e.noise is not None for e in fx):
