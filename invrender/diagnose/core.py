@@ -381,11 +381,14 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
 
     buf, em = ctx.buf, ctx.split.eval_mask()
     folds = ctx.split.folds()
-    fold_ctxs = [fold_context(ctx, f) for f in folds] if ctx.split.cross_fitted else [ctx]  # the scale refit's
     # the reference every extension is measured against: the brief light/material refit
-    # alone (a per-channel scale of the object layer, which each extension also fits)
-    _, scale_gain = refit_gain(ctx, ctx.obj)
-    scale_pred = scored_prediction(ctx, [ctx.image(refit_gain(f, ctx.obj)[0]) for f in fold_ctxs], folds)
+    # alone (a per-channel scale of the object layer, which each extension also fits);
+    # scored like the extensions, cross-fitted when the split is
+    scale_obj, scale_gain = refit_gain(ctx, ctx.obj)
+    scale_pred = ctx.image(scale_obj)
+    if ctx.split.cross_fitted:
+        scale_pred = scored_prediction(ctx, [ctx.image(refit_gain(fold_context(ctx, f), ctx.obj)[0]) for f in folds],
+                                       folds)
     scale_err = abs_residual(buf.photo, scale_pred)
     scale_sc = score(ctx, scale_pred, None, gap_region)
     denom = scale_sc["l1_before"] - floor_abs
