@@ -184,6 +184,7 @@ def eval_cmd(
     for key, label in [("chamfer_l1_radius", "Chamfer-L1 (bounding radius)"), ("chamfer_l1_world", "Chamfer-L1 (scene units)"),
                        ("psnr", "held-out PSNR (dB)"), ("psnr_masked", "held-out PSNR in mask (dB)"),
                        ("ssim", "held-out SSIM"), ("mask_iou", "held-out mask IoU"),
+                       ("outline_offset_px", "held-out outline offset (px)"),
                        ("normal_error_deg", "normal error (deg)")]:
         if key in r:
             print(f"{label:32s} {r[key]:.4f}")

@@ -83,10 +83,12 @@ def inject(buf, rng, effect: str):
         img = clean * vignetting_map(*clean.shape[1:3], 1.5)[None, ..., None]
     elif effect == "noise":
         img = clean + rng.normal(size=clean.shape) * np.sqrt(0.006 * clean)
-    elif effect == "pose_error":
+    elif effect == "pose_error":  # the camera is off: the photo and its mask move together
+        moved = np.stack([ndimage.shift(buf.coverage[v], (1.2, -0.9), order=1, mode="nearest") for v in range(v_)])
         img = np.stack([ndimage.shift(obj[v], (1.2, -0.9, 0), order=1, mode="nearest")
-                        + (1 - ndimage.shift(buf.coverage[v], (1.2, -0.9), order=1, mode="nearest"))[..., None]
-                        * buf.background[v] for v in range(v_)])
+                        + (1 - moved[v])[..., None] * buf.background[v] for v in range(v_)])
+        img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
+        return with_photo(buf, img, mask=moved >= 0.5)
     elif effect == "defocus":
         o = ndimage.gaussian_filter(obj, (0, 1.5, 1.5, 0))
         cv = ndimage.gaussian_filter(buf.coverage, (0, 1.5, 1.5))
@@ -102,14 +104,16 @@ def inject(buf, rng, effect: str):
     return with_photo(buf, img)
 
 
-def with_photo(buf, img):
-    """*buf* against photos *img*, with the background plate made from them (as the loaders do)."""
+def with_photo(buf, img, mask=None):
+    """*buf* against photos *img* (and their *mask*, default the model's), with the background
+    plate made from them (as the loaders do)."""
     import dataclasses
 
     from invrender.diagnose.buffers import background_plate
 
     img = np.maximum(img, 0).astype(np.float32)
-    return dataclasses.replace(buf, photo=img, background=background_plate(img, buf.mask | (buf.coverage > 0)))
+    mask = buf.mask if mask is None else mask
+    return dataclasses.replace(buf, photo=img, mask=mask, background=background_plate(img, mask | (buf.coverage > 0)))
 
 
 def _cfg():
@@ -162,6 +166,46 @@ def test_injected_effect_is_found(effect, tmp_path):
     assert row["heldout_psnr_after"] > row["heldout_psnr_before"]
     shrinks = [r["shrink"] for r in rep["effects"] if not r.get("skipped")]
     assert shrinks == sorted(shrinks, reverse=True)
+
+
+def test_pose_error_is_a_motion_the_outline_and_the_shading_agree_on():
+    """The pose signature is the motion that the warp of the model's outline onto the
+    photo's mask and the warp of the whole image agree on. A shading the model gets wrong in
+    a way a warp would align (here: shifted inside a fixed outline) moves no outline; an
+    outline off on its own (a mask drawn off the object, a fit's outline error) moves no
+    shading; neither is a pose error, while the same shift of the photo and its mask (a
+    camera off) is. A fit grown all round (its outline outside the mask's) is an offset of
+    the outline, not a motion."""
+    from scipy import ndimage
+
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    def ctx_of(b):
+        return Context(b, make_split(b), 0.005, 0.0)
+
+    pose = LIBRARY["pose_error"]
+    buf, rng = fake_buffers(offsets=RIG_OFFSETS)
+    shade = np.stack([ndimage.shift(buf.radiance[v], (1.2, -0.9, 0), order=1, mode="nearest") for v in range(buf.n_views)])
+    img = buf.composite(np.where(buf.hit[..., None], shade, buf.radiance))
+    shaded = with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(img))
+    sig = pose.signature(ctx_of(shaded))
+    assert sig.stats["image_warp_median_shift_px"] > pose.SHIFT_PX  # a whole-image warp follows the shading
+    assert sig.score < 0.1 and not sig.supported
+    off_mask = np.stack([ndimage.shift(buf.coverage[v], (1.2, -0.9), order=1) for v in range(buf.n_views)]) >= 0.5
+    img = buf.composite()
+    outline = pose.signature(ctx_of(with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(img), mask=off_mask)))
+    assert outline.stats["outline_median_shift_px"] > pose.SHIFT_PX  # the outline's warp follows the mask
+    assert outline.score < 0.1 and not outline.supported
+    moved = pose.signature(ctx_of(inject(buf, rng, "pose_error")))
+    assert moved.supported and moved.score == pytest.approx(np.hypot(1.2, 0.9), rel=0.15)
+    # the model's outline 1 px outside the photo's in every view, the disc off the image
+    # centre by up to 8 px: an offset of the outline, not a pose error (an affine warp about
+    # the image centre alone would take it for a scale and a shift)
+    thin = np.stack([ndimage.binary_erosion(m) for m in buf.mask])
+    fat = pose.signature(ctx_of(with_photo(buf, buf.composite(), mask=thin)))
+    assert fat.stats["outline_offset_px"] == pytest.approx(1.0, abs=0.2)
+    assert fat.score < 0.1 and not fat.supported
 
 
 def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):

@@ -87,7 +87,7 @@ def test_cli_fit_and_eval(blob_capture, tmp_path, capsys):
     assert main(["eval", str(run), str(blob_capture), "--spp", "1", "--json"]) == 0
     out = capsys.readouterr().out
     res = json.loads(out[out.index("{"):])
-    assert {"chamfer_l1_radius", "psnr", "ssim", "mask_iou", "normal_error_deg"} <= set(res)
+    assert {"chamfer_l1_radius", "psnr", "ssim", "mask_iou", "outline_offset_px", "normal_error_deg"} <= set(res)
     # refusing to overwrite a run, and a clear error for --resume without a run
     assert main(["fit", str(blob_capture), "--out", str(run), "--preset", "tiny", "--quiet"]) == 2
     assert main(["fit", "--out", str(tmp_path / "nothing"), "--resume"]) == 2

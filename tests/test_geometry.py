@@ -250,3 +250,22 @@ def test_udiv_is_exact():
         q = np.array(udiv(ns.UInt32(k), n))
         np.testing.assert_array_equal(q, k // n, err_msg=f"n={n}")
     assert dr.width(udiv(dr.arange(ns.UInt32, 10), 3)) == 10
+
+
+@pytest.mark.parametrize("grown_px", [-0.6, 0.0, 0.25, 1.0])
+def test_outline_offset_reads_how_far_a_render_lies_outside_the_mask(grown_px):
+    """A disc rendered with exact coverage (16 x 16 samples a pixel), grown by *grown_px*
+    against the mask of the disc itself (coverage >= 0.5), reads that growth in pixels."""
+    from invrender.metrics import outline_offset_px
+
+    n, s = 96, 16
+    f = (np.arange(n * s) + 0.5) / s
+    yy, xx = np.meshgrid(f, f, indexing="ij")
+    centre, radius = (47.3, 49.1), 21.7
+
+    def coverage(r):
+        inside = (xx - centre[0]) ** 2 + (yy - centre[1]) ** 2 <= r * r
+        return inside.reshape(n, s, n, s).mean(axis=(1, 3))
+
+    mask = coverage(radius) >= 0.5
+    assert outline_offset_px(coverage(radius + grown_px), mask) == pytest.approx(grown_px, abs=0.05)

@@ -739,38 +739,49 @@ def floor_variance(ctx: Context, x: np.ndarray) -> np.ndarray:
 class PoseError(Effect):
     name = "pose_error"
     SHIFT_PX = 0.35
-    """Median per-view image motion above 0.35 px."""
+    """Median per-view motion above 0.35 px that the outline and the whole image agree on
+    (:meth:`agreed_motion`)."""
+
+    @staticmethod
+    def _grid(ctx):
+        n_v, h, w = ctx.buf.coverage.shape
+        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+        return yy, xx, (h - 1) / 2, (w - 1) / 2, max(h, w) / 2
+
+    @classmethod
+    def _coords(cls, ctx, p):
+        """``([2, H, W] sample coordinates, [H, W] displacement px)`` of the affine warp *p*
+        (``tx, ty`` px, then the 2 x 2 matrix less the identity, in px at the half-size
+        radius) about the image centre."""
+        yy, xx, cy, cx, sc = cls._grid(ctx)
+        a = np.asarray(p[2:]).reshape(2, 2) / sc + np.eye(2)
+        X, Y = xx - cx, yy - cy
+        sx = a[0, 0] * X + a[0, 1] * Y + cx + p[0]
+        sy = a[1, 0] * X + a[1, 1] * Y + cy + p[1]
+        return np.stack([sy, sx]), np.hypot(sx - xx, sy - yy)
 
     def _fit(self, ctx):
         """Per view, an affine warp (about the image centre) of the object layer and its
         coverage, least squares on the view's fit pixels: for small camera rotations the
         image moves by a near-affine map (a homography), so this is camera refinement with
-        the geometry held fixed."""
+        the geometry held fixed. The extension."""
         from scipy import ndimage
         from scipy.optimize import least_squares
 
         if "pose" in ctx.cache:
             return ctx.cache["pose"]
         buf = ctx.buf
-        n_v, h, w = buf.coverage.shape
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-        cy, cx = (h - 1) / 2, (w - 1) / 2
-        sc = max(h, w) / 2
         obj_w = np.empty_like(ctx.obj)
         cov_w = np.empty_like(buf.coverage)
         params, shifts = [], []
 
         def warp(v, p):
-            a = p[2:].reshape(2, 2) / sc + np.eye(2)
-            X, Y = xx - cx, yy - cy
-            sx = a[0, 0] * X + a[0, 1] * Y + cx + p[0]
-            sy = a[1, 0] * X + a[1, 1] * Y + cy + p[1]
-            coords = np.stack([sy, sx])
+            coords, disp = self._coords(ctx, p)
             o = np.stack([ndimage.map_coordinates(ctx.obj[v, ..., c], coords, order=1, mode="nearest") for c in range(3)], -1)
             c = ndimage.map_coordinates(buf.coverage[v], coords, order=1, mode="nearest")
-            return o, c, np.hypot(sx - xx, sy - yy)
+            return o, c, disp
 
-        for v in range(n_v):
+        for v in range(buf.n_views):
             m = ctx.split.fit_pixels(v)
 
             def resid(p):
@@ -786,10 +797,144 @@ class PoseError(Effect):
         ctx.cache["pose"] = (obj_w, cov_w, params, np.array(shifts))
         return ctx.cache["pose"]
 
+    BAND_PX = 3
+    """Half-width of the band about the silhouettes the silhouette warp is fitted on."""
+    RIDGE = 0.01
+    """Weight of the pull of the silhouette warp to the identity, x sqrt(band pixels), per px
+    of a warp parameter (the disc of the tests: a 1.5 px shift reads 1.45-1.58 px)."""
+
+    def _outline_fit(self, ctx, v: int, band: np.ndarray, iters: int = 12) -> tuple[np.ndarray, float]:
+        """(warp parameters [6], outline offset px) of view *v* (:meth:`silhouette_motion`).
+
+        The offset first: the model's covered area less the mask's, over the mask's
+        perimeter (:func:`invrender.metrics.outline_offset_px`); a motion (a shift, a
+        rotation) keeps the area, a surface fitted too fat or too thin does not. The model's
+        coverage is moved by it along the outline's normals, and then the warp is fitted by
+        Gauss-Newton on the *band* pixels: both outlines blurred alike (a smooth objective;
+        the alignment is unchanged), with a weak pull to the identity so the directions an
+        outline does not fix (a disc's rotation) stay at zero."""
+        from scipy import ndimage
+
+        from ..metrics import outline_offset_px
+
+        buf = ctx.buf
+        offset = outline_offset_px(buf.coverage[v], buf.mask[v])
+        # the outline's outward normal at each pixel, from a wide blur of the coverage;
+        # sampling further out along it shrinks the outline by the offset
+        gy, gx = np.gradient(ndimage.gaussian_filter(buf.coverage[v].astype(np.float64), 2.0))
+        norm = np.hypot(gx, gy)
+        nx, ny = (np.where(norm > 1e-4, -g / np.maximum(norm, 1e-12), 0.0) for g in (gx, gy))
+        yy, xx, cy, cx, sc = self._grid(ctx)
+        moved = ndimage.map_coordinates(buf.coverage[v].astype(np.float64),
+                                        np.stack([yy + offset * ny, xx + offset * nx]), order=1, mode="nearest")
+        cov = ndimage.gaussian_filter(moved, 1.0)
+        cgy, cgx = np.gradient(cov)
+        target = ndimage.gaussian_filter(buf.mask[v].astype(np.float64), 1.0)[band]
+        X, Y = (xx - cx)[band] / sc, (yy - cy)[band] / sc
+        zero, one = np.zeros_like(X), np.ones_like(X)
+        # d(sample x, sample y) / d(tx, ty, a00, a01, a10, a11)
+        dx = np.stack([one, zero, X, Y, zero, zero], 1)
+        dy = np.stack([zero, one, zero, zero, X, Y], 1)
+        reg = self.RIDGE ** 2 * band.sum()
+        p = np.zeros(6)
+        for _ in range(iters):
+            coords = self._coords(ctx, p)[0][:, band]
+            r = ndimage.map_coordinates(cov, coords, order=1, mode="nearest") - target
+            J = (ndimage.map_coordinates(cgx, coords, order=1, mode="nearest")[:, None] * dx
+                 + ndimage.map_coordinates(cgy, coords, order=1, mode="nearest")[:, None] * dy)
+            step = np.linalg.solve(J.T @ J + reg * np.eye(6), -(J.T @ r + reg * p))
+            p = p + np.clip(step, -2.0, 2.0)  # trust region: 2 px a step
+            if np.abs(step).max() < 1e-4:
+                break
+        return p, offset
+
+    def silhouette_motion(self, ctx) -> dict:
+        """Per view, the offset of the model's outline from the photo's mask, and the affine
+        warp (as :meth:`_fit`'s) that then carries the model's coverage onto the mask, least
+        squares on a band of :attr:`BAND_PX` px about both outlines (the view's fit pixels;
+        :meth:`_outline_fit`). Returns the warps ``params [V, 6]``, the offsets
+        ``offset_px [V]`` (positive: the model's outline lies outside the mask's), and the
+        median motion of the object's pixels under the warp, per view (``shift_px``, the
+        signature's).
+
+        The signature reads the outline, not the shading: a warp of the whole image also
+        aligns a shading the model gets wrong (on clean captures of ``knot`` it moves the
+        object by 0.26 px), while a camera that is off moves the outline with everything
+        else. The offset is taken out first: a fit whose surface lies outside (or inside) the
+        true one grows (shrinks) its outline all round, which shifts and rotations do not;
+        an affine warp would take it up as a scale and, on an object off the image centre,
+        a shift (docs/benchmarks.md, round of 2026-12-17, fourth session)."""
+        from scipy import ndimage
+
+        if "pose_silhouette" in ctx.cache:
+            return ctx.cache["pose_silhouette"]
+        buf = ctx.buf
+        params, offsets, valid = [], [], []
+        for v in range(buf.n_views):
+            inside = buf.mask[v] & (buf.coverage[v] >= 1.0)
+            outside = ~buf.mask[v] & (buf.coverage[v] <= 0.0)
+            band = (~ndimage.binary_erosion(inside, iterations=self.BAND_PX, border_value=1)
+                    & ~ndimage.binary_erosion(outside, iterations=self.BAND_PX, border_value=1)
+                    & ctx.split.fit_pixels(v))
+            ok = band.sum() >= 24 and (buf.coverage[v] > 0).any()
+            p, offset = self._outline_fit(ctx, v, band) if ok else (np.zeros(6), 0.0)
+            params.append(p)
+            offsets.append(offset)
+            valid.append(ok)
+        params, valid = np.array(params), np.array(valid)
+
+        def median_motion(p, v):
+            disp = self._coords(ctx, p)[1][buf.coverage[v] > 0]
+            return float(np.median(disp)) if len(disp) else 0.0
+
+        out = {"params": params, "offset_px": np.array(offsets), "valid": valid,
+               "shift_px": np.array([median_motion(p, v) if valid[v] else 0.0 for v, p in enumerate(params)])}
+        ctx.cache["pose_silhouette"] = out
+        return out
+
+    @classmethod
+    def _displacement(cls, ctx, p) -> np.ndarray:
+        """``[2, H, W]`` (x, y) pixel displacement of the warp *p*."""
+        yy, xx = cls._grid(ctx)[:2]
+        coords = cls._coords(ctx, p)[0]
+        return np.stack([coords[1] - xx, coords[0] - yy])
+
+    def agreed_motion(self, ctx) -> np.ndarray:
+        """``[V]`` per view, the median over the object's pixels of the motion the outline's
+        warp and the whole image's warp agree on: d_outline . d_image / max(|d_outline|,
+        |d_image|), the smaller motion times the cosine between them (0 when they
+        disagree). A camera that is off moves the outline and the shading inside it
+        alike; a fit's own error moves them apart. Each alone lets that error through: the
+        whole image's warp aligns the shading the model gets wrong (clean ``knot``: 0.26
+        px), the outline's the outline's own error (clean ``bowl``: 0.37 px), against 1.27 px
+        for ``pose_error`` 0.5x (docs/benchmarks.md, round of 2026-12-17, fourth session)."""
+        sil = self.silhouette_motion(ctx)
+        img_params = self._fit(ctx)[2]
+        out = np.zeros(ctx.buf.n_views)
+        for v in range(ctx.buf.n_views):
+            covered = ctx.buf.coverage[v] > 0
+            if not sil["valid"][v] or not covered.any():
+                continue
+            a = self._displacement(ctx, sil["params"][v])[:, covered]
+            b = self._displacement(ctx, img_params[v])[:, covered]
+            big = np.maximum(np.maximum(np.hypot(*a), np.hypot(*b)), 1e-9)
+            out[v] = float(np.median(np.maximum((a * b).sum(0), 0.0) / big))
+        return out
+
     def signature(self, ctx):
-        _, _, _, shifts = self._fit(ctx)
-        s = float(np.median(shifts))
-        return Signature(s, s > self.SHIFT_PX, {"median_shift_px": s, "per_view_shift_px": shifts.round(3).tolist()})
+        sil = self.silhouette_motion(ctx)
+        ok = sil["valid"]
+        agreed = self.agreed_motion(ctx)
+        s = float(np.median(agreed[ok])) if ok.any() else 0.0
+        _, _, _, shading = self._fit(ctx)
+        return Signature(s, s > self.SHIFT_PX, {
+            "median_shift_px": s, "per_view_shift_px": agreed.round(3).tolist(),
+            "outline_median_shift_px": float(np.median(sil["shift_px"][ok])) if ok.any() else 0.0,
+            "outline_per_view_shift_px": sil["shift_px"].round(3).tolist(),
+            "outline_offset_px": float(np.median(sil["offset_px"][ok])) if ok.any() else 0.0,
+            "per_view_outline_offset_px": sil["offset_px"].round(3).tolist(),
+            "image_warp_median_shift_px": float(np.median(shading)),
+            "image_warp_per_view_shift_px": shading.round(3).tolist()})
 
     def extend(self, ctx):
         obj_w, cov_w, params, shifts = self._fit(ctx)

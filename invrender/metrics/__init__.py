@@ -55,6 +55,22 @@ def iou(a: np.ndarray, b: np.ndarray) -> float:
     return float(np.logical_and(a, b).sum() / union) if union else 1.0
 
 
+def outline_offset_px(coverage: np.ndarray, mask: np.ndarray) -> float:
+    """Signed mean distance in pixels by which a rendered outline lies outside a mask's:
+    (rendered area - mask area) / mask perimeter, positive when the render is larger.
+    *coverage*: ``[H, W]`` the render's pixel coverage in [0, 1] (or a boolean hit mask);
+    *mask*: ``[H, W]`` bool. The perimeter is scikit-image's Crofton estimate over 4
+    directions (within 1 % for discs, 6 % short on an axis-aligned square), so a disc grown by
+    d pixels reads d. IoU alone does not say which way a fit is off; this does."""
+    from skimage.measure import perimeter_crofton
+
+    m = np.asarray(mask, bool)
+    length = float(perimeter_crofton(m, 4)) if m.any() else 0.0
+    if length <= 0:
+        return 0.0
+    return float((np.asarray(coverage, np.float64).sum() - m.sum()) / length)
+
+
 def channel_scale(pred: np.ndarray, target: np.ndarray) -> np.ndarray:
     """Per-channel least-squares scale ``s`` minimising ``|s * pred - target|^2`` over the
     rows of ``[N, C]`` arrays (Stanford-ORB's alignment for albedo, which inverse rendering

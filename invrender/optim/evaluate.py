@@ -3,7 +3,8 @@
 * Chamfer-L1 between the run's ``mesh.ply`` and the dataset's ``gt/mesh.ply``, in scene
   units and in units of the bounding-sphere radius (``scale_mat``);
 * on the held-out views (never used in fitting): PSNR (whole image, and inside the mask),
-  SSIM, mask IoU and the mean angle between rendered and ground-truth normals.
+  SSIM, mask IoU, the outline offset (px by which the render's outline lies outside the
+  mask's, signed) and the mean angle between rendered and ground-truth normals.
 Results go to ``RUN/eval.json``."""
 
 from __future__ import annotations
@@ -47,7 +48,7 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
     from ..data import load_dataset
     from ..data.image_io import linear_to_srgb, read_exr
     from ..data.resample import resample_viewset
-    from ..metrics import chamfer_l1, iou, normal_angle_deg, psnr, sample_surface, ssim
+    from ..metrics import chamfer_l1, iou, normal_angle_deg, outline_offset_px, psnr, sample_surface, ssim
 
     if spp not in (1, 4, 9, 16):
         raise InvRenderError(f"--spp {spp}: use 1 (pixel centres), 4, 9 or 16 (a stratified grid in each pixel)")
@@ -83,7 +84,8 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
         pred = np.clip(r["rgb_srgb"], 0, 1)
         m = vs.masks[pos]
         rec = {"view": vs.view_ids[pos], "psnr": psnr(pred, photo), "psnr_masked": psnr(pred, photo, m),
-               "ssim": ssim(pred, photo), "mask_iou": iou(r["hit"] >= 0.5, m)}
+               "ssim": ssim(pred, photo), "mask_iou": iou(r["hit"] >= 0.5, m),
+               "outline_offset_px": outline_offset_px(r["hit"], m)}
         if vs.gt_dir is not None and (vs.gt_dir / "normal").is_dir() and not cfg.data.downscale > 1 and not cfg.data.res:
             gt_n = read_exr(vs.gt_dir / "normal" / f"{vs.view_ids[pos]:04d}.exr")
             both = m & (r["hit"] >= 0.999)
@@ -91,7 +93,7 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
                 rec["normal_error_deg"] = float(normal_angle_deg(r["normal"][both], gt_n[both]).mean())
         per_view.append(rec)
     if per_view:
-        for key in ("psnr", "psnr_masked", "ssim", "mask_iou", "normal_error_deg"):
+        for key in ("psnr", "psnr_masked", "ssim", "mask_iou", "outline_offset_px", "normal_error_deg"):
             vals = [p[key] for p in per_view if key in p]
             if vals:
                 result[key] = float(np.mean(vals))
