@@ -857,10 +857,10 @@ class PoseError(Effect):
         median motion of the object's pixels under the warp, per view (``shift_px``, the
         signature's).
 
-        The signature reads the outline, not the shading: a warp of the whole image also
-        aligns a shading the model gets wrong (on clean captures of ``knot`` it moves the
-        object by 0.26 px), while a camera that is off moves the outline with everything
-        else. The offset is taken out first: a fit whose surface lies outside (or inside) the
+        This is one of the two warps the signature compares (:meth:`agreed_motion`); the
+        other, the whole image's, also aligns a shading the model gets wrong, while a
+        camera that is off moves the outline with everything else. The offset is taken
+        out first: a fit whose surface lies outside (or inside) the
         true one grows (shrinks) its outline all round, which shifts and rotations do not;
         an affine warp would take it up as a scale and, on an object off the image centre,
         a shift (docs/benchmarks.md, round of 2026-12-17, fourth session)."""
@@ -906,8 +906,9 @@ class PoseError(Effect):
         disagree). A camera that is off moves the outline and the shading inside it
         alike; a fit's own error moves them apart. Each alone lets that error through: the
         whole image's warp aligns the shading the model gets wrong (clean ``knot``: 0.26
-        px), the outline's the outline's own error (clean ``bowl``: 0.37 px), against 1.27 px
-        for ``pose_error`` 0.5x (docs/benchmarks.md, round of 2026-12-17, fourth session)."""
+        px), the outline's the outline's own error (clean ``bowl``: 0.37 px); they agree on
+        0.07 and 0.16 px there, and on 1.21 px for ``pose_error`` 0.5x (docs/benchmarks.md,
+        round of 2026-12-17, fourth session)."""
         sil = self.silhouette_motion(ctx)
         img_params = self._fit(ctx)[2]
         out = np.zeros(ctx.buf.n_views)
