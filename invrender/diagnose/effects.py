@@ -764,7 +764,7 @@ class PoseError(Effect):
         """Per view, an affine warp (about the image centre) of the object layer and its
         coverage, least squares on the view's fit pixels: for small camera rotations the
         image moves by a near-affine map (a homography), so this is camera refinement with
-        the geometry held fixed. The extension."""
+        the geometry held fixed: the extension's warp."""
         from scipy import ndimage
         from scipy.optimize import least_squares
 
@@ -907,7 +907,7 @@ class PoseError(Effect):
         alike; a fit's own error moves them apart. Each alone lets that error through: the
         whole image's warp aligns the shading the model gets wrong (clean ``knot``: 0.26
         px), the outline's the outline's own error (clean ``bowl``: 0.37 px); they agree on
-        0.07 and 0.16 px there, and on 1.21 px for ``pose_error`` 0.5x (docs/benchmarks.md,
+        0.07 and 0.20 px there, and on 1.21 px for ``pose_error`` 0.5x (docs/benchmarks.md,
         round of 2026-12-17, fourth session)."""
         sil = self.silhouette_motion(ctx)
         img_params = self._fit(ctx)[2]
