@@ -83,7 +83,7 @@ class Context:
         return self.buf.photo - (1.0 - self.cov) * self.buf.background
 
 
-SPLIT_FREE_CACHE = ("obj", "base", "residual", "interior", "blur_stack", "view_directions")
+SPLIT_FREE_CACHE = ("obj", "base", "residual", "interior", "blur_stack", "view_directions", "pose_grid")
 """Keys of ``Context.cache`` that do not depend on the split (everything else is fitted on
 its training pixels and must not be shared between the folds of a cross-fitted split)."""
 
@@ -744,9 +744,13 @@ class PoseError(Effect):
 
     @staticmethod
     def _grid(ctx):
-        n_v, h, w = ctx.buf.coverage.shape
-        yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
-        return yy, xx, (h - 1) / 2, (w - 1) / 2, max(h, w) / 2
+        """(yy, xx, centre row, centre column, half size) of the image grid, made once per
+        context: every warp evaluation of the least-squares fits reads it."""
+        if "pose_grid" not in ctx.cache:
+            n_v, h, w = ctx.buf.coverage.shape
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+            ctx.cache["pose_grid"] = (yy, xx, (h - 1) / 2, (w - 1) / 2, max(h, w) / 2)
+        return ctx.cache["pose_grid"]
 
     @classmethod
     def _coords(cls, ctx, p):
