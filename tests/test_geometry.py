@@ -269,3 +269,71 @@ def test_outline_offset_reads_how_far_a_render_lies_outside_the_mask(grown_px):
 
     mask = coverage(radius) >= 0.5
     assert outline_offset_px(coverage(radius + grown_px), mask) == pytest.approx(grown_px, abs=0.05)
+
+
+def test_deepest_point_of_rays_that_enter_the_surface():
+    """The mask loss's point on a ray that hits outside the mask (``mask_hit_point =
+    "deepest"``) is the ray's minimal SDF beyond the hit: the closest approach to a sphere's
+    centre, found to within the refined spacing, also on rays that enter so shallowly that
+    every coarse sample lies outside."""
+    import types
+
+    from invrender.optim.trainer import DEEPEST_REFINE_SAMPLES, _deepest_t
+
+    ns = _ns()
+    o, d = _rays(3000, spread=0.4)
+    sph = SphereSDF((0.0, 0.0, 0.0), 0.3)
+    cfg = TraceConfig(n_samples=16)  # coarse spacing up to 2 / 15 = 0.13
+    O, D = ns.Array3f(o.T.astype(np.float32)), ns.Array3f(d.T.astype(np.float32))
+    tr = sphere_trace(sph, O, D, cfg)
+    hit = np.array(tr.hit)
+    assert hit.sum() > 500
+    outside = ns.Bool(np.zeros(len(o), bool))  # every ray outside the mask
+    t = np.array(_deepest_t(sph, types.SimpleNamespace(hit=tr.hit, t=tr.t), outside, O, D, cfg))
+    t_star = -(o * d).sum(1)
+    f_star = np.linalg.norm(o + t_star[:, None] * d, axis=1) - 0.3
+    f_found = np.linalg.norm(o + t[:, None] * d, axis=1) - 0.3
+    assert np.all(f_found[hit] >= f_star[hit] - 1e-5)
+    # f along the ray is within h^2 / (2 R') of its minimum at distance h from it; h is the
+    # refined spacing 2 x coarse / refine samples
+    h = 2 * (2.0 / 15) / DEEPEST_REFINE_SAMPLES
+    assert np.all(f_found[hit] - f_star[hit] < h * h / (2 * 0.3) * 2 + 1e-5)
+    shallow = hit & (f_star > -0.002)  # chord < 0.07: often no coarse sample inside
+    assert shallow.sum() >= 3 and np.all(f_found[shallow] < 0)
+    # rays that miss keep their t
+    assert np.allclose(t[~hit], np.array(tr.t)[~hit])
+
+
+def test_mask_loss_pulls_rays_that_enter_the_surface_as_hard_as_rays_that_miss_it():
+    """With ``mask_hit_point = "deepest"`` a ray that enters a sphere by delta outside the mask
+    pulls the radius in as hard as a ray that misses it by delta inside the mask pulls it
+    out; at the hit point (IDR, ``"surface"``) the first pull is half the second."""
+    import types
+
+    import drjit as dr
+
+    from invrender.optim.trainer import geometry_losses
+
+    ns = _ns()
+    r0, delta, alpha = 0.3, 0.004, 1600.0
+    # two rays along -z at distance r0 -/+ delta from the axis: one enters, one misses
+    o = np.array([[r0 - delta, 0.0, 2.0], [r0 + delta, 0.0, 2.0]])
+    d = np.array([[0.0, 0.0, -1.0], [0.0, 0.0, -1.0]])
+    grads = {}
+    for mode in ("surface", "deepest"):
+        for which in (0, 1):
+            sph = SphereSDF((0.0, 0.0, 0.0), r0)
+            dr.enable_grad(sph.radius)
+            O, D = ns.Array3f(o[which:which + 1].T.astype(np.float32)), ns.Array3f(d[which:which + 1].T.astype(np.float32))
+            tr = sphere_trace(sph, O, D, TraceConfig(), with_min_sdf=True)
+            assert bool(np.array(tr.hit)[0]) == (which == 0)
+            res = types.SimpleNamespace(hit=tr.hit, t=tr.t, in_sphere=tr.in_sphere, x_hit=tr.x,
+                                        hit_index=dr.compress(tr.hit))
+            gt_mask = ns.Bool(np.array([which == 1]))  # the entering ray lies outside the mask
+            l_mask, _ = geometry_losses(sph, res, gt_mask, alpha, 1, 16, np.random.default_rng(0), O, D, mode)
+            dr.backward(l_mask)
+            grads[mode, which] = float(np.array(dr.grad(sph.radius)).ravel()[0])
+    for mode in ("surface", "deepest"):
+        assert grads[mode, 0] > 0 and grads[mode, 1] < 0  # descent shrinks, resp. grows, the sphere
+    assert grads["deepest", 0] == pytest.approx(-grads["deepest", 1], rel=0.02)
+    assert grads["surface", 0] == pytest.approx(-0.5 * grads["surface", 1], rel=0.02)

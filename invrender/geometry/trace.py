@@ -173,7 +173,7 @@ def sphere_trace(sdf, o, d, cfg: TraceConfig | None = None, with_min_sdf: bool =
         if with_min_sdf and cfg.min_sdf == "samples":
             miss_idx = dr.compress(~hit & in_sphere)
             if dr.width(miss_idx) > 0:
-                dr.scatter(best_t, _min_sdf_t(sdf, o, d, t_near, t_far, miss_idx, cfg), miss_idx)
+                dr.scatter(best_t, min_sdf_along(sdf, o, d, t_near, t_far, miss_idx, cfg), miss_idx)
         t_out = dr.select(hit, t_f, best_t)
         x = o + t_out * d
         dr.eval(hit, t_out, x)
@@ -258,20 +258,36 @@ def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceCo
     dr.eval(t_f, converged, missed)
 
 
-def _min_sdf_t(sdf, o, d, t_near, t_far, idx, cfg: TraceConfig):
-    """t of the minimal SDF sample on rays *idx* (uniform samples over [t_near, t_far])."""
+def min_sdf_along(sdf, o, d, t_near, t_far, idx, cfg: TraceConfig, refine_samples: int = 0):
+    """t of the minimal SDF sample on rays *idx* (uniform samples over [t_near, t_far], both
+    full-width Float arrays). ``refine_samples`` > 0: a second pass of that many uniform
+    samples within one coarse spacing either side of the coarse minimum (a shallow dip
+    between two coarse samples is found to a spacing / (refine_samples / 2))."""
     import drjit as dr
 
     ns = jit()
-    pts, t, m = _sample_points(o, d, idx, dr.gather(ns.Float, t_near, idx), dr.gather(ns.Float, t_far, idx),
-                               cfg.n_samples)
+    t0 = dr.gather(ns.Float, t_near, idx)
+    t1 = dr.gather(ns.Float, t_far, idx)
+    best_t = _min_sample_t(sdf, o, d, idx, t0, t1, cfg.n_samples)
+    if refine_samples > 0:
+        h = (t1 - t0) / max(1, cfg.n_samples - 1)
+        best_t = _min_sample_t(sdf, o, d, idx, dr.maximum(t0, best_t - h), dr.minimum(t1, best_t + h), refine_samples)
+    return best_t
+
+
+def _min_sample_t(sdf, o, d, idx, t0, t1, n_samples: int):
+    """t of the minimal SDF among *n_samples* uniform samples over [t0, t1] (per ray of *idx*)."""
+    import drjit as dr
+
+    ns = jit()
+    pts, t, m = _sample_points(o, d, idx, t0, t1, n_samples)
     f = sdf.distance(pts)
     dr.eval(f, t)
     lanes = dr.arange(ns.UInt32, m)
     m_op = opaque_scalar(ns.UInt32, m)
     best_f = dr.full(ns.Float, 1e10, m)
     best_t = dr.gather(ns.Float, t, lanes)
-    for s in range(cfg.n_samples):
+    for s in range(n_samples):
         fs = dr.gather(ns.Float, f, lanes + s * m_op)
         ts = dr.gather(ns.Float, t, lanes + s * m_op)
         better = fs < best_f

@@ -479,7 +479,8 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
         hit_pix = dr.gather(ns.UInt32, pix_d, res.hit_index)
         w_hit = dr.select(dr.gather(ns.Bool, colour_all, hit_pix), 1.0, 0.0)
         l_rgb = rgb_l1(res.rgb_hit, dr.gather(ns.Array3f, target_all, hit_pix), w_hit, jc.batch_rays)
-        l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, jc.batch_rays, fc.eikonal_points, rng, o, d)
+        l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, jc.batch_rays, fc.eikonal_points, rng, o, d,
+                                        fc.mask_hit_point, cfg.trace)
         loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
         dr.backward(loss)
         opt.step()

@@ -95,6 +95,13 @@ class FitConfig:
     """Initial alpha of sigmoid(-alpha f) in the mask loss."""
     mask_alpha_doublings: int = 5
     """alpha doubles this many times, at steps 0.8 k / (d + 1) of the run, k = 1..d (IDR: 5)."""
+    mask_hit_point: str = "deepest"
+    """Where the mask loss evaluates f on a ray that hits the surface outside the mask:
+    ``"deepest"`` (the minimal f along the ray beyond the hit, searched like a miss's closest
+    point, so a ray that enters the surface by d is pulled out as hard as one that misses it
+    by d is pulled in) or ``"surface"`` (IDR: the hit itself, where f = 0, so such a ray is
+    pulled out with half the force a miss inside the mask is pulled in with, however deep
+    it goes in; the fits end a quarter of a pixel too large, docs/benchmarks.md)."""
     eikonal_weight: float = 0.1
     """Weight of the eikonal loss."""
     eikonal_points: int = 2048
@@ -457,7 +464,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             l_rgb = rgb_l1(res.rgb_hit, t_hit, w_hit, n)
             alpha = fc.mask_alpha * 2.0 ** min(fc.mask_alpha_doublings,
                                                math.floor(frac / 0.8 * (fc.mask_alpha_doublings + 1)))
-            l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, n, fc.eikonal_points, rng, o, d)
+            l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, n, fc.eikonal_points, rng, o, d,
+                                            fc.mask_hit_point, cfg.trace)
             loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
             dr.backward(loss)
             warm = min(1.0, (it + 1) / max(1, fc.warmup))
@@ -533,7 +541,8 @@ def fix_camera_gauge(rig, opt) -> dict:
     return removed
 
 
-def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng, o, d):
+def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng, o, d,
+                    hit_point: str = "surface", trace_cfg: TraceConfig | None = None):
     """IDR's mask loss (every ray in the sphere that is not a hit inside the mask, at its hit
     or minimal-SDF point) and the eikonal loss (half uniform in [-1, 1]^3, half near the
     batch's hits) for a batch rendered by :func:`render_rays`.
@@ -541,13 +550,18 @@ def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points
     ``o``, ``d``: the batch's rays (differentiable). As in IDR, the mask-loss points are
     ``o + t d`` with only ``t`` detached, so the silhouettes pull on the cameras too (camera
     refinement); the traced points (``res.x_trace``, detached) have the same values but no
-    camera gradient."""
+    camera gradient. ``hit_point``: see :attr:`FitConfig.mask_hit_point`."""
     import drjit as dr
 
     ns = jit()
+    t = res.t
+    if hit_point == "deepest":
+        t = _deepest_t(sdf, res, gt_mask, o, d, trace_cfg or TraceConfig())
+    elif hit_point != "surface":
+        raise InvRenderError(f"fit.mask_hit_point={hit_point!r}: use 'surface' or 'deepest'")
     sel = dr.compress(~(res.hit & gt_mask) & res.in_sphere)
     if dr.width(sel) > 0:
-        x_sel = dr.gather(ns.Array3f, o, sel) + dr.gather(ns.Float, res.t, sel) * dr.gather(ns.Array3f, d, sel)
+        x_sel = dr.gather(ns.Array3f, o, sel) + dr.gather(ns.Float, t, sel) * dr.gather(ns.Array3f, d, sel)
         f_sel = sdf.distance(x_sel)
         l_mask = mask_loss(f_sel, dr.gather(ns.Bool, gt_mask, sel), opaque(alpha), n_rays)
     else:
@@ -561,6 +575,29 @@ def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points
         near = near + array3f(rng.normal(0.0, 0.02, (3, k)))
         pts = ns.Array3f(*[concat_flat([pts[i], near[i]]) for i in range(3)])
     return l_mask, eikonal_loss(sdf(pts, with_gradient=True).gradient)
+
+
+DEEPEST_REFINE_SAMPLES = 16
+"""Second-pass samples of the deepest-point search (:func:`_deepest_t`): a ray that enters
+the surface between two of the ``n_samples`` coarse samples is found within 1/8 spacing."""
+
+
+def _deepest_t(sdf, res, gt_mask, o, d, trace_cfg: TraceConfig):
+    """``res.t`` with the rays that hit outside the mask moved to their minimal f beyond the hit
+    (detached; the coarse samples include the hit, f = 0, so the point is never outside)."""
+    import drjit as dr
+
+    from ..geometry.trace import min_sdf_along, ray_sphere
+
+    ns = jit()
+    t = ns.Float(dr.detach(res.t))
+    out = dr.compress(res.hit & ~gt_mask)
+    if dr.width(out) > 0:
+        od, dd = dr.detach(o), dr.detach(d)
+        _, _, t_far = ray_sphere(od, dd, trace_cfg.bound_radius)
+        dr.scatter(t, min_sdf_along(sdf, od, dd, t, t_far, out, trace_cfg, DEEPEST_REFINE_SAMPLES), out)
+    dr.eval(t)
+    return t
 
 
 def _main_thread() -> bool:
