@@ -137,6 +137,10 @@ def test_run_configs_written_before_a_model_field_load_with_the_old_model():
     new_in = NeuralRenderer(RunConfig().renderer, 16).mlp.weights[0].shape[1]
     old_in = NeuralRenderer(cfg.renderer, 16).mlp.weights[0].shape[1]
     assert new_in - old_in == 3 * (1 + 2 * d["renderer"]["reflection_frequencies"]) + 1
+    # the mask loss's point on hits outside the mask: resumed old runs keep IDR's
+    assert d["fit"]["mask_hit_point"] == "deepest"
+    del old["fit"]["mask_hit_point"]
+    assert RunConfig.from_dict(old).fit.mask_hit_point == "surface"
 
 
 def test_pose_refinement_gauge_fix_removes_the_rigs_common_motion_and_keeps_each_views_own():

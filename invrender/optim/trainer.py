@@ -101,7 +101,8 @@ class FitConfig:
     point, so a ray that enters the surface by d is pulled out as hard as one that misses it
     by d is pulled in) or ``"surface"`` (IDR: the hit itself, where f = 0, so such a ray is
     pulled out with half the force a miss inside the mask is pulled in with, however deep
-    it goes in; the fits end a quarter of a pixel too large, docs/benchmarks.md)."""
+    it goes in; the fits end a quarter of a pixel too large, docs/benchmarks.md). Runs whose
+    config.json predates the field read ``"surface"``, which reproduces them."""
     eikonal_weight: float = 0.1
     """Weight of the eikonal loss."""
     eikonal_points: int = 2048
@@ -153,7 +154,7 @@ class RunConfig:
         return RunConfig(**{k: dataclass_from_dict(cls, d.get(k, {}), f"{where} [{k}]") for k, cls in parts.items()})
 
 
-_LEGACY_DEFAULTS = (("renderer", "reflection_frequencies", 0),)
+_LEGACY_DEFAULTS = (("renderer", "reflection_frequencies", 0), ("fit", "mask_hit_point", "surface"))
 """(section, key, value) for config fields whose default changed the model: a run's
 ``config.json`` without the key was written before it and loads with *value*."""
 
@@ -542,10 +543,11 @@ def fix_camera_gauge(rig, opt) -> dict:
 
 
 def geometry_losses(sdf, res, gt_mask, alpha: float, n_rays: int, eikonal_points: int, rng, o, d,
-                    hit_point: str = "surface", trace_cfg: TraceConfig | None = None):
-    """IDR's mask loss (every ray in the sphere that is not a hit inside the mask, at its hit
-    or minimal-SDF point) and the eikonal loss (half uniform in [-1, 1]^3, half near the
-    batch's hits) for a batch rendered by :func:`render_rays`.
+                    hit_point: str = "deepest", trace_cfg: TraceConfig | None = None):
+    """IDR's mask loss (every ray in the sphere that is not a hit inside the mask: a miss at
+    its minimal-SDF point, a hit outside the mask where *hit_point* says) and the eikonal
+    loss (half uniform in [-1, 1]^3, half near the batch's hits) for a batch rendered by
+    :func:`render_rays`.
 
     ``o``, ``d``: the batch's rays (differentiable). As in IDR, the mask-loss points are
     ``o + t d`` with only ``t`` detached, so the silhouettes pull on the cameras too (camera
