@@ -261,22 +261,26 @@ def _sample_and_secant(sdf, o, d, t_f, t_b, converged, missed, idx, cfg: TraceCo
 def min_sdf_along(sdf, o, d, t_near, t_far, idx, cfg: TraceConfig, refine_samples: int = 0):
     """t of the minimal SDF sample on rays *idx* (uniform samples over [t_near, t_far], both
     full-width Float arrays). ``refine_samples`` > 0: a second pass of that many uniform
-    samples within one coarse spacing either side of the coarse minimum (a shallow dip
-    between two coarse samples is found to a spacing / (refine_samples / 2))."""
+    samples within one coarse spacing either side of the coarse minimum, the lower of the two
+    minima kept (a shallow dip between two coarse samples is found to a spacing /
+    (refine_samples / 2))."""
     import drjit as dr
 
     ns = jit()
     t0 = dr.gather(ns.Float, t_near, idx)
     t1 = dr.gather(ns.Float, t_far, idx)
-    best_t = _min_sample_t(sdf, o, d, idx, t0, t1, cfg.n_samples)
+    best_t, best_f = _min_sample_t(sdf, o, d, idx, t0, t1, cfg.n_samples)
     if refine_samples > 0:
         h = (t1 - t0) / max(1, cfg.n_samples - 1)
-        best_t = _min_sample_t(sdf, o, d, idx, dr.maximum(t0, best_t - h), dr.minimum(t1, best_t + h), refine_samples)
+        fine_t, fine_f = _min_sample_t(sdf, o, d, idx, dr.maximum(t0, best_t - h), dr.minimum(t1, best_t + h),
+                                       refine_samples)
+        best_t = dr.select(fine_f < best_f, fine_t, best_t)
+        dr.eval(best_t)
     return best_t
 
 
 def _min_sample_t(sdf, o, d, idx, t0, t1, n_samples: int):
-    """t of the minimal SDF among *n_samples* uniform samples over [t0, t1] (per ray of *idx*)."""
+    """(t, f) of the minimal SDF among *n_samples* uniform samples over [t0, t1] (per ray of *idx*)."""
     import drjit as dr
 
     ns = jit()
@@ -293,5 +297,5 @@ def _min_sample_t(sdf, o, d, idx, t0, t1, n_samples: int):
         better = fs < best_f
         best_f = dr.select(better, fs, best_f)
         best_t = dr.select(better, ts, best_t)
-    dr.eval(best_t)
-    return best_t
+    dr.eval(best_t, best_f)
+    return best_t, best_f

@@ -34,7 +34,7 @@ from ..config import dataclass_from_dict, git_hash
 from ..data.image_io import linear_to_srgb
 from ..errors import InvRenderError
 from ..geometry.sdf import SDFConfig, SDFNetwork
-from ..geometry.trace import TraceConfig
+from ..geometry.trace import TraceConfig, min_sdf_along, ray_sphere
 from ..render.idr import render_rays, scatter_hits
 from ..variant import jit
 from ..nn import Adam, array3f, concat_flat
@@ -588,8 +588,6 @@ def _deepest_t(sdf, res, gt_mask, o, d, trace_cfg: TraceConfig):
     """``res.t`` with the rays that hit outside the mask moved to their minimal f beyond the hit
     (detached; the coarse samples include the hit, f = 0, so the point is never outside)."""
     import drjit as dr
-
-    from ..geometry.trace import min_sdf_along, ray_sphere
 
     ns = jit()
     t = ns.Float(dr.detach(res.t))
