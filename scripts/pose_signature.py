@@ -20,10 +20,9 @@ import numpy as np
 
 import invrender  # noqa: F401  (before drjit / mitsuba)
 from invrender.data import load_dataset
-from invrender.diagnose.buffers import load_fitted_run, pixel_filtered, render_buffers, with_photos
-from invrender.diagnose.core import DiagnoseConfig
-from invrender.diagnose.effects import LIBRARY, Context
-from invrender.diagnose.where import make_split
+from invrender.diagnose.buffers import load_fitted_run, render_buffers, with_photos
+from invrender.diagnose.core import DiagnoseConfig, make_context
+from invrender.diagnose.effects import LIBRARY
 
 
 def main() -> None:
@@ -42,8 +41,7 @@ def main() -> None:
             cache.clear()
             cache[key] = render_buffers(load_fitted_run(Path(args.run), case), quiet=True, anisotropy=False)
         buf = dataclasses.replace(with_photos(cache[key], vs), independent=True)
-        buf = pixel_filtered(buf, cfg.pixel_filter_sigma)
-        ctx = Context(buf, make_split(buf), cfg.nominal_noise, cfg.nominal_shot)
+        ctx = make_context(buf, cfg)
         sil = pose.silhouette_motion(ctx)
         ok = sil["valid"]
         image = pose._fit(ctx)[3]

@@ -18,10 +18,8 @@ from pathlib import Path
 import numpy as np
 
 import invrender  # noqa: F401  (libLLVM before drjit)
-from invrender.diagnose.buffers import load_fitted_run, pixel_filtered, render_buffers
-from invrender.diagnose.core import DiagnoseConfig
-from invrender.diagnose.effects import Context, NearLight, l1_lstsq
-from invrender.diagnose.where import make_split
+from invrender.diagnose.core import DiagnoseConfig, prepare
+from invrender.diagnose.effects import NearLight, l1_lstsq
 
 
 def main() -> None:
@@ -32,11 +30,9 @@ def main() -> None:
     meta = json.loads((Path(args.case) / "gt" / "scene.json").read_text())
     if "near_light" not in meta["effect_params"]:
         raise SystemExit(f"{args.case}: no near_light in gt/scene.json effect_params")
-    fitted = load_fitted_run(args.run, args.case)
-    cfg = DiagnoseConfig()
-    buf = pixel_filtered(render_buffers(fitted, quiet=False), cfg.pixel_filter_sigma)
-    split = make_split(buf)
-    ctx = Context(buf, split, cfg.nominal_noise, cfg.nominal_shot)
+    prep = prepare(args.run, args.case, DiagnoseConfig(effects=("near_light",)), quiet=False)
+    fitted, ctx = prep.fitted, prep.context()
+    buf, split = ctx.buf, ctx.split
     light = NearLight()
     found, _, explained = light._fit(ctx)
     # world -> normalised: to_world is a scale and a shift

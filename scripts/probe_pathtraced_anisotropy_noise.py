@@ -22,10 +22,8 @@ import numpy as np
 import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender.data.image_io import read_exr
 from invrender.diagnose import pathtraced
-from invrender.diagnose.buffers import load_fitted_run, pixel_filtered, render_buffers
-from invrender.diagnose.core import DiagnoseConfig
-from invrender.diagnose.effects import Context, _interior, corr, luminance
-from invrender.diagnose.where import make_split
+from invrender.diagnose.core import DiagnoseConfig, make_context, prepare
+from invrender.diagnose.effects import _interior, corr, luminance
 
 
 def main() -> None:
@@ -33,17 +31,17 @@ def main() -> None:
     ap.add_argument("run")
     ap.add_argument("case")
     args = ap.parse_args()
-    fitted = load_fitted_run(args.run, args.case)
     cfg = DiagnoseConfig()
-    buf = pixel_filtered(render_buffers(fitted, quiet=True), cfg.pixel_filter_sigma)
-    split = make_split(buf)
-    views = list(range(buf.n_views))
+    prep = prepare(args.run, args.case, DiagnoseConfig(effects=()), quiet=True)  # the layers are made below
+    fitted = prep.fitted
+    views = list(range(prep.buffers.n_views))
     first = pathtraced.render_layers(fitted, views, cfg.pathtrace_spp, cfg.bounces)
     ids = fitted.vs.view_ids
     fitted.vs.view_ids = [int(v) + 7919 for v in ids]  # the layers' seed is the view id
     second = pathtraced.render_layers(fitted, views, cfg.pathtrace_spp, cfg.bounces)
     fitted.vs.view_ids = ids
-    ctx = Context(buf, split, cfg.nominal_noise, cfg.nominal_shot, layers=first)
+    ctx = make_context(prep.buffers, cfg, layers=first)
+    buf, split = ctx.buf, ctx.split
     m = split.train_mask() & _interior(ctx)
     res = luminance(ctx.residual)[m]
     gt = luminance(np.stack([read_exr(Path(args.case) / "gt" / "effect" / f"{v:04d}.exr")[..., :3]

@@ -168,6 +168,54 @@ def test_injected_effect_is_found(effect, tmp_path):
     assert shrinks == sorted(shrinks, reverse=True)
 
 
+def test_defocus_finds_the_focus_plane_behind_the_visible_surface():
+    """A thin lens focused on the object's centre blurs by sigma = k |1 - z_f / z|: sharp
+    where the surface is at z_f, more blurred in front of it. The camera sees only the near
+    side, so z_f lies behind most visible points; the extension must find that focus (and
+    k), not assume the visible depths' median, which fits such a capture no better than a
+    uniform blur."""
+    import dataclasses
+
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers()
+    yy, xx = np.mgrid[0:48, 0:48] + 0.5
+    # the disc's surface recedes from 1.6 (left) to 2.5 (right); the camera 2.4 from the centre
+    depth = np.broadcast_to(1.6 + 0.9 * xx / 48.0, buf.depth.shape).astype(np.float32)
+    c2w = np.tile(np.eye(4), (buf.n_views, 1, 1))
+    c2w[:, 2, 3] = -2.4
+    buf = dataclasses.replace(buf, depth=depth, c2w=c2w)
+    k, z_f = 5.0, 2.4
+    sigma = k * np.abs(1.0 - z_f / depth)  # 0 at the right, 2 px at the left
+    obj = buf.coverage[..., None] * buf.radiance
+    levels = np.linspace(0.0, 2.2, 23)  # the truth by a finer blur stack than the extension's
+    from scipy import ndimage
+
+    blurred = [(ndimage.gaussian_filter(obj, (0, s, s, 0)), ndimage.gaussian_filter(buf.coverage, (0, s, s)))
+               for s in levels]
+    nearest = np.clip(np.rint(sigma / 0.1).astype(int), 0, len(levels) - 1)
+    o = np.zeros_like(obj)
+    cv = np.zeros_like(buf.coverage)
+    for i in range(len(levels)):
+        sel = nearest == i
+        o[sel], cv[sel] = blurred[i][0][sel], blurred[i][1][sel]
+    img = o + (1 - cv[..., None]) * buf.background
+    photos = with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0)))
+    ctx = Context(photos, make_split(photos), 0.005, 0.0)
+    defocus = LIBRARY["defocus"]
+    err, s0, s1, rule, _, _, _ = defocus._fit(ctx)
+    assert rule == "centre" and s0 <= 0.25 and s1 == pytest.approx(k, abs=1.5), (rule, s0, s1)
+    # the lens at the visible depths' median, fitted the same way, explains less
+    median = defocus.focus_candidates(ctx)["depth fraction 0.5"]
+    at = np.nonzero(ctx.split.train_mask())
+    coc = np.abs(1.0 - median[:, None, None] / depth)[at]
+    best_median = min(float(np.abs(photos.photo[at] - (ob + (1 - cb[..., None]) * photos.background[at])).mean())
+                      for s in (0.0, 0.25, 0.5, 1.0) for c in (0.0, 2.0, 4.0, 8.0)
+                      for ob, cb in [defocus._blend(ctx, s + c * coc, at)])
+    assert err < 0.9 * best_median
+
+
 def test_pose_error_is_a_motion_the_outline_and_the_shading_agree_on():
     """The pose signature is the motion that the warp of the model's outline onto the
     photo's mask and the warp of the whole image agree on. A shading the model gets wrong in

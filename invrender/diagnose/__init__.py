@@ -2,7 +2,7 @@
 which unmodelled effect causes it, and how far it shrinks once that effect is modelled
 (``invrender diagnose``)."""
 
-from .core import DiagnoseConfig, diagnose
-from .effects import EFFECT_NAMES
+from .core import DiagnoseConfig, Prepared, analyse, diagnose, make_context, prepare
+from .effects import EFFECT_NAMES, LIBRARY
 
-__all__ = ["DiagnoseConfig", "diagnose", "EFFECT_NAMES"]
+__all__ = ["DiagnoseConfig", "Prepared", "analyse", "diagnose", "make_context", "prepare", "EFFECT_NAMES", "LIBRARY"]

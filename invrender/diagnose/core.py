@@ -244,43 +244,89 @@ def _write_maps(out: Path, ctx: Context, where: np.ndarray, quiet: bool) -> None
         heatmap_png(out / "residual" / f"{name}.png", np.abs(res[v]).mean(-1), ctx.buf.photo[v], scale)
 
 
-def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: DiagnoseConfig | None = None,
-             quiet: bool = False, buffers=None, layers=None) -> dict:
-    """Diagnose the gap between *dataset* (default: the run's captures) and the fitted *run*;
-    writes ``OUT/report.json``, ``OUT/report.html``, ``OUT/where/NNNN.exr`` and
-    ``OUT/residual/NNNN.exr`` (+ PNG heatmaps). Returns the report. *buffers* / *layers*:
-    the model renders (:func:`render_buffers`, :func:`render_layers`) when already made."""
+def make_context(buf, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
+                 shadows_modelled: bool = True) -> Context:
+    """The analysis :class:`~invrender.diagnose.effects.Context` of rendered
+    :class:`ModelBuffers` *buf*, as :func:`analyse` builds it: the model's renders filtered
+    by the pixel footprint (``cfg.pixel_filter_sigma``) and the pixels split into training
+    and held-out ones (cross-fitted when ``buf.independent``)."""
+    from .buffers import pixel_filtered
+
+    cfg = cfg or DiagnoseConfig()
+    buf = pixel_filtered(buf, cfg.pixel_filter_sigma)
+    return Context(buf, make_split(buf), cfg.nominal_noise, cfg.nominal_shot, layers=layers, shadow_fn=shadow_fn,
+                   shadows_modelled=shadows_modelled)
+
+
+@dataclass
+class Prepared:
+    """A fitted run rendered against a capture: what :func:`diagnose` analyses."""
+
+    fitted: object
+    """The loaded run (:class:`~invrender.diagnose.buffers.FittedRun`)."""
+    buffers: object
+    """The model's renders and the photos (:class:`~invrender.diagnose.buffers.ModelBuffers`),
+    ``independent`` set when the photos are not the ones the run was fitted to."""
+    layers: object
+    """The Mitsuba path-traced layers (:func:`~invrender.diagnose.pathtraced.render_layers`),
+    or None when no effect of the config needs them."""
+    timings: dict
+    """Seconds spent: ``render_model``, ``pathtrace``."""
+
+    def context(self, cfg: DiagnoseConfig | None = None) -> Context:
+        """The analysis context, with the near-light extension's occlusion test against the SDF."""
+        return make_context(self.buffers, cfg, layers=self.layers, shadow_fn=_shadow_fn(self.fitted),
+                            shadows_modelled=bool(self.fitted.material.shadows))
+
+
+def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, quiet: bool = True,
+            buffers=None, layers=None) -> Prepared:
+    """Load the fitted *run* and render it against *dataset* (default: the run's captures):
+    the first stage of :func:`diagnose`, for scripts that study a capture's diagnosis
+    (``prepare(run, capture).context()``) without writing a report. *buffers* / *layers*:
+    renders already made, reused."""
     from .buffers import load_fitted_run, render_buffers
 
     cfg = cfg or DiagnoseConfig()
     unknown = [e for e in cfg.effects if e not in LIBRARY]
     if unknown:
         raise InvRenderError(f"--effects: unknown {', '.join(unknown)}; choose from {', '.join(EFFECT_NAMES)}")
-    run, out = Path(run), Path(out)
+    run = Path(run)
     if not (run / "material_config.json").exists():
         raise InvRenderError(f"{run}: diagnosis needs the physical model (material and light); run "
                              f"`invrender fit DATASET --out {run} --stage material` first")
     t0 = time.perf_counter()
-    deadline = t0 + cfg.budget_minutes * 60.0
-    out.mkdir(parents=True, exist_ok=True)
     fitted = load_fitted_run(run, dataset)
     buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects)
     buf = dataclasses.replace(buf, independent=not fitted.own_capture)
     t_render = time.perf_counter() - t0
-    need_pt = any(LIBRARY[e].needs == "pathtraced" for e in cfg.effects)
     t_pt = 0.0
-    if need_pt and layers is None:
+    if layers is None and any(LIBRARY[e].needs == "pathtraced" for e in cfg.effects):
         from .pathtraced import render_layers
 
         t1 = time.perf_counter()
         layers = render_layers(fitted, list(range(buf.n_views)), cfg.pathtrace_spp, cfg.bounces, quiet=quiet)
         t_pt = time.perf_counter() - t1
-    report = analyse(buf, out, cfg, layers=layers, shadow_fn=_shadow_fn(fitted),
-                     shadows_modelled=bool(fitted.material.shadows), quiet=quiet, deadline=deadline,
-                     info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
-                           "training_poses": fitted.training_poses},
-                     timings={"render_model": t_render, "pathtrace": t_pt})
-    return report
+    return Prepared(fitted, buf, layers, {"render_model": t_render, "pathtrace": t_pt})
+
+
+def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: DiagnoseConfig | None = None,
+             quiet: bool = False, buffers=None, layers=None) -> dict:
+    """Diagnose the gap between *dataset* (default: the run's captures) and the fitted *run*;
+    writes ``OUT/report.json``, ``OUT/report.html``, ``OUT/where/NNNN.exr`` and
+    ``OUT/residual/NNNN.exr`` (+ PNG heatmaps). Returns the report. *buffers* / *layers*:
+    the model renders (:func:`render_buffers`, :func:`render_layers`) when already made."""
+    cfg = cfg or DiagnoseConfig()
+    t0 = time.perf_counter()
+    deadline = t0 + cfg.budget_minutes * 60.0
+    prep = prepare(run, dataset, cfg, quiet=quiet, buffers=buffers, layers=layers)
+    Path(out).mkdir(parents=True, exist_ok=True)
+    fitted = prep.fitted
+    return analyse(prep.buffers, out, cfg, layers=prep.layers, shadow_fn=_shadow_fn(fitted),
+                   shadows_modelled=bool(fitted.material.shadows), quiet=quiet, deadline=deadline,
+                   info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
+                         "training_poses": fitted.training_poses},
+                   timings=prep.timings)
 
 
 def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
@@ -289,7 +335,6 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     """The diagnosis of rendered :class:`ModelBuffers` *buf* (no run or Mitsuba needed for
     the effects that use neither the path-traced *layers* nor *shadow_fn*): writes the maps,
     ``report.json`` and ``report.html`` into *out* and returns the report."""
-    from .buffers import pixel_filtered
     from .report import write_html
 
     cfg = cfg or DiagnoseConfig()
@@ -297,10 +342,8 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     deadline = deadline if deadline is not None else t0 + cfg.budget_minutes * 60.0
-    buf = pixel_filtered(buf, cfg.pixel_filter_sigma)
-    split = make_split(buf)
-    ctx = Context(buf, split, cfg.nominal_noise, cfg.nominal_shot, layers=layers, shadow_fn=shadow_fn,
-                  shadows_modelled=shadows_modelled)
+    ctx = make_context(buf, cfg, layers=layers, shadow_fn=shadow_fn, shadows_modelled=shadows_modelled)
+    buf, split = ctx.buf, ctx.split
 
     # ---- where
     err = abs_residual(buf.photo, ctx.base)
