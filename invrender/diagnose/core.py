@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import dataclasses
 import json
-import subprocess
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..config import git_hash
 from ..errors import InvRenderError
 from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_variance, fold_context, measured_noise,
                       refit_gain)
@@ -76,14 +76,6 @@ class DiagnoseConfig:
     """Gaussian pixel footprint (pixels) of the model's renders (see :func:`pixel_filtered`)."""
     top_fraction: float = 0.1
     """The gap's region for 'inside the region': the top fraction of held-out residual pixels."""
-
-
-def _git_hash() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True,
-                              cwd=Path(__file__).resolve().parent, timeout=10).stdout.strip()
-    except Exception:  # noqa: BLE001 - no git: not a reason to fail a diagnosis
-        return ""
 
 
 def _psnr_srgb(photo: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
@@ -377,7 +369,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     per_view = [float(err[v][split.domain[v]].mean()) for v in range(buf.n_views)]
     dom = split.domain
     report = {
-        **(info or {"run": None, "dataset": None}), "git": _git_hash(),
+        **(info or {"run": None, "dataset": None}), "git": git_hash(),
         "config": asdict(cfg),
         "gap": {"psnr": _psnr_srgb(buf.photo, ctx.base, dom), "l1": float(err[dom].mean()), "per_view_l1": per_view,
                 "heldout_l1": float(err[em].mean()) if em.any() else None, "floor_l1": floor_abs,
