@@ -1014,8 +1014,8 @@ class Defocus(Effect):
         layer and its coverage (a blurred foreground over the background), by interpolation in
         a stack of Gaussian blurs. The focus z_f (one rule of :meth:`focus_candidates` for
         every view) and (s0, s1) by grid search on the training views' L1: first each focus
-        with a pure lens blur and a uniform blur alone, then (s0, s1) finely at the best
-        focus."""
+        with a pure lens blur (s0 = 0), then (s0, s1) on a finer grid at the best focus,
+        whose s1 = 0 row is a uniform blur."""
         if "defocus" in ctx.cache:
             return ctx.cache["defocus"]
         buf = ctx.buf
