@@ -265,10 +265,15 @@ class Prepared:
     timings: dict
     """Seconds spent: ``render_model``, ``pathtrace``."""
 
+    def context_args(self) -> dict:
+        """What the analysis takes from the run besides the buffers: the path-traced layers,
+        the near-light extension's occlusion test against the SDF, whether shadows are modelled."""
+        return {"layers": self.layers, "shadow_fn": _shadow_fn(self.fitted),
+                "shadows_modelled": bool(self.fitted.material.shadows)}
+
     def context(self, cfg: DiagnoseConfig | None = None) -> Context:
-        """The analysis context, with the near-light extension's occlusion test against the SDF."""
-        return make_context(self.buffers, cfg, layers=self.layers, shadow_fn=_shadow_fn(self.fitted),
-                            shadows_modelled=bool(self.fitted.material.shadows))
+        """The analysis context, as :func:`analyse` builds it for :func:`diagnose`."""
+        return make_context(self.buffers, cfg, **self.context_args())
 
 
 def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, quiet: bool = True,
@@ -312,12 +317,9 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     t0 = time.perf_counter()
     deadline = t0 + cfg.budget_minutes * 60.0
     prep = prepare(run, dataset, cfg, quiet=quiet, buffers=buffers, layers=layers)
-    Path(out).mkdir(parents=True, exist_ok=True)
-    fitted = prep.fitted
-    return analyse(prep.buffers, out, cfg, layers=prep.layers, shadow_fn=_shadow_fn(fitted),
-                   shadows_modelled=bool(fitted.material.shadows), quiet=quiet, deadline=deadline,
+    return analyse(prep.buffers, out, cfg, **prep.context_args(), quiet=quiet, deadline=deadline,
                    info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
-                         "training_poses": fitted.training_poses},
+                         "training_poses": prep.fitted.training_poses},
                    timings=prep.timings)
 
 
