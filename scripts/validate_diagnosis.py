@@ -1,12 +1,15 @@
 """Validate `invrender diagnose` on captures whose effect it is not told.
 
     python scripts/validate_diagnosis.py [--scenes knot] [--effects all] [--strengths 0.5,1]
-        [--seeds 1] [--clean 2] [--mode full|shared] [--fit-iters N] [--out runs/validate]
+        [--seeds 1] [--first-seed 1] [--clean 2] [--mode full|shared] [--fit-iters N] [--out runs/validate]
         [--benchmarks docs/benchmarks.md]
 
 For every scene, effect and strength multiplier (x the effect's default strength) a
 capture is made with `invrender synth` (seed varied per case), plus `--clean` captures with
-no effect. Then
+no effect. The seeds are `F + k + 10 i` for the k-th capture at the i-th strength and
+`99 + F + k` for the k-th clean capture, with F = `--first-seed` (1 by default): another F
+gives captures of the same protocol that no earlier run has seen (new camera jitter and
+effect parameters). Then
 
 * `--mode full` (the protocol of the issue): every case is fitted with the default `fit`
   (geometry + material; `--fit-iters` shortens the geometry stage) and diagnosed;
@@ -119,6 +122,8 @@ def main() -> None:
     ap.add_argument("--effects", default="all")
     ap.add_argument("--strengths", default="0.5,1")
     ap.add_argument("--seeds", type=int, default=1, help="captures per (scene, effect, strength)")
+    ap.add_argument("--first-seed", type=int, default=1,
+                    help="seeds of new captures: F + k + 10 x (strength index), clean ones 99 + F + k")
     ap.add_argument("--clean", type=int, default=2)
     ap.add_argument("--mode", choices=["full", "shared"], default="full")
     ap.add_argument("--fit-iters", type=int, default=None, help="geometry steps (default: the fit's own)")
@@ -150,11 +155,11 @@ def main() -> None:
     cases = []
     for scene in args.scenes.split(","):
         for k in range(args.clean):
-            cases.append((scene, "none", 0.0, 100 + k))
+            cases.append((scene, "none", 0.0, 99 + args.first_seed + k))
         for e in effects:
             for s in strengths:
                 for k in range(args.seeds):
-                    cases.append((scene, e, s, 1 + k + 10 * strengths.index(s)))
+                    cases.append((scene, e, s, args.first_seed + k + 10 * strengths.index(s)))
     names_now = {case_name(*c) for c in cases}
     earlier = []  # cases of earlier invocations into the same --out (same mode), kept in the summary
     if (out / "results.json").exists():
@@ -180,7 +185,7 @@ def main() -> None:
                 run = Path(args.shared_run)
             else:
                 run = out / "fits" / f"{scene}-shared"
-                fit_case(out / "cases" / f"{scene}-clean-s100", run, args.fit_iters, args.material_iters)
+                fit_case(out / "cases" / case_name(scene, "none", 0.0, 99 + args.first_seed), run, args.fit_iters, args.material_iters)
             vs = load_dataset(str(case))
             key = (str(run), vs.c2w.tobytes())
             if key not in shared_cache:
@@ -275,7 +280,7 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
     else:
         head += (f"{seconds / 60:.1f} min; command: `python scripts/validate_diagnosis.py "
                  f"--scenes {args.scenes} --effects {args.effects} --strengths {args.strengths} --seeds {args.seeds} "
-                 f"--clean {args.clean} --mode {mode}" + (f" --fit-iters {args.fit_iters}" if args.fit_iters else "")
+                 + (f"--first-seed {args.first_seed} " if args.first_seed != 1 else "") + f"--clean {args.clean} --mode {mode}" + (f" --fit-iters {args.fit_iters}" if args.fit_iters else "")
                  + (f" --material-iters {args.material_iters}" if args.material_iters else "")
                  + (f" --shared-run {args.shared_run}" if args.shared_run else "") + "`")
         if n_earlier:

@@ -885,3 +885,24 @@ def test_anisotropy_is_found_from_reshaped_highlights_and_not_from_a_brighter_on
         else:
             assert not row["supported"], row["signature_stats"]
             assert rep["verdict"]["effect"] != "anisotropy"
+
+
+def test_none_confidence_counts_supported_candidates_only():
+    """The verdict's confidence in ``none``: an unsupported extension that closes a lot is
+    no candidate and does not lower it; a supported one that comes near the bar does."""
+    from invrender.diagnose.core import DiagnoseConfig, verdict
+
+    cfg = DiagnoseConfig()
+
+    def row(name, gap, supported, shrink=1.0, se=0.1):
+        return {"name": name, "gap_closed": gap, "supported": supported, "shrink": shrink, "shrink_se": se,
+                "beyond_scale_gap_closed": gap, "beyond_scale_shrink": shrink, "beyond_scale_se": se}
+
+    clean = verdict([row("noise", 0.17, False), row("pose_error", 0.02, False)], cfg)
+    assert clean["effect"] == "none" and clean["confidence"] == pytest.approx(1.0)
+    near = verdict([row("noise", 0.17, False), row("defocus", 0.015, True)], cfg)
+    assert near["effect"] == "none" and near["confidence"] == pytest.approx(1 - 0.015 / cfg.min_gap_closed)
+    insignificant = verdict([row("defocus", 0.05, True, shrink=0.1, se=0.1)], cfg)
+    assert insignificant["effect"] == "none" and insignificant["confidence"] == 0.0
+    found = verdict([row("defocus", 0.3, True), row("noise", 0.4, False)], cfg)
+    assert found["effect"] == "defocus"

@@ -172,22 +172,32 @@ def score(ctx: Context, pred: np.ndarray | None, noise=None, gap_region=None) ->
             "region_l1_after": float(err1[gap_region].mean()) if has_region and pred is not None else None}
 
 
+def _none_confidence(nearest: float, bar: float) -> float:
+    """Confidence of a ``none`` verdict: 1 when no candidate closes any of the gap, falling
+    linearly to 0 at a candidate that closes *bar* (the least a verdict needs)."""
+    return float(1.0 - np.clip(nearest / bar, 0.0, 1.0))
+
+
 def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
     """The report's ``verdict`` from its ``effects`` rows (a pure function of them: stored
     reports can be re-scored, ``scripts/validate_diagnosis.py --rescore``)."""
     ok = [r for r in rows if r.get("supported") and not r.get("skipped") and r["gap_closed"] >= cfg.min_gap_closed
           and r["shrink"] > cfg.significance * r["shrink_se"]]
     if not ok:
-        best = rows[0] if rows else None
+        # how near the verdict came to an effect: the supported candidates' gap closed
+        # against the bar (an unsupported extension is no candidate, whatever it closes:
+        # the clean captures' noise extension closes 0.13-0.18 with a signature under its bar)
+        near = [r["gap_closed"] for r in rows if r.get("supported") and not r.get("skipped")]
         return {"effect": "none", "gap_closed": 0.0,
-                "confidence": float(1.0 - max(0.0, min(1.0, best["gap_closed"] / cfg.min_gap_closed))) if best else 1.0,
+                "confidence": _none_confidence(max(near, default=0.0), cfg.min_gap_closed),
                 "reason": "no supported effect closes enough of the held-out gap beyond the noise floor"}
     # reports written before the scale reference have no beyond-scale fields: not applied
     beyond = [r for r in ok if r.get("beyond_scale_gap_closed") is None
               or (r["beyond_scale_gap_closed"] >= cfg.min_beyond_scale
                   and r["beyond_scale_shrink"] > cfg.significance * r["beyond_scale_se"])]
     if not beyond:
-        return {"effect": "none", "gap_closed": 0.0, "confidence": 1.0,
+        near = max((r["beyond_scale_gap_closed"] for r in ok), default=0.0)
+        return {"effect": "none", "gap_closed": 0.0, "confidence": _none_confidence(near, cfg.min_beyond_scale),
                 "reason": "the supported effects close no more of the held-out gap than the light/material "
                           "scale refit alone (`scale_refit`): the model's overall scale is off, no effect is shown"}
     ok = beyond
