@@ -8,8 +8,8 @@ For every scene, effect and strength multiplier (x the effect's default strength
 capture is made with `invrender synth` (seed varied per case), plus `--clean` captures with
 no effect. The seeds are `F + k + 10 i` for the k-th capture at the i-th strength and
 `99 + F + k` for the k-th clean capture, with F = `--first-seed` (1 by default): another F
-gives captures of the same protocol that no earlier run has seen (new camera jitter and
-effect parameters). Then
+gives captures of the same protocol that no earlier run has seen (other random effect
+parameters and render noise; the cameras are the scene's). Then
 
 * `--mode full` (the protocol of the issue): every case is fitted with the default `fit`
   (geometry + material; `--fit-iters` shortens the geometry stage) and diagnosed;
@@ -56,6 +56,10 @@ def top_iou(a: np.ndarray, b: np.ndarray, frac: float = 0.1) -> float:
 
 
 def localisation(diag_dir: Path, case_dir: Path, view_ids) -> float | None:
+    """Mean top-10 % IoU of ``where/`` against |gt/effect| over the scored views that show
+    the effect: a view whose effect map is 0 (the bowl's interreflection seen from below,
+    where only its convex outside is in view) has nothing to localise. None for clean
+    captures and where no scored view shows the effect."""
     ious = []
     for vid in view_ids:
         gt = case_dir / "gt" / "effect" / f"{vid:04d}.exr"
@@ -63,10 +67,10 @@ def localisation(diag_dir: Path, case_dir: Path, view_ids) -> float | None:
             return None
         g = np.abs(read_exr(gt)).mean(-1)
         if g.max() <= 0:
-            return None
+            continue
         w = read_exr(diag_dir / "where" / f"{vid:04d}.exr", names=("Y",))[..., 0]
         ious.append(top_iou(w, g))
-    return float(np.mean(ious))
+    return float(np.mean(ious)) if ious else None
 
 
 def true_effect_share(diag_dir: Path, case_dir: Path, rep: dict) -> float | None:

@@ -271,8 +271,9 @@ def synth(
     """Render a synthetic multi-view capture of *scene* (a TOML path or a SceneSpec) into *out*.
 
     ``effects`` is a list like ``["exposure", "noise=0.5"]`` or a dict name -> strength (see
-    :data:`invrender.synthetic.effects.EFFECTS`). ``seed`` draws the cameras' jitter and the
-    effects' parameters, and by default the Monte Carlo samples too; ``sampler_seed`` gives
+    :data:`invrender.synthetic.effects.EFFECTS`). ``seed`` draws the effects' random parameters
+    (the pose perturbations, per-view gains and colour casts, the near light's direction, the
+    noise) and by default the Monte Carlo samples too; the cameras do not depend on it; ``sampler_seed`` gives
     the samples their own seed (the same capture with other render noise). Returns a
     :class:`SynthResult`.
     """
