@@ -102,6 +102,11 @@ def true_effect_share(diag_dir: Path, case_dir: Path, rep: dict) -> float | None
     return float((l0 - l1) / max(l0 - rep["gap"]["floor_l1"], 1e-9))
 
 
+def clean_seed(first_seed: int, k: int = 0) -> int:
+    """Seed of the k-th clean capture of a run with ``--first-seed`` *first_seed*."""
+    return 99 + first_seed + k
+
+
 def case_name(scene: str, effect: str, mult: float, seed: int) -> str:
     """A case's directory name under OUT/cases, OUT/fits and OUT/diagnoses."""
     return f"{scene}-{effect}-{mult:g}-s{seed}" if effect != "none" else f"{scene}-clean-s{seed}"
@@ -159,7 +164,7 @@ def main() -> None:
     cases = []
     for scene in args.scenes.split(","):
         for k in range(args.clean):
-            cases.append((scene, "none", 0.0, 99 + args.first_seed + k))
+            cases.append((scene, "none", 0.0, clean_seed(args.first_seed, k)))
         for e in effects:
             for s in strengths:
                 for k in range(args.seeds):
@@ -189,7 +194,8 @@ def main() -> None:
                 run = Path(args.shared_run)
             else:
                 run = out / "fits" / f"{scene}-shared"
-                fit_case(out / "cases" / case_name(scene, "none", 0.0, 99 + args.first_seed), run, args.fit_iters, args.material_iters)
+                fit_case(out / "cases" / case_name(scene, "none", 0.0, clean_seed(args.first_seed)), run,
+                         args.fit_iters, args.material_iters)
             vs = load_dataset(str(case))
             key = (str(run), vs.c2w.tobytes())
             if key not in shared_cache:
