@@ -181,15 +181,15 @@ def _none_confidence(nearest: float, bar: float) -> float:
 def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
     """The report's ``verdict`` from its ``effects`` rows (a pure function of them: stored
     reports can be re-scored, ``scripts/validate_diagnosis.py --rescore``)."""
-    ok = [r for r in rows if r.get("supported") and not r.get("skipped") and r["gap_closed"] >= cfg.min_gap_closed
-          and r["shrink"] > cfg.significance * r["shrink_se"]]
+    # an unsupported extension is no candidate, whatever it closes (the clean captures'
+    # noise extension closes 0.13-0.18 with a signature under its bar)
+    candidates = [r for r in rows if r.get("supported") and not r.get("skipped")]
+    ok = [r for r in candidates if r["gap_closed"] >= cfg.min_gap_closed and r["shrink"] > cfg.significance * r["shrink_se"]]
     if not ok:
-        # how near the verdict came to an effect: the supported candidates' gap closed
-        # against the bar (an unsupported extension is no candidate, whatever it closes:
-        # the clean captures' noise extension closes 0.13-0.18 with a signature under its bar)
-        near = [r["gap_closed"] for r in rows if r.get("supported") and not r.get("skipped")]
+        # how near the verdict came to an effect: the candidates' gap closed against the bar
         return {"effect": "none", "gap_closed": 0.0,
-                "confidence": _none_confidence(max(near, default=0.0), cfg.min_gap_closed),
+                "confidence": _none_confidence(max((r["gap_closed"] for r in candidates), default=0.0),
+                                               cfg.min_gap_closed),
                 "reason": "no supported effect closes enough of the held-out gap beyond the noise floor"}
     # reports written before the scale reference have no beyond-scale fields: not applied
     beyond = [r for r in ok if r.get("beyond_scale_gap_closed") is None
