@@ -10,6 +10,11 @@ import numpy as np
 import pytest
 
 
+def FAKE_K(size: int) -> np.ndarray:
+    """The fake views' pinhole intrinsics: a 37 degree field of view, centred."""
+    return np.array([[1.5 * size, 0.0, (size - 1) / 2], [0.0, 1.5 * size, (size - 1) / 2], [0.0, 0.0, 1.0]])
+
+
 def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0, offsets=None):
     """A lit sphere-like disc in front of a background: model buffers with exact G-buffers.
     *offsets*: ``[n_views, 2]`` pixels by which each view sees the disc off the image centre
@@ -49,7 +54,7 @@ def fake_buffers(n_views: int = 6, size: int = 48, seed: int = 0, offsets=None):
         p_norm=np.stack(p_norm).astype(np.float32),
         normal=normal, view_dir=view_dir, depth=zeros + 2.0, albedo=np.full_like(radiance, 0.5), roughness=zeros + 0.5,
         metallic=zeros, ambient_occlusion=zeros + 1.0, background=background, view_ids=list(range(n_views)),
-        train=[1, 2, 3, 5], held=[0, 4], K=np.tile(np.eye(3), (n_views, 1, 1)), c2w=np.tile(np.eye(4), (n_views, 1, 1)),
+        train=[1, 2, 3, 5], held=[0, 4], K=np.tile(FAKE_K(size), (n_views, 1, 1)), c2w=np.tile(np.eye(4), (n_views, 1, 1)),
         hdr=True)
     photo = buf.composite()
     photo = photo + rng.normal(size=photo.shape).astype(np.float32) * 0.005 * np.sqrt(photo)
@@ -166,6 +171,9 @@ def test_injected_effect_is_found(effect, tmp_path):
     assert row["heldout_psnr_after"] > row["heldout_psnr_before"]
     shrinks = [r["shrink"] for r in rep["effects"] if not r.get("skipped")]
     assert shrinks == sorted(shrinks, reverse=True)
+    if effect == "pose_error":  # the report points to the refined cameras
+        assert (tmp_path / "pose_error" / "cameras.npz").exists()
+        assert "pose_error/cameras.npz</code>: put it beside the photos" in (tmp_path / "report.html").read_text()
 
 
 def test_defocus_finds_the_focus_plane_behind_the_visible_surface():
@@ -254,6 +262,119 @@ def test_pose_error_is_a_motion_the_outline_and_the_shading_agree_on():
     fat = pose.signature(ctx_of(with_photo(buf, buf.composite(), mask=thin)))
     assert fat.stats["outline_offset_px"] == pytest.approx(1.0, abs=0.2)
     assert fat.score < 0.1 and not fat.supported
+
+
+def _look_at(centre) -> np.ndarray:
+    """``[4, 4]`` camera-to-world (OpenCV axes) at *centre*, looking at the origin."""
+    z = -np.asarray(centre, float) / np.linalg.norm(centre)
+    x = np.cross([0.0, 1.0, 0.0], z)
+    x /= np.linalg.norm(x)
+    c2w = np.eye(4)
+    c2w[:3, :3] = np.stack([x, np.cross(z, x), z], 1)
+    c2w[:3, 3] = centre
+    return c2w
+
+
+def _sphere_view(K, c2w, size):
+    """A textured unit sphere at the origin seen by *c2w*: (coverage from 2 x 2 rays, hit,
+    depth along the ray, radiance at pixel centres filled over partly covered pixels), the
+    way ``render_buffers`` renders a model."""
+    from invrender.diagnose.buffers import _fill_nearest
+
+    yy, xx = np.mgrid[0:size, 0:size].astype(float)
+
+    def trace(col, row):
+        d = np.stack([col, row, np.ones_like(col)], -1) @ np.linalg.inv(K).T
+        d = d / np.linalg.norm(d, axis=-1, keepdims=True) @ c2w[:3, :3].T
+        o = c2w[:3, 3]
+        b = d @ o
+        disc = b * b - (o @ o - 1.0)
+        t = -b - np.sqrt(np.maximum(disc, 0))
+        return disc > 0, t, o + t[..., None] * d
+
+    hit, t, p = trace(xx, yy)
+    cov = np.mean([trace(xx + dx, yy + dy)[0] for dx in (-0.25, 0.25) for dy in (-0.25, 0.25)], 0)
+    texture = 0.35 + 0.25 * np.sin(7 * p[..., 0]) * np.cos(6 * p[..., 1]) + 0.1 * p[..., 2]
+    rad = np.stack([texture, 0.8 * texture + 0.05, 0.5 * texture + 0.1], -1) * hit[..., None]
+    rad = _fill_nearest(rad[None], hit[None])[0]
+    return cov.astype(np.float32), hit, np.where(hit, t, 0.0).astype(np.float32), rad.astype(np.float32)
+
+
+def test_camera_refinement_recovers_the_cameras_with_their_parallax(tmp_path):
+    """The pose extension refines each camera with the model held fixed. Photos of a
+    textured sphere taken from cameras moved (0.06 units at 3) and turned (0.4 degrees):
+    the refined cameras image the sphere's surface within 0.4 px of where the true ones do
+    (the written ones: 0.6-2.5 px), and match the held-out pixels closer than the
+    signature's affine warp (0.79 of its gap above the noise when written), which has no
+    parallax (the sphere's front moves 1.4 times as far as its rim when the camera moves
+    sideways). A sideways move and a turn differ only by that parallax, so the test scores
+    the image motion, not the two apart. The refined cameras are written as the capture's
+    ``cameras.npz`` would hold them."""
+    import dataclasses
+
+    from invrender.data.viewset import project_points
+    from invrender.diagnose.effects import LIBRARY, Context, refit_gain
+    from invrender.diagnose.where import make_split
+    from scipy.spatial.transform import Rotation
+
+    size, n = 56, 6
+    K = FAKE_K(size)
+    rng = np.random.default_rng(3)
+    c2w = np.stack([_look_at(3.0 * np.array([np.sin(a), 0.3, -np.cos(a)]) / np.linalg.norm([np.sin(a), 0.3, -np.cos(a)]))
+                    for a in np.linspace(0, 2 * np.pi, n, endpoint=False)])
+    moved_c2w = c2w.copy()
+    for v in range(n):
+        moved_c2w[v, :3, :3] = c2w[v, :3, :3] @ Rotation.from_rotvec(rng.normal(size=3) * np.radians(0.4) / np.sqrt(3)).as_matrix()
+        moved_c2w[v, :3, 3] += rng.normal(size=3) * 0.06 / np.sqrt(3)
+    model = [_sphere_view(K, c2w[v], size) for v in range(n)]
+    shot = [_sphere_view(K, moved_c2w[v], size) for v in range(n)]
+    buf, _ = fake_buffers(n_views=n, size=size)
+    cov, hit, depth, rad = (np.stack([m[i] for m in model]) for i in range(4))
+    photo = np.stack([s[0][..., None] * s[3] + (1 - s[0][..., None]) * 0.1 for s in shot])
+    photo = photo + rng.normal(size=photo.shape) * 0.003
+    buf = dataclasses.replace(buf, coverage=cov, hit=hit, depth=depth, radiance=rad, radiance_unshadowed=rad,
+                              diffuse=rad, mask=np.stack([s[0] for s in shot]) >= 0.5,
+                              background=np.full((n, size, size, 3), 0.1, np.float32),
+                              photo=photo.astype(np.float32), K=np.tile(K, (n, 1, 1)), c2w=c2w)
+    ctx = Context(buf, make_split(buf), 0.003, 0.0)
+    pose = LIBRARY["pose_error"]
+    _, _, cams, _ = pose.refine_cameras(ctx)
+    refined = pose.refined_c2w(buf, cams)
+    # written as an IDR cameras.npz in the capture's world frame, read back by the loader's rule
+    from invrender.data.viewset import decompose_projection
+    from invrender.diagnose.core import write_refined_cameras
+
+    scale_mat = np.diag([2.0, 2.0, 2.0, 1.0])
+    scale_mat[:3, 3] = (0.5, -1.0, 3.0)
+    write_refined_cameras(tmp_path / "cameras.npz", dataclasses.replace(buf, scale_mat=scale_mat), cams)
+    with np.load(tmp_path / "cameras.npz") as npz:
+        for v in range(n):
+            K_v, c2w_v = decompose_projection(npz[f"world_mat_{v}"] @ npz[f"scale_mat_{v}"])
+            np.testing.assert_allclose(K_v, K, atol=1e-6)
+            np.testing.assert_allclose(c2w_v, refined[v], atol=1e-6)
+    for v in range(n):
+        _, hit_v, t_v, _ = shot[v]
+        yy, xx = np.nonzero(hit_v)
+        d = np.stack([xx, yy, np.ones_like(xx)], -1) @ np.linalg.inv(K).T
+        p_world = (d / np.linalg.norm(d, axis=-1, keepdims=True) * t_v[yy, xx][:, None]) @ moved_c2w[v, :3, :3].T \
+            + moved_c2w[v, :3, 3]
+        truth = project_points(p_world, K, np.linalg.inv(moved_c2w[v]))[0]
+
+        def off(cam):
+            return float(np.linalg.norm(project_points(p_world, K, np.linalg.inv(cam))[0] - truth, axis=1).mean())
+
+        assert off(c2w[v]) > 0.5 and off(refined[v]) < 0.4, (v, off(c2w[v]), off(refined[v]), cams[v])
+    scored = ctx.split.eval_mask()
+    rigid = pose.extend(ctx).prediction
+    obj_a, cov_a, _, _ = pose._fit(ctx)
+    affine = ctx.image(refit_gain(ctx, obj_a, cov_a)[0], cov_a)
+
+    floor = 0.003 * np.sqrt(2 / np.pi)  # E|noise|
+
+    def gap(pred):
+        return float(np.abs(buf.photo - pred)[scored].mean()) - floor
+
+    assert gap(rigid) < 0.85 * gap(affine) and gap(affine) < 0.3 * gap(ctx.base), (gap(rigid), gap(affine), gap(ctx.base))
 
 
 def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
@@ -457,6 +578,16 @@ def test_noise_where_map_follows_the_noise_not_the_models_smooth_error(tmp_path)
     assert np.mean(ious) > np.mean(base_ious) + 0.2, (np.mean(ious), np.mean(base_ious))
 
 
+def test_report_outside_a_git_checkout(tmp_path, monkeypatch):
+    """An installed package has no git hash: the report says so instead of failing."""
+    import invrender.diagnose.core as core
+
+    monkeypatch.setattr(core, "git_hash", lambda: None)
+    buf, _ = fake_buffers()
+    rep = core.analyse(buf, tmp_path, _cfg(), quiet=True)
+    assert rep["git"] is None and "not a git checkout" in (tmp_path / "report.html").read_text()
+
+
 def test_where_ranks_the_region_that_holds_the_gap(tmp_path):
     """A residual confined to the silhouette band makes the band the most concentrated region."""
     from invrender.diagnose.core import analyse
@@ -498,6 +629,23 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
     assert next(r for r in rep["effects"] if r["name"] == "interreflection").get("skipped") is None
     assert len(list((out / "where").glob("*.exr"))) == 16 and (out / "report.html").exists()
+    # the camera refinement's cameras, a cameras.npz the loader reads in place of the capture's
+    from invrender.data import load_dataset
+
+    pose = next(r for r in rep["effects"] if r["name"] == "pose_error")
+    assert pose["params"]["cameras_file"] == "pose_error/cameras.npz" and len(pose["params"]["cameras"]) == 16
+    refined = tmp_path / "refined"
+    shutil.copytree(data, refined)
+    shutil.copy(out / "pose_error" / "cameras.npz", refined / "cameras.npz")
+    written, corrected = load_dataset(data), load_dataset(refined)
+    np.testing.assert_allclose(corrected.K, written.K, atol=1e-6)
+    np.testing.assert_allclose(corrected.scale_mat, written.scale_mat)
+    moved = np.linalg.norm(corrected.c2w[:, :3, 3] - written.c2w[:, :3, 3], axis=1)
+    tau = np.array([c["tau_world"] for c in pose["params"]["cameras"]])
+    np.testing.assert_allclose(moved, np.linalg.norm(tau, axis=1), atol=1e-6)
+    # an exposure moves no camera's image by a pixel (the view's gain is profiled out of the
+    # refinement; without that the cameras moved by up to 0.78 units, a quarter of their distance)
+    assert max(c["median_motion_px"] for c in pose["params"]["cameras"]) < 1.0 and moved.max() < 0.2
 
 
 def test_pixel_footprint_filters_radiance_and_keeps_the_area_sampled_coverage():

@@ -246,6 +246,30 @@ def _write_maps(out: Path, ctx: Context, where: np.ndarray, quiet: bool) -> None
         heatmap_png(out / "residual" / f"{name}.png", np.abs(res[v]).mean(-1), ctx.buf.photo[v], scale)
 
 
+REFINED_CAMERAS = "pose_error/cameras.npz"
+"""Where :func:`analyse` writes the cameras of ``pose_error``'s camera refinement (under OUT)."""
+
+
+def write_refined_cameras(path: str | Path, buf, cameras: list[dict]) -> None:
+    """An IDR/DTU ``cameras.npz`` of every view as ``pose_error``'s camera refinement
+    corrected it (:meth:`PoseError.refine_cameras`): ``world_mat_<n>`` = K [R | t] of the
+    corrected camera in the capture's world frame, ``scale_mat_<n>`` the capture's
+    normalisation, so that ``world_mat @ scale_mat`` projects normalised points (IDR's
+    convention); ``<n>`` is the capture's own view number. Put beside the photos in place of
+    their ``cameras.npz`` to fit again with the corrected poses."""
+    from ..data.viewset import compose_projection
+    from .effects import PoseError
+
+    S = np.eye(4) if buf.scale_mat is None else np.asarray(buf.scale_mat, np.float64)
+    c2w = PoseError.refined_c2w(buf, cameras)
+    mats = {}
+    for v, n in enumerate(buf.view_ids):
+        mats[f"world_mat_{n}"] = compose_projection(buf.K[v], c2w[v]) @ np.linalg.inv(S)
+        mats[f"scale_mat_{n}"] = S
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    np.savez(path, **mats)
+
+
 def make_context(buf, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
                  shadows_modelled: bool = True) -> Context:
     """The analysis :class:`~invrender.diagnose.effects.Context` of rendered
@@ -361,6 +385,10 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     # ---- which / how far
     rows, extensions, scale_ref = run_effects(ctx, cfg, gap_region, floor_abs, deadline, quiet)
     decision = verdict(rows, cfg)
+    pose = extensions.get("pose_error")
+    if pose is not None and "cameras" in pose.params:
+        write_refined_cameras(out / REFINED_CAMERAS, buf, pose.params["cameras"])
+        pose.params["cameras_file"] = REFINED_CAMERAS  # the row's params are this dict
 
     # ---- where map: the verdict's own map (Extension.where), else its predicted change of the
     # image, else (none) the residual

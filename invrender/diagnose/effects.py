@@ -83,7 +83,7 @@ class Context:
         return self.buf.photo - (1.0 - self.cov) * self.buf.background
 
 
-SPLIT_FREE_CACHE = ("obj", "base", "residual", "interior", "blur_stack", "view_directions", "pose_grid")
+SPLIT_FREE_CACHE = ("obj", "base", "residual", "interior", "blur_stack", "view_directions", "pose_grid", "pose_rays")
 """Keys of ``Context.cache`` that do not depend on the split (everything else is fitted on
 its training pixels and must not be shared between the folds of a cross-fitted split)."""
 
@@ -767,8 +767,9 @@ class PoseError(Effect):
     def _fit(self, ctx):
         """Per view, an affine warp (about the image centre) of the object layer and its
         coverage, least squares on the view's fit pixels: for small camera rotations the
-        image moves by a near-affine map (a homography), so this is camera refinement with
-        the geometry held fixed: the extension's warp."""
+        image moves by a near-affine map (a homography). The signature's whole-image warp
+        (:meth:`agreed_motion`); the extension refines the cameras themselves
+        (:meth:`refine_cameras`)."""
         from scipy import ndimage
         from scipy.optimize import least_squares
 
@@ -941,11 +942,187 @@ class PoseError(Effect):
             "image_warp_median_shift_px": float(np.median(shading)),
             "image_warp_per_view_shift_px": shading.round(3).tolist()})
 
+    RIGID_RIDGE = 0.002
+    """Weight of the pull of each camera correction to zero, x sqrt(residuals), per px of
+    image motion (a lateral shift and a rotation about the orthogonal axis differ only by
+    the parallax across the object's depth; the pull keeps that direction bounded)."""
+
+    @staticmethod
+    def _rays(ctx):
+        """Per view, what the rigid warp reads, made once per context: ``[V, H, W, 3]`` the
+        camera-frame unit rays of the pixels, ``[V, H, W]`` the model's depth along them
+        (pixels without a hit take the nearest hit's, so an outline can move onto them), and
+        ``[V, 6]`` the px of image motion per unit of each correction (:meth:`camera_correction`)."""
+        if "pose_rays" not in ctx.cache:
+            from .buffers import _fill_nearest
+
+            buf = ctx.buf
+            n_v, h, w = buf.coverage.shape
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+            pix = np.stack([xx, yy, np.ones_like(xx)], -1)  # [H, W, 3], the renderer's (col, row, 1)
+            depth = _fill_nearest(buf.depth[..., None].astype(np.float64), buf.hit)[..., 0]
+            rays, focal, z_ref = [], [], []
+            for v in range(n_v):
+                d = pix @ np.linalg.inv(buf.K[v]).T
+                rays.append(d / np.linalg.norm(d, axis=-1, keepdims=True))
+                if not buf.hit[v].any():
+                    depth[v] = float(np.linalg.norm(buf.c2w[v, :3, 3]))
+                focal.append(float(np.sqrt(abs(np.linalg.det(buf.K[v][:2, :2])))))
+                z_hits = (rays[-1] * depth[v][..., None])[buf.hit[v]][:, 2] if buf.hit[v].any() else depth[v].reshape(-1)
+                z_ref.append(float(np.median(z_hits)))
+            # px of motion per unit of each axis: a turn about x, y and a move along them by
+            # the focal length (the move: at the median depth, before the orbit's turn); about
+            # and along the optical axis by the half-size radius (a roll or a move closer
+            # moves the image by its distance from the centre)
+            f, z, r = np.array(focal), np.array(z_ref), max(h, w) / 2
+            scale = np.stack([f, f, np.full_like(f, r), f / z, f / z, r / z], 1)
+            ctx.cache["pose_rays"] = (np.stack(rays), depth, scale)
+        return ctx.cache["pose_rays"]
+
+    @classmethod
+    def camera_correction(cls, ctx, v: int, p) -> tuple[np.ndarray, np.ndarray]:
+        """``(omega [3], tau_cam [3])`` of the rigid warp's parameters *p*, the convention of
+        :class:`invrender.camera.CameraRig`: the corrected camera-to-world rotation is ``R @
+        rotvec(omega)``, its centre ``c + R @ tau_cam``.
+
+        *p* (6, each in px of image motion): the camera turned about its x, y and z axes (the
+        last at the half-size radius); then its centre moved along x and y while it turns to
+        keep looking at the point on its axis at the view's median depth (an orbit, which
+        moves the image only by the parallax of depths other than that one; in px of the
+        move's motion before the turn), and along z (at the half-size radius). A sideways move and a turn image a shallow object almost
+        alike; in these coordinates the photos fix the turn, and the orbit only as far as the
+        parallax shows, so the weak pull to no correction settles what they leave open."""
+        scale = cls._rays(ctx)[2][v]
+        q = np.asarray(p, np.float64) / scale
+        omega, tau = q[:3].copy(), q[3:]
+        z_ref = scale[2] / scale[5]
+        omega[0] += tau[1] / z_ref  # the turn that keeps (0, 0, z_ref) on the axis:
+        omega[1] -= tau[0] / z_ref  # omega x (0, 0, z_ref) = -tau, sideways
+        return omega, tau
+
+    MAX_MOTION_PX = 12.0
+    """Bound of each camera correction, px of image motion (:meth:`camera_correction`): a
+    pose error is a small motion; the bound keeps a view whose model is wrong in other ways
+    from sending its camera away."""
+    WARP_ITERS = 1
+    """Fixed-point steps of the depth each corrected ray meets the model at (a second one
+    changed no reprojection by 0.001 px on the test's sphere)."""
+
+    @classmethod
+    def _rigid_warp(cls, ctx, v: int, p, layers, at: np.ndarray | None = None):
+        """*layers* (each ``[H, W, ...]`` of view *v*) as the camera corrected by *p* would see
+        them (:meth:`camera_correction`), and the image motion px: at every pixel, or
+        (``[N, ...]``) at the pixels of the ``[H, W]`` mask *at*. A pixel of the corrected
+        camera, along its ray ``d`` at depth ``t``, is the point ``X = rotvec(omega) t d +
+        tau_cam`` in the written camera's frame, which images it at ``K X``; ``t`` starts at
+        the model's depth at the same pixel and is then the distance to the model's surface
+        point seen there (:attr:`WARP_ITERS` times; exact for the identity). The layers are
+        sampled there (bilinear)."""
+        from scipy import ndimage
+        from scipy.spatial.transform import Rotation
+
+        rays, depth, _ = cls._rays(ctx)
+        h, w = depth.shape[1:]
+        yy, xx = np.mgrid[0:h, 0:w]
+        sel = (slice(None), slice(None)) if at is None else np.nonzero(at)
+        Kv = ctx.buf.K[v]
+        Kinv = np.linalg.inv(Kv)
+        omega, tau = cls.camera_correction(ctx, v, p)
+        d = rays[v][sel] @ Rotation.from_rotvec(omega).as_matrix().T  # the corrected rays, written frame
+        t = depth[v][sel]
+
+        def project(X):
+            u = X @ Kv.T
+            z = np.where(np.abs(u[..., 2]) > 1e-9, u[..., 2], 1e-9)
+            return u[..., 0] / z, u[..., 1] / z
+
+        col, row = project(t[..., None] * d + tau)
+        for _ in range(cls.WARP_ITERS):
+            seen = ndimage.map_coordinates(depth[v], np.stack([row, col]), order=1, mode="nearest")
+            q = np.stack([col, row, np.ones_like(col)], -1) @ Kinv.T
+            Q = q / np.linalg.norm(q, axis=-1, keepdims=True) * seen[..., None]
+            t = np.linalg.norm(Q - tau, axis=-1)
+            col, row = project(t[..., None] * d + tau)
+        coords = np.stack([row, col])
+        out = []
+        for layer in layers:
+            if layer.ndim == 2:
+                out.append(ndimage.map_coordinates(layer, coords, order=1, mode="nearest"))
+            else:
+                out.append(np.stack([ndimage.map_coordinates(layer[..., c], coords, order=1, mode="nearest")
+                                     for c in range(layer.shape[-1])], -1))
+        return out, np.hypot(col - xx[sel], row - yy[sel])
+
+    def refine_cameras(self, ctx):
+        """Camera refinement with the model held fixed, per view: the 6-DoF correction of the
+        written camera (a rotation and a move of its centre) under which the model's object
+        layer and coverage best match the photo, least squares on the view's fit pixels
+        (:meth:`_rigid_warp`, with a weak pull to no correction, within
+        :attr:`MAX_MOTION_PX`), the view's per-channel gain of the object profiled out (so
+        that its exposure or colour cast is not matched by moving its camera). Unlike the affine warp of the
+        signature it has the parallax of a moved camera and none of the shears no camera
+        makes. Returns ``(obj [V, H, W, 3], coverage [V, H, W], per view: {rotation_deg,
+        translation, omega, tau_world, median_motion_px}, [V] median motion px)``; the
+        translation is in the normalised frame (the bounding sphere's radius 1)."""
+        from scipy.optimize import least_squares
+
+        if "pose_rigid" in ctx.cache:
+            return ctx.cache["pose_rigid"]
+        buf = ctx.buf
+        obj_w = np.empty_like(ctx.obj)
+        cov_w = np.empty_like(buf.coverage)
+        per_view, shifts = [], []
+        for v in range(buf.n_views):
+            m = ctx.split.fit_pixels(v)
+            ridge = self.RIGID_RIDGE * np.sqrt(3.0 * max(int(m.sum()), 1))
+
+            bg, photo = buf.background[v][m], buf.photo[v][m]
+
+            def resid(p):
+                (o, c), _ = self._rigid_warp(ctx, v, p, (ctx.obj[v], buf.coverage[v]), at=m)
+                target = photo - (1.0 - c)[..., None] * bg
+                # the view's best per-channel gain of the object, profiled out: a brightness
+                # the model gets wrong in this view (an exposure, a colour cast) moves no camera
+                gain = (o * target).sum(0) / np.maximum((o * o).sum(0), 1e-12)
+                return np.concatenate([(o * gain - target).reshape(-1), ridge * np.asarray(p)])
+
+            sol = least_squares(resid, np.zeros(6), diff_step=1e-3, max_nfev=60, x_scale=np.ones(6),
+                                bounds=(-self.MAX_MOTION_PX, self.MAX_MOTION_PX))
+            (o, c), disp = self._rigid_warp(ctx, v, sol.x, (ctx.obj[v], buf.coverage[v]))
+            obj_w[v], cov_w[v] = o, c
+            omega, tau_cam = self.camera_correction(ctx, v, sol.x)
+            covered = buf.coverage[v] > 0
+            shift = float(np.median(disp[covered])) if covered.any() else 0.0
+            shifts.append(shift)
+            per_view.append({"rotation_deg": round(float(np.degrees(np.linalg.norm(omega))), 4),
+                             "translation": round(float(np.linalg.norm(tau_cam)), 5),
+                             "omega": omega.round(6).tolist(),
+                             "tau_world": (buf.c2w[v, :3, :3] @ tau_cam).round(6).tolist(),
+                             "median_motion_px": round(shift, 3)})
+        ctx.cache["pose_rigid"] = (obj_w, cov_w, per_view, np.array(shifts))
+        return ctx.cache["pose_rigid"]
+
+    @staticmethod
+    def refined_c2w(buf: ModelBuffers, per_view: list[dict]) -> np.ndarray:
+        """``[V, 4, 4]`` the written cameras (normalised frame) with :meth:`refine_cameras`'s
+        corrections applied."""
+        from scipy.spatial.transform import Rotation
+
+        out = np.array(buf.c2w, np.float64, copy=True)
+        for v, corr_v in enumerate(per_view):
+            out[v, :3, :3] = buf.c2w[v, :3, :3] @ Rotation.from_rotvec(corr_v["omega"]).as_matrix()
+            out[v, :3, 3] = buf.c2w[v, :3, 3] + np.asarray(corr_v["tau_world"])
+        return out
+
     def extend(self, ctx):
-        obj_w, cov_w, params, shifts = self._fit(ctx)
+        """Camera refinement (:meth:`refine_cameras`), then a per-channel gain."""
+        obj_w, cov_w, per_view, shifts = self.refine_cameras(ctx)
         obj_w, g = refit_gain(ctx, obj_w, cov_w)
         pred = ctx.image(obj_w, cov_w)
-        return Extension(pred, {"affine_px": params, "per_view_shift_px": shifts.round(3).tolist(),
+        rot = np.array([c["rotation_deg"] for c in per_view])
+        return Extension(pred, {"cameras": per_view, "median_rotation_deg": round(float(np.median(rot)), 4),
+                                "median_translation": round(float(np.median([c["translation"] for c in per_view])), 5),
+                                "per_view_shift_px": shifts.round(3).tolist(),
                                 "rgb_gain": g.round(4).tolist()}, where=change_beyond_gain(ctx, pred, g))
 
 

@@ -104,6 +104,28 @@ def _noise_section(noise: dict | None) -> str:
             + "".join(svg))
 
 
+def _short_git(git: str | None) -> str:
+    """The report's git hash shortened to 10 digits, its ``-dirty`` mark kept."""
+    if not git:
+        return "unknown (not a git checkout)"
+    return git[:10] + ("-dirty" if git.endswith("-dirty") else "")
+
+
+def _refined_cameras_note(report: dict) -> str:
+    """When the verdict is ``pose_error``: what the camera refinement found and where its
+    cameras are."""
+    if report["verdict"]["effect"] != "pose_error":
+        return ""
+    row = next((r for r in report["effects"] if r["name"] == "pose_error"), None)
+    p = (row or {}).get("params") or {}
+    if "cameras_file" not in p:
+        return ""
+    return (f"<p>The refined cameras are turned by {_fmt(p.get('median_rotation_deg'), 3)}&deg; and moved by "
+            f"{_fmt(p.get('median_translation'), 4)} (normalised units; medians over the views) from the written ones. "
+            f"They are in <code>{html.escape(p['cameras_file'])}</code>: put it beside the photos in place of their "
+            "<code>cameras.npz</code> and fit again, or fit with <code>--train-cameras</code>.</p>")
+
+
 def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
     from ..data.image_io import linear_to_srgb
 
@@ -117,11 +139,12 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
              "</style></head><body>",
              "<h1>Sim-to-real gap diagnosis</h1>",
              f"<p>run <code>{html.escape(str(report.get('run')))}</code>, captures <code>{html.escape(str(report.get('dataset')))}</code>"
-             f", git {html.escape(report.get('git', '')[:10])}</p>",
+             f", git {html.escape(_short_git(report.get('git')))}</p>",
              f"<h2>Verdict: {html.escape(verdict['effect'])}</h2>",
              f"<p>gap closed on held-out pixels {_fmt(verdict['gap_closed'], 3)}, confidence {_fmt(verdict['confidence'], 3)}."
              f" Gap: PSNR {gap['psnr']:.2f} dB, L1 {gap['l1']:.5f} (noise floor {gap['floor_l1']:.5f}).</p>",
              (f"<p>{html.escape(verdict['reason'])}.</p>" if verdict.get("reason") else ""),
+             _refined_cameras_note(report),
              (f"<p>The light/material scale refit alone (per-channel gain "
               f"{html.escape(str(report['scale_refit']['rgb_gain']))}) closes {_fmt(report['scale_refit']['gap_closed'], 3)}"
               f" of the gap; every extension includes it.</p>" if report.get("scale_refit") else ""),
