@@ -205,3 +205,18 @@ def test_real_ethiopian_head():
     compute_scale_mat(vs.K, c2w_world, vs.masks)
     assert time.process_time() - t0 < 2.0
 
+
+
+def test_resampled_views_keep_the_files_intrinsics(tmp_path, idr_scene):
+    """A run fitted at a lower resolution knows the intrinsics of the files themselves (what
+    a cameras.npz written for those files must hold), also in a subset of its views."""
+    from invrender.data.resample import resample_viewset, scale_intrinsics
+
+    write_idr(tmp_path, idr_scene)
+    vs = load_dataset(tmp_path)
+    assert vs.K_files is None
+    small = resample_viewset(vs, downscale=2)
+    np.testing.assert_allclose(small.K, scale_intrinsics(vs.K, 0.5, 0.5))
+    np.testing.assert_allclose(small.K_files, vs.K)
+    np.testing.assert_allclose(small.subset([1, 0]).K_files, vs.K[[1, 0]])
+    np.testing.assert_allclose(resample_viewset(small, downscale=2).K_files, vs.K)

@@ -352,6 +352,15 @@ def test_camera_refinement_recovers_the_cameras_with_their_parallax(tmp_path):
             K_v, c2w_v = decompose_projection(npz[f"world_mat_{v}"] @ npz[f"scale_mat_{v}"])
             np.testing.assert_allclose(K_v, K, atol=1e-6)
             np.testing.assert_allclose(c2w_v, refined[v], atol=1e-6)
+    # diagnosed at a quarter of the files' size (fit --downscale 4): the files' intrinsics
+    from invrender.data.resample import scale_intrinsics
+
+    files_K = scale_intrinsics(np.tile(K, (n, 1, 1)), 4.0, 4.0)
+    write_refined_cameras(tmp_path / "full.npz", dataclasses.replace(buf, K_files=files_K), cams)
+    with np.load(tmp_path / "full.npz") as npz:
+        K_v, c2w_v = decompose_projection(npz["world_mat_0"] @ npz["scale_mat_0"])
+        np.testing.assert_allclose(K_v, files_K[0], atol=1e-6)
+        np.testing.assert_allclose(c2w_v, refined[0], atol=1e-6)
     for v in range(n):
         _, hit_v, t_v, _ = shot[v]
         yy, xx = np.nonzero(hit_v)

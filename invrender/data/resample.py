@@ -58,4 +58,5 @@ def resample_viewset(vs: ViewSet, downscale: int | None = None, res: int | None 
         K = scale_intrinsics(vs.K, new_w / w, new_h / h)
     else:
         return vs
-    return dataclasses.replace(vs, images=images, masks=cover >= 0.5, K=K)
+    return dataclasses.replace(vs, images=images, masks=cover >= 0.5, K=K,
+                               K_files=vs.K.copy() if vs.K_files is None else vs.K_files)

@@ -46,6 +46,9 @@ class ViewSet:
     """``gt/`` directory with ground truth (synthetic captures), else ``None``."""
     warnings: list[str] = field(default_factory=list)
     """Non-fatal problems found while loading (e.g. soft masks thresholded)."""
+    K_files: np.ndarray | None = None
+    """Intrinsics ``[n_views, 3, 3]`` at the files' own resolution when the views were
+    resampled (:func:`invrender.data.resample.resample_viewset`); ``None``: ``K`` is."""
 
     @property
     def n_views(self) -> int:
@@ -87,6 +90,7 @@ class ViewSet:
             scale_mat=self.scale_mat, view_ids=[self.view_ids[i] for i in idx],
             image_paths=[self.image_paths[i] for i in idx], format=self.format, root=self.root,
             gt_dir=self.gt_dir, warnings=list(self.warnings),
+            K_files=None if self.K_files is None else self.K_files[idx],
         )
 
 

@@ -74,6 +74,9 @@ class ModelBuffers:
     scale_mat: np.ndarray | None = None
     """``[4, 4]`` normalised to dataset world coordinates (``p_world = scale_mat @ p_norm``,
     IDR's ``scale_mat``); None: unknown (the normalised frame is the world's)."""
+    K_files: np.ndarray | None = None
+    """``[V, 3, 3]`` the capture's intrinsics at its files' resolution, when the run was
+    fitted at another (``--downscale``, ``--res``); None: ``K``."""
     timings: dict = field(default_factory=dict)
     """Seconds spent per part."""
     anisotropic_change: np.ndarray | None = None
@@ -346,7 +349,8 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
         aniso = np.stack([_fill_nearest(a, hit_all) for a in aniso])
     return ModelBuffers(**_photo_fields(vs, covered), hit=hit_all, view_ids=list(vs.view_ids),
                         train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(),
-                        scale_mat=np.array(vs.scale_mat, np.float64), independent=not fitted.own_capture,
+                        scale_mat=np.array(vs.scale_mat, np.float64), K_files=vs.K_files,
+                        independent=not fitted.own_capture,
                         timings={"render": t_render, "anisotropic_quadrature": t_aniso},
                         anisotropic_change=aniso, anisotropic_axes=axes, **bufs)
 

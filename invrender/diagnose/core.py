@@ -255,8 +255,10 @@ def write_refined_cameras(path: str | Path, buf, cameras: list[dict]) -> None:
     corrected it (:meth:`PoseError.refine_cameras`): ``world_mat_<n>`` = K [R | t] of the
     corrected camera in the capture's world frame, ``scale_mat_<n>`` the capture's
     normalisation, so that ``world_mat @ scale_mat`` projects normalised points (IDR's
-    convention); ``<n>`` is the capture's own view number. Put beside the photos in place of
-    their ``cameras.npz`` to fit again with the corrected poses."""
+    convention); ``<n>`` is the capture's own view number, and K its intrinsics at its files'
+    resolution (``ModelBuffers.K_files``: a run fitted with ``--downscale`` or ``--res`` is
+    diagnosed at its own). Put beside the photos in place of their ``cameras.npz`` to fit
+    again with the corrected poses."""
     from ..data.viewset import compose_projection
     from .effects import PoseError
 
@@ -264,7 +266,8 @@ def write_refined_cameras(path: str | Path, buf, cameras: list[dict]) -> None:
     c2w = PoseError.refined_c2w(buf, cameras)
     mats = {}
     for v, n in enumerate(buf.view_ids):
-        mats[f"world_mat_{n}"] = compose_projection(buf.K[v], c2w[v]) @ np.linalg.inv(S)
+        K = buf.K[v] if buf.K_files is None else buf.K_files[v]
+        mats[f"world_mat_{n}"] = compose_projection(K, c2w[v]) @ np.linalg.inv(S)
         mats[f"scale_mat_{n}"] = S
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     np.savez(path, **mats)

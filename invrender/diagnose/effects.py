@@ -1059,9 +1059,9 @@ class PoseError(Effect):
         layer and coverage best match the photo, least squares on the view's fit pixels
         (:meth:`_rigid_warp`, with a weak pull to no correction, within
         :attr:`MAX_MOTION_PX`), the view's per-channel gain of the object profiled out (so
-        that its exposure or colour cast is not matched by moving its camera). Unlike the affine warp of the
-        signature it has the parallax of a moved camera and none of the shears no camera
-        makes. Returns ``(obj [V, H, W, 3], coverage [V, H, W], per view: {rotation_deg,
+        that its exposure or colour cast is not matched by moving its camera). Unlike the
+        affine warp of the signature it has the parallax of a moved camera and none of the
+        shears no camera makes. Returns ``(obj [V, H, W, 3], coverage [V, H, W], per view: {rotation_deg,
         translation, omega, tau_world, median_motion_px}, [V] median motion px)``; the
         translation is in the normalised frame (the bounding sphere's radius 1)."""
         from scipy.optimize import least_squares
