@@ -264,6 +264,32 @@ def test_pose_error_is_a_motion_the_outline_and_the_shading_agree_on():
     assert fat.score < 0.1 and not fat.supported
 
 
+def test_a_fit_that_refined_its_training_poses_shows_its_pose_error_in_the_held_out_views():
+    """A run fitted with ``--train-cameras`` is rendered through the poses it fitted to its
+    training views, which therefore line up; only its held-out views (written poses) can
+    show that the capture's cameras are off, and the signature reads those."""
+    import dataclasses
+
+    from scipy import ndimage
+
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers(offsets=RIG_OFFSETS)
+    obj = buf.coverage[..., None] * buf.radiance
+    img, cov = buf.composite().copy(), buf.coverage.copy()
+    for v in buf.held:  # only the held-out views' cameras are off
+        cov[v] = ndimage.shift(buf.coverage[v], (1.2, -0.9), order=1, mode="nearest")
+        img[v] = ndimage.shift(obj[v], (1.2, -0.9, 0), order=1, mode="nearest") + (1 - cov[v])[..., None] * buf.background[v]
+    photos = with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0)), mask=cov >= 0.5)
+    pose = LIBRARY["pose_error"]
+    written = pose.signature(Context(photos, make_split(photos), 0.005, 0.0))
+    assert not written.supported  # 2 of 6 views: the median over all of them does not move
+    refined = dataclasses.replace(photos, poses_fitted=True)
+    sig = pose.signature(Context(refined, make_split(refined), 0.005, 0.0))
+    assert sig.supported and sig.score == pytest.approx(np.hypot(1.2, 0.9), rel=0.15)
+
+
 def _look_at(centre) -> np.ndarray:
     """``[4, 4]`` camera-to-world (OpenCV axes) at *centre*, looking at the origin."""
     z = -np.asarray(centre, float) / np.linalg.norm(centre)

@@ -92,6 +92,11 @@ class ModelBuffers:
     (:meth:`invrender.diagnose.where.Split.folds`). False: the run's own capture, whose
     held-out views are the fit's."""
 
+    poses_fitted: bool = False
+    """The run refined its training views' poses (``fit --train-cameras``) and these are its
+    own photos: those views are rendered through the fitted poses, so only the held-out
+    views can show a pose error."""
+
     @property
     def n_views(self) -> int:
         return int(self.photo.shape[0])

@@ -332,7 +332,8 @@ def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, qu
     t0 = time.perf_counter()
     fitted = load_fitted_run(run, dataset)
     buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects)
-    buf = dataclasses.replace(buf, independent=not fitted.own_capture)
+    buf = dataclasses.replace(buf, independent=not fitted.own_capture,
+                              poses_fitted=fitted.own_capture and fitted.training_poses == "refined")
     t_render = time.perf_counter() - t0
     t_pt = 0.0
     if layers is None and any(LIBRARY[e].needs == "pathtraced" for e in cfg.effects):

@@ -928,8 +928,13 @@ class PoseError(Effect):
         return out
 
     def signature(self, ctx):
+        """The median over the views of :meth:`agreed_motion`; over the held-out views only
+        when the fit refined the training views' poses (``ModelBuffers.poses_fitted``: those
+        are rendered through the poses fitted to them)."""
         sil = self.silhouette_motion(ctx)
-        ok = sil["valid"]
+        ok = sil["valid"].copy()
+        if ctx.buf.poses_fitted and not ctx.buf.independent:
+            ok &= np.isin(np.arange(ctx.buf.n_views), ctx.split.held)
         agreed = self.agreed_motion(ctx)
         s = float(np.median(agreed[ok])) if ok.any() else 0.0
         _, _, _, shading = self._fit(ctx)

@@ -120,8 +120,11 @@ def _refined_cameras_note(report: dict) -> str:
     p = (row or {}).get("params") or {}
     if "cameras_file" not in p:
         return ""
-    return (f"<p>The refined cameras are turned by {_fmt(p.get('median_rotation_deg'), 3)}&deg; and moved by "
-            f"{_fmt(p.get('median_translation'), 4)} (normalised units; medians over the views) from the written ones. "
+    motion = float(np.median(p["per_view_shift_px"])) if p.get("per_view_shift_px") else None
+    return (f"<p>The refined cameras move the image by {_fmt(motion, 3)} px from the written ones (median over the "
+            f"views); they are turned by {_fmt(p.get('median_rotation_deg'), 3)}&deg; and moved by "
+            f"{_fmt(p.get('median_translation'), 4)} normalised units (a turn and a move that orbit the object trade "
+            "against each other; the image motion is what the photos fix). "
             f"They are in <code>{html.escape(p['cameras_file'])}</code>: put it beside the photos in place of their "
             "<code>cameras.npz</code> and fit again, or fit with <code>--train-cameras</code>.</p>")
 
