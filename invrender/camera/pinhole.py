@@ -51,6 +51,18 @@ def rig_similarity(R_src: np.ndarray, c_src: np.ndarray, R_dst: np.ndarray, c_ds
     return s, Q, md - s * Q @ ms
 
 
+def apply_pose_corrections(c2w: np.ndarray, omega: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """``[n, 4, 4]`` camera-to-world *c2w* with per-view corrections applied, the convention
+    of :class:`CameraRig`: rotation ``R @ rotvec(omega)``, centre ``c + tau`` (*omega*,
+    *tau* ``[n, 3]``; *tau* in the frame of *c2w*'s centres)."""
+    from scipy.spatial.transform import Rotation
+
+    out = np.array(c2w, np.float64, copy=True)
+    out[:, :3, :3] = out[:, :3, :3] @ Rotation.from_rotvec(np.asarray(omega, np.float64)).as_matrix()
+    out[:, :3, 3] += np.asarray(tau, np.float64)
+    return out
+
+
 def remove_rig_motion(R: np.ndarray, centre: np.ndarray, omega: np.ndarray, tau: np.ndarray,
                       reach: float = 1.0) -> tuple[np.ndarray, np.ndarray, dict]:
     """Fix the gauge of pose refinement. Photos cannot tell a rig that moved as a whole
@@ -139,13 +151,6 @@ class CameraRig:
 
     def corrected_c2w(self) -> np.ndarray:
         """Camera-to-world matrices with the fitted corrections applied, ``[n, 4, 4]``."""
-        from scipy.spatial.transform import Rotation
-
-        R, c = self._R_host, self._centre_host
-        out = np.tile(np.eye(4), (self.n_views, 1, 1))
-        om = np.array(self.omega).reshape(-1, 3)
-        ta = np.array(self.tau).reshape(-1, 3)
-        for i in range(self.n_views):
-            out[i, :3, :3] = R[i] @ Rotation.from_rotvec(om[i]).as_matrix()
-            out[i, :3, 3] = c[i] + ta[i]
-        return out
+        written = np.tile(np.eye(4), (self.n_views, 1, 1))
+        written[:, :3, :3], written[:, :3, 3] = self._R_host, self._centre_host
+        return apply_pose_corrections(written, np.array(self.omega).reshape(-1, 3), np.array(self.tau).reshape(-1, 3))

@@ -994,9 +994,10 @@ class PoseError(Effect):
         last at the half-size radius); then its centre moved along x and y while it turns to
         keep looking at the point on its axis at the view's median depth (an orbit, which
         moves the image only by the parallax of depths other than that one; in px of the
-        move's motion before the turn), and along z (at the half-size radius). A sideways move and a turn image a shallow object almost
-        alike; in these coordinates the photos fix the turn, and the orbit only as far as the
-        parallax shows, so the weak pull to no correction settles what they leave open."""
+        move's motion before the turn), and along z (at the half-size radius). A sideways
+        move and a turn image a shallow object almost alike; in these coordinates the photos
+        fix the turn, and the orbit only as far as the parallax shows, so the weak pull to no
+        correction settles what they leave open."""
         scale = cls._rays(ctx)[2][v]
         q = np.asarray(p, np.float64) / scale
         omega, tau = q[:3].copy(), q[3:]
@@ -1066,9 +1067,9 @@ class PoseError(Effect):
         :attr:`MAX_MOTION_PX`), the view's per-channel gain of the object profiled out (so
         that its exposure or colour cast is not matched by moving its camera). Unlike the
         affine warp of the signature it has the parallax of a moved camera and none of the
-        shears no camera makes. Returns ``(obj [V, H, W, 3], coverage [V, H, W], per view: {rotation_deg,
-        translation, omega, tau_world, median_motion_px}, [V] median motion px)``; the
-        translation is in the normalised frame (the bounding sphere's radius 1)."""
+        shears no camera makes. Returns ``(obj [V, H, W, 3], coverage [V, H, W], per view:
+        {rotation_deg, translation, omega, tau_world, median_motion_px}, [V] median motion
+        px)``; the translation is in the normalised frame (the bounding sphere's radius 1)."""
         from scipy.optimize import least_squares
 
         if "pose_rigid" in ctx.cache:
@@ -1111,13 +1112,9 @@ class PoseError(Effect):
     def refined_c2w(buf: ModelBuffers, per_view: list[dict]) -> np.ndarray:
         """``[V, 4, 4]`` the written cameras (normalised frame) with :meth:`refine_cameras`'s
         corrections applied."""
-        from scipy.spatial.transform import Rotation
+        from ..camera.pinhole import apply_pose_corrections
 
-        out = np.array(buf.c2w, np.float64, copy=True)
-        for v, corr_v in enumerate(per_view):
-            out[v, :3, :3] = buf.c2w[v, :3, :3] @ Rotation.from_rotvec(corr_v["omega"]).as_matrix()
-            out[v, :3, 3] = buf.c2w[v, :3, 3] + np.asarray(corr_v["tau_world"])
-        return out
+        return apply_pose_corrections(buf.c2w, [c["omega"] for c in per_view], [c["tau_world"] for c in per_view])
 
     def extend(self, ctx):
         """Camera refinement (:meth:`refine_cameras`), then a per-channel gain."""
