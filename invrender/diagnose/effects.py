@@ -952,8 +952,8 @@ class PoseError(Effect):
     image motion (a lateral shift and a rotation about the orthogonal axis differ only by
     the parallax across the object's depth; the pull keeps that direction bounded)."""
 
-    @staticmethod
-    def _rays(ctx):
+    @classmethod
+    def _rays(cls, ctx):
         """Per view, what the rigid warp reads, made once per context: ``[V, H, W, 3]`` the
         camera-frame unit rays of the pixels, ``[V, H, W]`` the model's depth along them
         (pixels without a hit take the nearest hit's, so an outline can move onto them), and
@@ -963,7 +963,7 @@ class PoseError(Effect):
 
             buf = ctx.buf
             n_v, h, w = buf.coverage.shape
-            yy, xx = np.mgrid[0:h, 0:w].astype(np.float64)
+            yy, xx = cls._grid(ctx)[:2]
             pix = np.stack([xx, yy, np.ones_like(xx)], -1)  # [H, W, 3], the renderer's (col, row, 1)
             depth = _fill_nearest(buf.depth[..., None].astype(np.float64), buf.hit)[..., 0]
             rays, focal, z_ref = [], [], []
@@ -1028,8 +1028,7 @@ class PoseError(Effect):
         from scipy.spatial.transform import Rotation
 
         rays, depth, _ = cls._rays(ctx)
-        h, w = depth.shape[1:]
-        yy, xx = np.mgrid[0:h, 0:w]
+        yy, xx = cls._grid(ctx)[:2]
         sel = (slice(None), slice(None)) if at is None else np.nonzero(at)
         Kv = ctx.buf.K[v]
         Kinv = np.linalg.inv(Kv)
