@@ -613,6 +613,35 @@ def test_noise_where_map_follows_the_noise_not_the_models_smooth_error(tmp_path)
     assert np.mean(ious) > np.mean(base_ious) + 0.2, (np.mean(ious), np.mean(base_ious))
 
 
+def test_noise_where_map_marks_a_weak_extra_noise_where_it_is_strongest():
+    """Extra shot noise (variance 0.002 x) beside a floor that grows like Monte Carlo noise,
+    (0.05 x)^2: the extra noise is fitted as a sensor's, read + shot x, so the map ranks the
+    bright pixels first. The difference of the measured and the floor's curves (the rule
+    before) is positive only in a window of dark mid-tones here, and its map's top 10 %
+    matched the extra noise's at IoU 0.11; a map that is only the object's coverage scores
+    0.23."""
+    from invrender.diagnose.core import make_context
+    from invrender.diagnose.effects import Noise, extra_noise, measured_noise
+
+    buf, rng = fake_buffers()
+    clean = buf.composite()
+    x = np.maximum(clean, 0)
+    n_extra = rng.normal(size=clean.shape) * np.sqrt(0.002 * x)
+    ctx = make_context(with_photo(buf, clean + rng.normal(size=clean.shape) * 0.05 * x + n_extra), _cfg())
+    extra = extra_noise(ctx, measured_noise(ctx))
+    assert extra.read >= 0 and extra.shot > 0
+    where = Noise.expected_extra_noise(ctx, extra)
+    gt = np.abs(n_extra).mean(-1) * (buf.coverage > 0)
+
+    def top_iou(a, b):
+        ta, tb = a >= np.quantile(a, 0.9), b >= np.quantile(b, 0.9)
+        return (ta & tb).sum() / (ta | tb).sum()
+
+    iou = np.mean([top_iou(where[v], gt[v]) for v in range(buf.n_views)])
+    coverage_only = np.mean([top_iou((buf.coverage[v] > 0).astype(float), gt[v]) for v in range(buf.n_views)])
+    assert iou > coverage_only + 0.04 and iou > 0.27, (iou, coverage_only)
+
+
 def test_report_outside_a_git_checkout(tmp_path, monkeypatch):
     """An installed package has no git hash: the report says so instead of failing."""
     import invrender.diagnose.core as core

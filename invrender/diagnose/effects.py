@@ -676,18 +676,23 @@ class Noise(Effect):
 
     def extend(self, ctx):
         nm = measured_noise(ctx)
+        extra = extra_noise(ctx, nm)
         return Extension(None, {"read_variance": nm.read, "shot_variance_per_unit": nm.shot,
-                                "model": "var = read + shot x"}, noise=nm, where=self.expected_extra_noise(ctx, nm))
+                                "model": "var = read + shot x",
+                                "extra_read_variance": extra.read, "extra_shot_variance_per_unit": extra.shot,
+                                "extra_model": "var beyond the floor = extra_read + extra_shot x"},
+                         noise=nm, where=self.expected_extra_noise(ctx, extra))
 
     @staticmethod
-    def expected_extra_noise(ctx, nm: NoiseModel) -> np.ndarray:
+    def expected_extra_noise(ctx, extra: NoiseModel) -> np.ndarray:
         """``[V, H, W]`` E[|n|] per pixel (mean over channels) of the noise beyond the floor,
         given the residual: each pixel's residual less its neighbourhood's (a Gaussian of 2 px:
         the model's error is smooth at that scale, white noise is not) is n + f, with n the extra
-        noise, variance ``nm.variance(x) - floor(x)``, and f the floor's noise. The posterior of
-        n is Gaussian (mean k r, variance k var_f, k = var_n / (var_n + var_f)) and E|n| its
-        folded mean. Where the noise is, in a map: the pixels whose residual is both large and
-        at intensities where the extra noise is strong, rather than every large residual."""
+        noise, variance ``extra.variance(x)`` (:func:`extra_noise`), and f the floor's noise. The
+        posterior of n is Gaussian (mean k r, variance k var_f, k = var_n / (var_n + var_f)) and
+        E|n| its folded mean. Where the noise is, in a map: the pixels whose residual is both
+        large and at intensities where the extra noise is strong, rather than every large
+        residual."""
         from scipy import ndimage
         from scipy.special import erf
 
@@ -697,11 +702,43 @@ class Noise(Effect):
         r_white = r - np.stack([ndimage.gaussian_filter(r[..., c], (0, 2.0, 2.0)) for c in range(3)], -1)
         x = np.maximum(ctx.base, 0.0)
         var_f = np.maximum(floor_variance(ctx, x), 1e-12)
-        var_n = np.maximum(nm.variance(x) - var_f, 0.0)
+        var_n = extra.variance(x)
         k = var_n / (var_n + var_f)
         mu, sd = k * r_white, np.sqrt(k * var_f) + 1e-12
         folded = sd * np.sqrt(2 / np.pi) * np.exp(-0.5 * (mu / sd) ** 2) + mu * erf(mu / (sd * np.sqrt(2)))
         return np.where(ctx.buf.coverage > 0, folded.mean(-1), 0.0)
+
+
+def extra_noise(ctx: Context, nm: NoiseModel) -> NoiseModel:
+    """The noise beyond the floor as a sensor's, ``var = read + shot x`` with both >= 0: fitted
+    to the measured white-noise variance less the floor's, per intensity bin of the
+    measurement (``nm.profile``), each bin weighted by 1 / the floor's variance (relative
+    errors: the bright bins' variances are the largest but no better known).
+
+    The difference of the two fitted curves, ``nm.variance(x) - floor(x)``, is not a sensor's:
+    the floor is capped at the nominal capture's variance, whose quadratic term makes the
+    difference rise and then fall with x, and where the extra noise is weak the difference is
+    positive only in a window of mid-tones, so a map from it marked those instead of the
+    brightest pixels, where the extra shot noise is largest (docs/benchmarks.md, the ninth
+    session of 2026-12-18). Without a profile, or where no bin rises above the floor: the
+    measured noise's own shape, scaled to that difference at the median intensity (to 10^-3
+    of it where the difference is 0 too: the map's ranking is then the measured noise's)."""
+    from scipy.optimize import nnls
+
+    prof = nm.profile
+    if prof is not None:
+        ok = (prof.weight > 0) & np.isfinite(prof.intensity) & np.isfinite(prof.variance)
+        if ok.sum() >= 2:
+            x = prof.intensity[ok]
+            f = np.maximum(floor_variance(ctx, x), 1e-12)
+            coef = nnls(np.stack([np.ones_like(x), x], -1) / f[:, None], (prof.variance[ok] - f) / f)[0]
+            if coef.max() > 0:
+                return NoiseModel(float(coef[0]), float(coef[1]), nm.n_pixels)
+    x = np.array([float(np.median(ctx.base[ctx.buf.hit])) if ctx.buf.hit.any() else 0.5])
+    total = float(nm.variance(x)[0])
+    share = max(total - float(floor_variance(ctx, x)[0]), 0.0) / total if total > 0 else 0.0
+    share = share if share > 0 else 1e-3
+    return NoiseModel(nm.read * share, nm.shot * share, nm.n_pixels)
 
 
 def measured_noise(ctx: Context) -> NoiseModel:
