@@ -642,6 +642,39 @@ def test_noise_where_map_marks_a_weak_extra_noise_where_it_is_strongest():
     assert iou > coverage_only + 0.04 and iou > 0.27, (iou, coverage_only)
 
 
+def test_noise_where_map_uses_a_floor_that_lies_along_the_pixels_colour():
+    """A floor like an RGB path tracer's Monte Carlo noise, one random factor per pixel that
+    scales all three channels (so it lies along the pixel's colour), plus extra sensor noise,
+    independent per channel: the floor's share along the colour is measured well above 1/3
+    (where a floor the same in every direction measures), and the map that uses it finds the
+    extra noise better than one that takes the floor to be the same in every direction. (The
+    share is measured less the fitted extra noise, which falls short of the true extra noise
+    here, so it comes out at 0.70, not 1.)"""
+    from invrender.diagnose.core import make_context
+    from invrender.diagnose.effects import Noise, extra_noise, floor_share_along_colour, measured_noise
+
+    def top_iou(a, b):
+        ta, tb = a >= np.quantile(a, 0.9), b >= np.quantile(b, 0.9)
+        return (ta & tb).sum() / (ta | tb).sum()
+
+    buf, rng = fake_buffers()
+    clean = buf.composite()
+    x = np.maximum(clean, 0)
+    floor = rng.normal(size=clean.shape[:3])[..., None] * 0.08 * x  # along the colour
+    n_extra = rng.normal(size=clean.shape) * np.sqrt(0.002 * x)
+    ctx = make_context(with_photo(buf, clean + floor + n_extra), _cfg())
+    extra = extra_noise(ctx, measured_noise(ctx))
+    share = floor_share_along_colour(ctx, extra)
+    assert share > 0.6, share
+    gt = np.abs(n_extra).mean(-1) * (buf.coverage > 0)
+    iou = {s: np.mean([top_iou(m, g) for m, g in zip(Noise.expected_extra_noise(ctx, extra, s), gt)])
+           for s in (share, 1.0 / 3.0)}
+    assert iou[share] > iou[1.0 / 3.0] + 0.03, iou
+    # a floor the same in every direction
+    iso = make_context(with_photo(buf, clean + rng.normal(size=clean.shape) * 0.08 * x / np.sqrt(3)), _cfg())
+    assert floor_share_along_colour(iso, extra_noise(iso, measured_noise(iso))) < 0.45
+
+
 def test_report_outside_a_git_checkout(tmp_path, monkeypatch):
     """An installed package has no git hash: the report says so instead of failing."""
     import invrender.diagnose.core as core

@@ -677,22 +677,30 @@ class Noise(Effect):
     def extend(self, ctx):
         nm = measured_noise(ctx)
         extra = extra_noise(ctx, nm)
+        share = floor_share_along_colour(ctx, extra)
         return Extension(None, {"read_variance": nm.read, "shot_variance_per_unit": nm.shot,
                                 "model": "var = read + shot x",
                                 "extra_read_variance": extra.read, "extra_shot_variance_per_unit": extra.shot,
-                                "extra_model": "var beyond the floor = extra_read + extra_shot x"},
-                         noise=nm, where=self.expected_extra_noise(ctx, extra))
+                                "extra_model": "var beyond the floor = extra_read + extra_shot x",
+                                "floor_share_along_colour": share},
+                         noise=nm, where=self.expected_extra_noise(ctx, extra, share))
 
     @staticmethod
-    def expected_extra_noise(ctx, extra: NoiseModel) -> np.ndarray:
+    def expected_extra_noise(ctx, extra: NoiseModel, share: float | None = None) -> np.ndarray:
         """``[V, H, W]`` E[|n|] per pixel (mean over channels) of the noise beyond the floor,
         given the residual: each pixel's residual less its neighbourhood's (a Gaussian of 2 px:
         the model's error is smooth at that scale, white noise is not) is n + f, with n the extra
-        noise, variance ``extra.variance(x)`` (:func:`extra_noise`), and f the floor's noise. The
-        posterior of n is Gaussian (mean k r, variance k var_f, k = var_n / (var_n + var_f)) and
-        E|n| its folded mean. Where the noise is, in a map: the pixels whose residual is both
-        large and at intensities where the extra noise is strong, rather than every large
-        residual."""
+        noise and f the floor's, both Gaussian 3-vectors over the channels. n has variance
+        ``extra.variance(x)`` (:func:`extra_noise`) in each channel, independently, as a
+        sensor's photosites do. f has the floor's variance summed over the channels, split
+        between the direction of the pixel's colour (the model's radiance) and the two
+        directions orthogonal to it by *share* (:func:`floor_share_along_colour`, measured on
+        the training residual, when None): Monte Carlo noise of an RGB path tracer is nearly all along the
+        colour (every channel follows the same paths), a camera's noise is not. The posterior
+        of n is Gaussian (mean G r, covariance C_n - G C_n, G = C_n (C_n + C_f)^-1) and E|n| its
+        folded mean per channel. Where the noise is, in a map: the pixels whose residual is
+        large in the directions the floor does not fill, at intensities where the extra noise
+        is strong, rather than every large residual."""
         from scipy import ndimage
         from scipy.special import erf
 
@@ -701,12 +709,64 @@ class Noise(Effect):
         # of the pixel's own noise
         r_white = r - np.stack([ndimage.gaussian_filter(r[..., c], (0, 2.0, 2.0)) for c in range(3)], -1)
         x = np.maximum(ctx.base, 0.0)
-        var_f = np.maximum(floor_variance(ctx, x), 1e-12)
-        var_n = extra.variance(x)
-        k = var_n / (var_n + var_f)
-        mu, sd = k * r_white, np.sqrt(k * var_f) + 1e-12
-        folded = sd * np.sqrt(2 / np.pi) * np.exp(-0.5 * (mu / sd) ** 2) + mu * erf(mu / (sd * np.sqrt(2)))
-        return np.where(ctx.buf.coverage > 0, folded.mean(-1), 0.0)
+        share = floor_share_along_colour(ctx, extra) if share is None else share
+        eye = np.eye(3)
+        out = np.zeros(x.shape[:3])
+        for v in range(len(x)):  # per view: [H, W, 3, 3] matrices
+            var_f = np.maximum(floor_variance(ctx, x[v]), 1e-12).sum(-1)  # [H, W] over the channels
+            colour = _colour_direction(x[v])
+            along = colour[..., :, None] * colour[..., None, :]
+            cov_f = var_f[..., None, None] * (share * along + (1.0 - share) * (eye - along) / 2.0)
+            cov_n = extra.variance(x[v])[..., :, None] * eye
+            gain = cov_n @ np.linalg.inv(cov_n + cov_f)
+            mu = (gain @ r_white[v][..., :, None])[..., 0]
+            sd = np.sqrt(np.maximum(np.diagonal(cov_n - gain @ cov_n, axis1=-2, axis2=-1), 0.0)) + 1e-12
+            folded = sd * np.sqrt(2 / np.pi) * np.exp(-0.5 * (mu / sd) ** 2) + mu * erf(mu / (sd * np.sqrt(2)))
+            out[v] = folded.mean(-1)
+        return np.where(ctx.buf.coverage > 0, out, 0.0)
+
+
+def _colour_direction(x: np.ndarray) -> np.ndarray:
+    """``[..., 3]`` unit RGB direction of linear radiance *x* (grey where *x* is black)."""
+    norm = np.linalg.norm(x, axis=-1, keepdims=True)
+    return np.where(norm > 1e-6, x / np.maximum(norm, 1e-6), 1.0 / np.sqrt(3.0))
+
+
+FLOOR_SHARE_RANGE = (1.0 / 3.0, 0.99)
+"""Bounds of :func:`floor_share_along_colour`: 1/3 is a floor the same in every direction;
+the upper bound keeps the floor's covariance invertible (clean 64-spp `knot` and `bowl`
+captures measure 0.989 and 0.978, docs/benchmarks.md, ninth session of 2026-12-18)."""
+
+
+def floor_share_along_colour(ctx: Context, extra: NoiseModel) -> float:
+    """The share of the floor's pixel-scale variance along each pixel's colour, measured on
+    the training residual: Immerkaer's high-pass of each channel, projected on the model's
+    colour direction and on the plane orthogonal to it, robust variances (medians of
+    squares over chi-square medians), less the extra noise's variance (the same in every
+    direction) at the median of the pixels. Within :data:`FLOOR_SHARE_RANGE`; 1/3 where too
+    few pixels."""
+    from scipy import ndimage
+
+    from .where import IMMERKAER
+
+    valid = ctx.split.train_mask() & ctx.buf.hit
+    if not ctx.buf.hdr:
+        valid &= ctx.buf.photo.max(-1) < SATURATED
+    valid = np.stack([ndimage.binary_erosion(m, iterations=2) for m in valid])
+    if valid.sum() < 100:
+        return FLOOR_SHARE_RANGE[0]
+    hp = np.stack([np.stack([ndimage.convolve(ctx.residual[v, ..., c], IMMERKAER, mode="nearest") for c in range(3)], -1)
+                   for v in range(len(valid))])[valid] / 6.0  # unit response to white noise
+    x = np.maximum(ctx.base[valid], 0.0)
+    colour = _colour_direction(x)
+    along = (hp * colour).sum(-1)
+    var_along = float(np.median(along**2)) / 0.4549  # chi-square(1) median
+    var_orth = float(np.median(((hp - along[:, None] * colour) ** 2).sum(-1))) / (2.0 * np.log(2.0))  # per dim
+    var_n = float(np.median(extra.variance(x).mean(-1)))
+    f_along, f_orth = max(var_along - var_n, 0.0), max(var_orth - var_n, 0.0)
+    if f_along + 2.0 * f_orth <= 0.0:
+        return FLOOR_SHARE_RANGE[0]
+    return float(np.clip(f_along / (f_along + 2.0 * f_orth), *FLOOR_SHARE_RANGE))
 
 
 def extra_noise(ctx: Context, nm: NoiseModel) -> NoiseModel:
