@@ -109,6 +109,12 @@ def inject(buf, rng, effect: str):
     return with_photo(buf, img)
 
 
+def top_iou(a, b):
+    """The validation's localisation score: IoU of the top 10 % of two maps."""
+    ta, tb = a >= np.quantile(a, 0.9), b >= np.quantile(b, 0.9)
+    return (ta & tb).sum() / (ta | tb).sum()
+
+
 def with_photo(buf, img, mask=None):
     """*buf* against photos *img* (and their *mask*, default the model's), with the background
     plate made from them (as the loaders do)."""
@@ -600,10 +606,6 @@ def test_noise_where_map_follows_the_noise_not_the_models_smooth_error(tmp_path)
     assert rep["verdict"]["effect"] == "noise", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
     assert "expected |effect|" in rep["where"]["map_source"]
 
-    def top_iou(a, b):
-        ta, tb = a >= np.quantile(a, 0.9), b >= np.quantile(b, 0.9)
-        return (ta & tb).sum() / (ta | tb).sum()
-
     ious, base_ious = [], []
     for v in range(buf.n_views):
         w = read_exr(tmp_path / "where" / f"{v:04d}.exr", names=("Y",))[..., 0]
@@ -633,10 +635,6 @@ def test_noise_where_map_marks_a_weak_extra_noise_where_it_is_strongest():
     where = Noise.expected_extra_noise(ctx, extra)
     gt = np.abs(n_extra).mean(-1) * (buf.coverage > 0)
 
-    def top_iou(a, b):
-        ta, tb = a >= np.quantile(a, 0.9), b >= np.quantile(b, 0.9)
-        return (ta & tb).sum() / (ta | tb).sum()
-
     iou = np.mean([top_iou(where[v], gt[v]) for v in range(buf.n_views)])
     coverage_only = np.mean([top_iou((buf.coverage[v] > 0).astype(float), gt[v]) for v in range(buf.n_views)])
     assert iou > coverage_only + 0.04 and iou > 0.27, (iou, coverage_only)
@@ -652,10 +650,6 @@ def test_noise_where_map_uses_a_floor_that_lies_along_the_pixels_colour():
     here, so it comes out at 0.70, not 1.)"""
     from invrender.diagnose.core import make_context
     from invrender.diagnose.effects import Noise, extra_noise, floor_share_along_colour, measured_noise
-
-    def top_iou(a, b):
-        ta, tb = a >= np.quantile(a, 0.9), b >= np.quantile(b, 0.9)
-        return (ta & tb).sum() / (ta | tb).sum()
 
     buf, rng = fake_buffers()
     clean = buf.composite()

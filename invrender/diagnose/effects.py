@@ -695,8 +695,9 @@ class Noise(Effect):
         sensor's photosites do. f has the floor's variance summed over the channels, split
         between the direction of the pixel's colour (the model's radiance) and the two
         directions orthogonal to it by *share* (:func:`floor_share_along_colour`, measured on
-        the training residual, when None): Monte Carlo noise of an RGB path tracer is nearly all along the
-        colour (every channel follows the same paths), a camera's noise is not. The posterior
+        the training residual, when None): Monte Carlo noise of an RGB path tracer is nearly
+        all along the colour (every channel follows the same paths), a camera's noise is not.
+        The posterior
         of n is Gaussian (mean G r, covariance C_n - G C_n, G = C_n (C_n + C_f)^-1) and E|n| its
         folded mean per channel. Where the noise is, in a map: the pixels whose residual is
         large in the directions the floor does not fill, at intensities where the extra noise
@@ -747,16 +748,12 @@ def floor_share_along_colour(ctx: Context, extra: NoiseModel) -> float:
     few pixels."""
     from scipy import ndimage
 
-    from .where import IMMERKAER
+    from .where import immerkaer_highpass
 
-    valid = ctx.split.train_mask() & ctx.buf.hit
-    if not ctx.buf.hdr:
-        valid &= ctx.buf.photo.max(-1) < SATURATED
-    valid = np.stack([ndimage.binary_erosion(m, iterations=2) for m in valid])
+    valid = np.stack([ndimage.binary_erosion(m, iterations=2) for m in _noise_pixels(ctx)])  # as fit_noise
     if valid.sum() < 100:
         return FLOOR_SHARE_RANGE[0]
-    hp = np.stack([np.stack([ndimage.convolve(ctx.residual[v, ..., c], IMMERKAER, mode="nearest") for c in range(3)], -1)
-                   for v in range(len(valid))])[valid] / 6.0  # unit response to white noise
+    hp = immerkaer_highpass(ctx.residual)[valid]
     x = np.maximum(ctx.base[valid], 0.0)
     colour = _colour_direction(x)
     along = (hp * colour).sum(-1)
@@ -806,11 +803,17 @@ def measured_noise(ctx: Context) -> NoiseModel:
     photos, pixels within 2 % of white are left out: clipped highlights have no noise, which
     would read as a response curve that flattens the bright end."""
     if "noise" not in ctx.cache:
-        valid = ctx.split.train_mask() & ctx.buf.hit
-        if not ctx.buf.hdr:
-            valid &= ctx.buf.photo.max(-1) < SATURATED
-        ctx.cache["noise"] = fit_noise(ctx.residual, ctx.base, valid)
+        ctx.cache["noise"] = fit_noise(ctx.residual, ctx.base, _noise_pixels(ctx))
     return ctx.cache["noise"]
+
+
+def _noise_pixels(ctx: Context) -> np.ndarray:
+    """``[V, H, W]`` the training views' object pixels the noise is measured on (in 8-bit
+    photos without the clipped ones, see :func:`measured_noise`)."""
+    valid = ctx.split.train_mask() & ctx.buf.hit
+    if not ctx.buf.hdr:
+        valid &= ctx.buf.photo.max(-1) < SATURATED
+    return valid
 
 
 SATURATED = 0.98

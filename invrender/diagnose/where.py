@@ -254,13 +254,18 @@ class NoiseModel:
         return np.sqrt(2.0 / np.pi * self.variance(x))
 
 
-def _highpass_variance(residual: np.ndarray, valid: np.ndarray) -> np.ndarray:
-    """Per valid pixel and channel, Immerkaer's local noise-variance estimate ``(K * r)^2 / 36``."""
+def immerkaer_highpass(residual: np.ndarray) -> np.ndarray:
+    """``[V, H, W, C]`` Immerkaer's high-pass ``K * r`` of each view and channel, divided by 6
+    (``sqrt(sum K^2)``): white noise of variance s^2 comes out with variance s^2."""
     from scipy import ndimage
 
-    hp = np.stack([np.stack([ndimage.convolve(residual[v, ..., c], IMMERKAER, mode="nearest")
-                             for c in range(residual.shape[-1])], -1) for v in range(len(residual))])
-    return hp[valid] ** 2 / 36.0
+    return np.stack([np.stack([ndimage.convolve(residual[v, ..., c], IMMERKAER, mode="nearest")
+                               for c in range(residual.shape[-1])], -1) for v in range(len(residual))]) / 6.0
+
+
+def _highpass_variance(residual: np.ndarray, valid: np.ndarray) -> np.ndarray:
+    """Per valid pixel and channel, Immerkaer's local noise-variance estimate ``(K * r)^2 / 36``."""
+    return immerkaer_highpass(residual)[valid] ** 2
 
 
 def _binned(x: np.ndarray, sq: np.ndarray, edges: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
