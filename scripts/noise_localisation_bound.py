@@ -85,9 +85,6 @@ def bound(diag: Path, case: Path) -> dict:
             "posterior_true_noise": float(np.mean(post[best])), "posterior_floor_c": best}
 
 
-IMMERKAER = np.array([[1.0, -2.0, 1.0], [-2.0, 4.0, -2.0], [1.0, -2.0, 1.0]])
-
-
 def _views(rep: dict) -> list[int]:
     return rep["gap"]["view_ids"] if rep["gap"]["scoring"].startswith("two-fold") else rep["gap"]["heldout_views"]
 
@@ -102,11 +99,13 @@ def channel_structure(diag: Path, case: Path) -> dict:
     """The white residual's variance along the pixels' colour and per orthogonal dimension."""
     from scipy import ndimage
 
+    from invrender.diagnose.where import immerkaer_highpass
+
     rep = json.loads((diag / "report.json").read_text())
     along, orth = [], []
     for vid in _views(rep):
         r, domain, x = _residual(diag, case, vid)
-        hp = np.stack([ndimage.convolve(r[..., k], IMMERKAER, mode="nearest") for k in range(3)], -1) / 6.0
+        hp = immerkaer_highpass(r[None])[0]
         m = ndimage.binary_erosion(domain, iterations=3) & (x.min(-1) > 0.02)
         c = x[m] / np.linalg.norm(x[m], axis=-1, keepdims=True)
         p = (hp[m] * c).sum(-1)
