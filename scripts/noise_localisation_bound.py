@@ -19,8 +19,10 @@ and, to weigh a floor that is not the same in every colour direction:
 
 * the white residual's variance along each pixel's colour (the model's radiance direction)
   and per dimension orthogonal to it (Immerkaer's high-pass, median of squares, on the
-  interior). Monte Carlo noise of an RGB path tracer is almost all along the colour (every
-  channel follows the same paths); a sensor's noise is the same in every direction;
+  interior), and the share of it the same in every direction (the `noise` signature's
+  `isotropic_share`, here on the scored views). Monte Carlo noise of an RGB path tracer is
+  almost all along the colour (every channel follows the same paths); a sensor's noise is
+  the same in every direction. This part is printed for any capture, not only noise ones;
 * a colour-aware posterior E|n| (n isotropic with the report's fitted extra variance
   ``extra_read + extra_shot x`` per channel, the floor's variance split ``--floor-along``
   along the colour and the rest equally over the other two directions): a prototype of the
@@ -41,6 +43,7 @@ import numpy as np
 
 import invrender  # noqa: F401  (before drjit: picks a working libLLVM)
 from invrender.data.image_io import read_exr
+from invrender.diagnose.effects import ColourSplit
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from validate_diagnosis import top_iou  # noqa: E402
@@ -112,7 +115,8 @@ def channel_structure(diag: Path, case: Path) -> dict:
         along.append(np.median(p**2) / 0.4549)
         orth.append(np.median(((hp[m] - p[:, None] * c) ** 2).sum(-1)) / 1.386)  # chi2(2) median: 2 ln 2 per dim
     a, o = float(np.mean(along)), float(np.mean(orth))
-    return {"along": a, "orthogonal_per_dim": o, "share_along": a / (a + 2 * o)}
+    return {"along": a, "orthogonal_per_dim": o, "share_along": a / (a + 2 * o),
+            "isotropic_share": ColourSplit(a, o).isotropic_share}
 
 
 def colour_aware(diag: Path, case: Path, floor_along: float) -> float:
@@ -151,13 +155,19 @@ def main(argv: list[str]) -> None:
         diag, case = Path(diag), Path(case)
         ch = channel_structure(diag, case)
         line = (f"{diag}: white residual along the colour {ch['along']:.2e}, orthogonal {ch['orthogonal_per_dim']:.2e}"
-                f" per dimension ({ch['share_along']:.3f} along)")
+                f" per dimension ({ch['share_along']:.3f} along; isotropic share {ch['isotropic_share']:.3f},"
+                f" the `noise` signature's statistic)")
         if (case / "gt" / "scene.json").exists() and "noise" in json.loads(
                 (case / "gt" / "scene.json").read_text()).get("effect_params", {}):
             b = bound(diag, case)
             line += (f"; {b['views']} views; where/ {b['where']:.3f}; true std {b['true_std']:.3f}; posterior with the"
-                     f" true noise {b['posterior_true_noise']:.3f} (floor {b['posterior_floor_c']} x); colour-aware"
-                     f" posterior, floor {floor_along:g} along the colour, {colour_aware(diag, case, floor_along):.3f}")
+                     f" true noise {b['posterior_true_noise']:.3f} (floor {b['posterior_floor_c']} x)")
+            rep = json.loads((diag / "report.json").read_text())
+            if "extra_read_variance" in next(e for e in rep["effects"] if e["name"] == "noise")["params"]:
+                line += (f"; colour-aware posterior, floor {floor_along:g} along the colour,"
+                         f" {colour_aware(diag, case, floor_along):.3f}")
+            else:
+                line += "; no colour-aware posterior (the report predates the fitted extra noise)"
         print(line)
 
 

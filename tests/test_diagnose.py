@@ -669,6 +669,63 @@ def test_noise_where_map_uses_a_floor_that_lies_along_the_pixels_colour():
     assert floor_share_along_colour(iso, extra_noise(iso, measured_noise(iso))) < 0.45
 
 
+def colour_aligned_noise(rng, x, shot):
+    """Noise like an RGB path tracer's: one random factor per pixel for all three channels of
+    radiance *x* (``[..., 3]``), so it lies along the pixel's colour, with variance about
+    ``shot`` x per channel."""
+    lum = np.maximum(x.mean(-1, keepdims=True), 1e-3)
+    return rng.normal(size=x.shape[:-1])[..., None] * np.sqrt(shot / lum) * x
+
+
+def test_extra_noise_is_read_across_the_colour_when_the_scenes_floor_is_below_the_nominal():
+    """A scene whose own floor (along each pixel's colour) is 0.7 of the nominal capture's,
+    with extra sensor noise of variance 0.002 x: the extra noise is measured across the
+    colour, within 20 % (the measured noise less the nominal's, the estimate before, gave
+    0.63 of it here: it counts noise up to the nominal as floor)."""
+    from invrender.diagnose.core import make_context
+    from invrender.diagnose.effects import extra_noise, measured_noise, nominal_variance
+
+    buf, rng = fake_buffers()
+    clean = buf.composite()
+    x = np.maximum(clean, 0)
+    ctx0 = make_context(with_photo(buf, clean), _cfg())
+    x_med = float(np.median(ctx0.base[buf.hit]))
+    nominal_shot = float(nominal_variance(ctx0, np.array([x_med]))[0]) / x_med
+    photo = clean + colour_aligned_noise(rng, x, 0.7 * nominal_shot) + rng.normal(size=clean.shape) * np.sqrt(0.002 * x)
+    ctx = make_context(with_photo(buf, photo), _cfg())
+    extra = extra_noise(ctx, measured_noise(ctx))
+    assert 0.0016 < extra.variance(np.array([x_med]))[0] / x_med < 0.0023, extra
+
+
+def test_noise_signature_counts_extra_noise_that_is_the_same_in_every_colour_direction():
+    """Photos whose pixel-scale noise is only 1.14 times the nominal capture's (under the 25 %
+    margin for the model's error and the renderer's Monte Carlo noise, which lie along each
+    pixel's colour): when a third of it is a sensor's, independent per channel, the signature
+    supports ``noise``; when all of it lies along the colour, as an RGB path tracer's does, it
+    does not."""
+    from invrender.diagnose.core import make_context
+    from invrender.diagnose.effects import Noise, colour_split, nominal_variance
+
+    buf, rng = fake_buffers()
+    clean = buf.composite()
+    x = np.maximum(clean, 0)
+    ctx0 = make_context(with_photo(buf, clean), _cfg())
+    x_med = float(np.median(ctx0.base[buf.hit]))
+    nominal = float(nominal_variance(ctx0, np.array([x_med]))[0])
+
+    mixed = make_context(with_photo(buf, clean + colour_aligned_noise(rng, x, 0.85 * nominal / x_med)
+                                    + rng.normal(size=clean.shape) * np.sqrt(0.45 * nominal * x / x_med)), _cfg())
+    aligned = make_context(with_photo(buf, clean + colour_aligned_noise(rng, x, 1.3 * nominal / x_med)), _cfg())
+    sig_mixed, sig_aligned = Noise().signature(mixed), Noise().signature(aligned)
+    for sig in (sig_mixed, sig_aligned):
+        assert 1.0 < sig.score < Noise.RATIO, sig.stats
+    assert sig_mixed.stats["isotropic_share"] > 0.25 and sig_mixed.supported, sig_mixed.stats
+    assert sig_aligned.stats["isotropic_share"] < 0.1 and not sig_aligned.supported, sig_aligned.stats
+    # a camera's noise, the same in every direction
+    camera = make_context(with_photo(buf, clean + rng.normal(size=clean.shape) * np.sqrt(nominal * x / x_med)), _cfg())
+    assert colour_split(camera).isotropic_share > 0.85, colour_split(camera)
+
+
 def test_report_outside_a_git_checkout(tmp_path, monkeypatch):
     """An installed package has no git hash: the report says so instead of failing."""
     import invrender.diagnose.core as core

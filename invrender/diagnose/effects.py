@@ -664,15 +664,26 @@ class Noise(Effect):
     RATIO = 1.25
     """Noise std 25 % above the nominal capture's at the median intensity (the model error
     left in the pixel-scale residual of clean 64-spp captures gives 1.11-1.17)."""
+    ISOTROPIC_SHARE = 0.2
+    """Or, with the std above the nominal capture's at all (ratio > 1), a share above 0.2 of
+    the pixel-scale noise variance the same in every colour direction (:func:`colour_split`).
+    The 25 % margin is for the model's error and the renderer's Monte Carlo noise, which lie
+    along the pixel's colour: the 68 stored diagnoses of clean captures and other effects
+    measure 0.015-0.11, those of extra sensor noise 0.28-0.56 (docs/benchmarks.md, tenth
+    session of 2026-12-18). A camera's own noise measures about 1, so on photos the nominal
+    capture still decides what counts as extra."""
 
     def signature(self, ctx):
         nm = measured_noise(ctx)
         x = float(np.median(ctx.base[ctx.buf.hit]))
         nominal = nominal_variance(ctx, np.array([x]))[0]
         ratio = float(np.sqrt(nm.variance(np.array([x]))[0] / max(nominal, 1e-12)))
-        return Signature(ratio, ratio > self.RATIO and nm.shot > 0,
+        split = colour_split(ctx)
+        isotropic = split.isotropic_share if split is not None else 0.0
+        supported = nm.shot > 0 and (ratio > self.RATIO or (ratio > 1.0 and isotropic > self.ISOTROPIC_SHARE))
+        return Signature(ratio, supported,
                          {"std_ratio_to_nominal": ratio, "read_variance": nm.read, "shot_variance_per_unit": nm.shot,
-                          "median_intensity": x})
+                          "median_intensity": x, "isotropic_share": isotropic})
 
     def extend(self, ctx):
         nm = measured_noise(ctx)
@@ -739,28 +750,77 @@ the upper bound keeps the floor's covariance invertible (clean 64-spp `knot` and
 captures measure 0.989 and 0.978, docs/benchmarks.md, ninth session of 2026-12-18)."""
 
 
-def floor_share_along_colour(ctx: Context, extra: NoiseModel) -> float:
-    """The share of the floor's pixel-scale variance along each pixel's colour, measured on
-    the training residual: Immerkaer's high-pass of each channel, projected on the model's
-    colour direction and on the plane orthogonal to it, robust variances (medians of
-    squares over chi-square medians), less the extra noise's variance (the same in every
-    direction) at the median of the pixels. Within :data:`FLOOR_SHARE_RANGE`; 1/3 where too
-    few pixels."""
+@dataclass
+class ColourSplit:
+    """The pixel-scale noise of the training residual split by direction in RGB (robust
+    variances of Immerkaer's high-pass of each channel, medians of squares over chi-square
+    medians): along each pixel's colour (the model's radiance direction) and per direction
+    orthogonal to it. An RGB path tracer's Monte Carlo noise, and most of the model's error
+    at the pixel scale, scale all three channels together and lie along the colour; a
+    sensor's noise, independent per photosite, is the same in every direction."""
+
+    var_along: float
+    var_orthogonal: float
+    """Per dimension of the plane orthogonal to the colour."""
+    intensity: np.ndarray | None = None
+    """``[bins]`` median linear radiance (mean over the channels) of each intensity bin's
+    pixels (12 bins of equal count)."""
+    orthogonal_by_intensity: np.ndarray | None = None
+    """``[bins]`` ``var_orthogonal`` in each bin: noise the same in every direction grows with
+    the intensity as a sensor's does (:func:`extra_noise` reads it)."""
+
+    @property
+    def isotropic_share(self) -> float:
+        """Share of the total variance ``var_along + 2 var_orthogonal`` that noise the same in
+        every direction accounts for (3 ``var_orthogonal``, at most the total): about 0 for a
+        floor along the colour, 1 for a camera's noise."""
+        total = self.var_along + 2.0 * self.var_orthogonal
+        return float(min(3.0 * self.var_orthogonal / total, 1.0)) if total > 0 else 0.0
+
+
+def _interior_noise_pixels(ctx: Context) -> np.ndarray:
+    """``[V, H, W]`` :func:`_noise_pixels` eroded by 2 px, as :func:`fit_noise` measures."""
     from scipy import ndimage
 
-    from .where import immerkaer_highpass
+    return np.stack([ndimage.binary_erosion(m, iterations=2) for m in _noise_pixels(ctx)])
 
-    valid = np.stack([ndimage.binary_erosion(m, iterations=2) for m in _noise_pixels(ctx)])  # as fit_noise
-    if valid.sum() < 100:
+
+def colour_split(ctx: Context) -> ColourSplit | None:
+    """:class:`ColourSplit` of the training residual on the noise pixels (as :func:`fit_noise`,
+    eroded by 2 px); None where under 100 pixels."""
+    if "colour_split" not in ctx.cache:
+        from .where import immerkaer_highpass
+
+        valid = _interior_noise_pixels(ctx)
+        split = None
+        if valid.sum() >= 100:
+            hp = immerkaer_highpass(ctx.residual)[valid]
+            x = np.maximum(ctx.base[valid], 0.0)
+            colour = _colour_direction(x)
+            along = (hp * colour).sum(-1)
+            orth = ((hp - along[:, None] * colour) ** 2).sum(-1) / (2.0 * np.log(2.0))  # chi-square(2) median, per dim
+            level = x.mean(-1)
+            edges = np.quantile(level, np.linspace(0.0, 1.0, 13))
+            bin_of = np.clip(np.searchsorted(edges, level, side="right") - 1, 0, 11)
+            filled = [b for b in range(12) if (bin_of == b).any()]
+            split = ColourSplit(float(np.median(along**2)) / 0.4549,  # chi-square(1) median
+                                float(np.median(orth)),
+                                np.array([np.median(level[bin_of == b]) for b in filled]),
+                                np.array([np.median(orth[bin_of == b]) for b in filled]))
+        ctx.cache["colour_split"] = split
+    return ctx.cache["colour_split"]
+
+
+def floor_share_along_colour(ctx: Context, extra: NoiseModel) -> float:
+    """The share of the floor's pixel-scale variance along each pixel's colour, measured on
+    the training residual (:func:`colour_split`), less the extra noise's variance (the same
+    in every direction) at the median of the pixels. Within :data:`FLOOR_SHARE_RANGE`; 1/3
+    where too few pixels."""
+    split = colour_split(ctx)
+    if split is None:
         return FLOOR_SHARE_RANGE[0]
-    hp = immerkaer_highpass(ctx.residual)[valid]
-    x = np.maximum(ctx.base[valid], 0.0)
-    colour = _colour_direction(x)
-    along = (hp * colour).sum(-1)
-    var_along = float(np.median(along**2)) / 0.4549  # chi-square(1) median
-    var_orth = float(np.median(((hp - along[:, None] * colour) ** 2).sum(-1))) / (2.0 * np.log(2.0))  # per dim
-    var_n = float(np.median(extra.variance(x).mean(-1)))
-    f_along, f_orth = max(var_along - var_n, 0.0), max(var_orth - var_n, 0.0)
+    var_n = float(np.median(extra.variance(np.maximum(ctx.base[_interior_noise_pixels(ctx)], 0.0)).mean(-1)))
+    f_along, f_orth = max(split.var_along - var_n, 0.0), max(split.var_orthogonal - var_n, 0.0)
     if f_along + 2.0 * f_orth <= 0.0:
         return FLOOR_SHARE_RANGE[0]
     return float(np.clip(f_along / (f_along + 2.0 * f_orth), *FLOOR_SHARE_RANGE))
@@ -768,9 +828,23 @@ def floor_share_along_colour(ctx: Context, extra: NoiseModel) -> float:
 
 def extra_noise(ctx: Context, nm: NoiseModel) -> NoiseModel:
     """The noise beyond the floor as a sensor's, ``var = read + shot x`` with both >= 0: fitted
-    to the measured white-noise variance less the floor's, per intensity bin of the
-    measurement (``nm.profile``), each bin weighted by 1 / the floor's variance (relative
-    errors: the bright bins' variances are the largest but no better known).
+    per intensity bin of the measurement (``nm.profile``), each bin weighted by 1 / the
+    floor's variance (relative errors: the bright bins' variances are the largest but no
+    better known), to the larger of two estimates of the extra variance per channel:
+
+    * the measured white-noise variance less the floor's, which is capped at the nominal
+      capture's and so counts as floor any noise up to that cap, even where the scene's own
+      floor is lower;
+    * when the measured noise exceeds the nominal capture's at the median intensity (as the
+      ``noise`` signature asks): the variance per direction orthogonal to the pixel's colour
+      (:func:`colour_split`) less what a floor along the colour leaves there (the nominal
+      capture is a path tracer's, whose noise lies :data:`FLOOR_SHARE_RANGE` ``[1]`` along
+      the colour). A sensor's noise fills that direction as much as any other. Below the
+      nominal, a camera's noise is the floor, whatever its direction.
+
+    On the stored noise captures (true extra shot variance 0.002 x and 0.004 x) the first
+    alone gave 0.00025-0.0028 x, the larger of the two 0.0015-0.0040 x (docs/benchmarks.md,
+    tenth session of 2026-12-18).
 
     The difference of the two fitted curves, ``nm.variance(x) - floor(x)``, is not a sensor's:
     the floor is capped at the nominal capture's variance, whose quadratic term makes the
@@ -788,7 +862,16 @@ def extra_noise(ctx: Context, nm: NoiseModel) -> NoiseModel:
         if ok.sum() >= 2:
             x = prof.intensity[ok]
             f = np.maximum(floor_variance(ctx, x), 1e-12)
-            coef = nnls(np.stack([np.ones_like(x), x], -1) / f[:, None], (prof.variance[ok] - f) / f)[0]
+            target = prof.variance[ok] - f
+            split = colour_split(ctx)
+            x_med = np.array([float(np.median(ctx.base[ctx.buf.hit]))])
+            above = float(nm.variance(x_med)[0]) > float(nominal_variance(ctx, x_med)[0])
+            if above and split is not None and split.intensity is not None and len(split.intensity) >= 2:
+                # the noise across the colour, less the little of it a floor along the colour has
+                orth = np.exp(np.interp(np.log(np.maximum(x, 1e-6)), np.log(np.maximum(split.intensity, 1e-6)),
+                                        np.log(np.maximum(split.orthogonal_by_intensity, 1e-20))))
+                target = np.maximum(target, orth - 1.5 * (1.0 - FLOOR_SHARE_RANGE[1]) * f)
+            coef = nnls(np.stack([np.ones_like(x), x], -1) / f[:, None], target / f)[0]
             if coef.max() > 0:
                 return NoiseModel(float(coef[0]), float(coef[1]), nm.n_pixels)
     x = np.array([float(np.median(ctx.base[ctx.buf.hit])) if ctx.buf.hit.any() else 0.5])
