@@ -675,9 +675,7 @@ class Noise(Effect):
 
     def signature(self, ctx):
         nm = measured_noise(ctx)
-        x = float(np.median(ctx.base[ctx.buf.hit]))
-        nominal = nominal_variance(ctx, np.array([x]))[0]
-        ratio = float(np.sqrt(nm.variance(np.array([x]))[0] / max(nominal, 1e-12)))
+        x, ratio = std_ratio_to_nominal(ctx, nm)
         split = colour_split(ctx)
         isotropic = split.isotropic_share if split is not None else 0.0
         supported = nm.shot > 0 and (ratio > self.RATIO or (ratio > 1.0 and isotropic > self.ISOTROPIC_SHARE))
@@ -736,6 +734,14 @@ class Noise(Effect):
             folded = sd * np.sqrt(2 / np.pi) * np.exp(-0.5 * (mu / sd) ** 2) + mu * erf(mu / (sd * np.sqrt(2)))
             out[v] = folded.mean(-1)
         return np.where(ctx.buf.coverage > 0, out, 0.0)
+
+
+def std_ratio_to_nominal(ctx: Context, nm: NoiseModel) -> tuple[float, float]:
+    """(the median object intensity x, the std of the measured noise *nm* at x over the
+    nominal capture's)."""
+    x = float(np.median(ctx.base[ctx.buf.hit]))
+    nominal = nominal_variance(ctx, np.array([x]))[0]
+    return x, float(np.sqrt(nm.variance(np.array([x]))[0] / max(nominal, 1e-12)))
 
 
 def _colour_direction(x: np.ndarray) -> np.ndarray:
@@ -864,9 +870,7 @@ def extra_noise(ctx: Context, nm: NoiseModel) -> NoiseModel:
             f = np.maximum(floor_variance(ctx, x), 1e-12)
             target = prof.variance[ok] - f
             split = colour_split(ctx)
-            x_med = np.array([float(np.median(ctx.base[ctx.buf.hit]))])
-            above = float(nm.variance(x_med)[0]) > float(nominal_variance(ctx, x_med)[0])
-            if above and split is not None and split.intensity is not None and len(split.intensity) >= 2:
+            if std_ratio_to_nominal(ctx, nm)[1] > 1.0 and split is not None and split.intensity is not None and len(split.intensity) >= 2:
                 # the noise across the colour, less the little of it a floor along the colour has
                 orth = np.exp(np.interp(np.log(np.maximum(x, 1e-6)), np.log(np.maximum(split.intensity, 1e-6)),
                                         np.log(np.maximum(split.orthogonal_by_intensity, 1e-20))))
