@@ -124,6 +124,9 @@ def fit(
                               help="all (geometry, material and light, [joint]) | geometry | material | joint "
                                    "(material and joint run on the run in --out)"),
     material_iters: int = typer.Option(1000, "--material-iters", help="steps of the material-and-light stage"),
+    specular_model: str = typer.Option("sg_product", "--specular-model",
+                                       help="SG shading of the specular lobe: sg_product (PhySG's) | split_sum "
+                                            "(the lobe's exact energy)"),
     joint_iters: int = typer.Option(0, "--joint-iters",
                                     help="steps of the optional joint fine-tune of geometry, material and light"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
@@ -135,10 +138,15 @@ def fit(
     from .presets import preset as get_preset
 
     _use_variant()
+    from .render.sg_shading import SPECULAR_MODELS
+
     if stage not in ("all", "geometry", "material", "joint"):
         raise InvRenderError(f"--stage {stage}: use all, geometry, material or joint")
+    if specular_model not in SPECULAR_MODELS:
+        raise InvRenderError(f"--specular-model {specular_model}: use {' or '.join(SPECULAR_MODELS)}")
     if stage == "material":
-        m = fit_material(out, dataset, MaterialFitConfig(iters=iters or material_iters), quiet=quiet)
+        m = fit_material(out, dataset, MaterialFitConfig(iters=iters or material_iters, specular_model=specular_model),
+                         quiet=quiet)
         print(f"fitted material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s; light: {out}/envmap.exr")
         return
     if stage == "joint":
@@ -154,7 +162,8 @@ def fit(
                 stop_after_minutes=minutes if resume else None, iters_override=iters if resume else None)
     print(f"fitted {m['iterations']} steps in {m['fit_seconds']:.0f} s; mesh: {m['mesh']}")
     if stage == "all" and material_iters > 0:
-        mm = fit_material(out, dataset, MaterialFitConfig(iters=material_iters), quiet=quiet)
+        mm = fit_material(out, dataset, MaterialFitConfig(iters=material_iters, specular_model=specular_model),
+                          quiet=quiet)
         print(f"fitted material and light: {mm['iterations']} steps in {mm['fit_seconds']:.0f} s; light: {out}/envmap.exr")
         if joint_iters > 0:
             mj = fit_joint(out, dataset, JointFitConfig(iters=joint_iters), quiet=quiet)

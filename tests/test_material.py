@@ -42,6 +42,8 @@ def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture
     # ... and the rerun replaces the stage: its checkpoint is the one the loaders see
     assert [p.name for p in (run / "checkpoints").glob("material-*.npz")] == ["material-0000005.npz"]
     assert main(["fit", str(blob_capture), "--out", str(run), "--stage", "bogus", "--quiet"]) == 2
+    assert main(["fit", str(blob_capture), "--out", str(run), "--stage", "material", "--specular-model", "phong",
+                 "--quiet"]) == 2
 
     # relighting the fitted asset under a new environment, with AOVs
     from invrender.data import load_dataset
@@ -110,3 +112,34 @@ def test_public_api_resolves():
     for name in invrender.__all__:
         assert getattr(invrender, name) is not None, name
     assert invrender.relight.__module__ == "invrender.export.relight"
+
+
+def test_material_config_names_its_specular_shading(blob_material_run, tmp_path):
+    """A run records how its SG shading weighted the specular lobe and is rendered the same
+    way: the default product form, the split sum when fitted with ``--specular-model
+    split_sum``, the product form for runs written before the key, and a value that is
+    neither is refused naming the file."""
+    import pytest
+
+    from invrender.cli import main
+    from invrender.errors import InvRenderError
+    from invrender.optim.material import load_material, run_views_and_geometry
+
+    src, _ = blob_material_run
+    run = tmp_path / "blob"
+    shutil.copytree(src, run)
+    path = run / "material_config.json"
+    assert json.loads(path.read_text())["specular_model"] == "sg_product"
+    capture = json.loads((run / "config.json").read_text())["dataset"]
+    assert main(["fit", capture, "--out", str(run), "--stage", "material", "--iters", "3",
+                 "--specular-model", "split_sum", "--quiet"]) == 0
+    raw = json.loads(path.read_text())
+    assert raw["specular_model"] == "split_sum"
+    model = run_views_and_geometry(run)[-1]
+    assert load_material(run, model)[1].specular_model == "split_sum"
+    del raw["specular_model"]
+    path.write_text(json.dumps(raw))
+    assert load_material(run, model)[1].specular_model == "sg_product"
+    path.write_text(json.dumps({**raw, "specular_model": "phong"}))
+    with pytest.raises(InvRenderError, match="material_config.json: specular_model 'phong'"):
+        load_material(run, model)

@@ -104,22 +104,58 @@ def test_sg_shading_against_numerical_integration():
                    ns.Float(np.array([c[2] for c in cases], np.float32)))
     nrm = ns.Array3f(np.array([c[3] for c in cases], np.float32).T)
     view = ns.Array3f(np.array([c[4] for c in cases], np.float32).T)
-    sh = shade_sg(SGLight.from_lobes(lobes), p, nrm, view)
-    dif, spc = np.array(sh.diffuse).T, np.array(sh.specular).T
-    errs_d, errs_s, errs_t = [], [], []
-    for i, (base, rough, metal, n, v) in enumerate(cases):
-        rd, rs = _mc_reference(lobes, base, rough, metal, n, v)
-        tot = rd + rs
-        errs_t.append(np.abs(dif[i] + spc[i] - tot).max() / tot.max())
-        if metal == 0:
-            errs_d.append(np.abs(dif[i] - rd).max() / rd.max())
-        errs_s.append(np.abs(spc[i] - rs).max() / max(rs.max(), 0.05 * tot.max()))
-    print(f"SG shading vs quadrature: diffuse rel. err mean {np.mean(errs_d):.3f} max {np.max(errs_d):.3f}; "
-          f"specular mean {np.mean(errs_s):.3f} max {np.max(errs_s):.3f}; total mean {np.mean(errs_t):.3f} max {np.max(errs_t):.3f}")
-    # measured: diffuse mean 0.7 %, max 2.2 %; specular mean 15 %, max 38 % (metals: the
-    # isotropic warp of the GGX lobe); total mean 7.4 %, max 38 %
-    assert np.max(errs_d) < 0.05
-    assert np.mean(errs_s) < 0.2 and np.mean(errs_t) < 0.1
+    refs = [_mc_reference(lobes, base, rough, metal, n, v) for base, rough, metal, n, v in cases]
+    spec_mean = {}
+    for model in ("sg_product", "split_sum"):
+        sh = shade_sg(SGLight.from_lobes(lobes), p, nrm, view, specular_model=model)
+        dif, spc = np.array(sh.diffuse).T, np.array(sh.specular).T
+        errs_d, errs_s, errs_t = [], [], []
+        for i, ((base, rough, metal, n, v), (rd, rs)) in enumerate(zip(cases, refs)):
+            tot = rd + rs
+            errs_t.append(np.abs(dif[i] + spc[i] - tot).max() / tot.max())
+            if metal == 0:
+                errs_d.append(np.abs(dif[i] - rd).max() / rd.max())
+            errs_s.append(np.abs(spc[i] - rs).max() / max(rs.max(), 0.05 * tot.max()))
+        print(f"SG shading ({model}) vs quadrature: diffuse rel. err mean {np.mean(errs_d):.3f} max "
+              f"{np.max(errs_d):.3f}; specular mean {np.mean(errs_s):.3f} max {np.max(errs_s):.3f}; total mean "
+              f"{np.mean(errs_t):.3f} max {np.max(errs_t):.3f}")
+        assert np.max(errs_d) < 0.05
+        assert np.mean(errs_s) < 0.2 and np.mean(errs_t) < 0.1
+        spec_mean[model] = np.mean(errs_s)
+    # measured: diffuse mean 0.5 %, max 2.0 %; specular mean 14.7 % with sg_product, 12.7 % with
+    # split_sum, max 38.5 % for both (a metal under a sharp lobe: the shape of the isotropic
+    # warp, which split_sum keeps; its gain is the lobe's energy, largest under broad light)
+    assert spec_mean["split_sum"] < 0.95 * spec_mean["sg_product"]
+
+
+def test_split_sum_specular_is_exact_under_a_constant_light():
+    """Under a constant sky the split-sum specular is the lobe's directional albedo, which the
+    tables hold: against quadrature of the exact BRDF over the sphere, for rough, grazing and
+    metallic lobes, where the SG product's isotropic warp loses energy."""
+    from invrender.appearance.brdf import BRDFParams
+    from invrender.light.sg import SGLight
+    from invrender.render.sg_shading import shade_sg
+    from invrender.variant import jit
+
+    ns = jit()
+    sky = SGLobes(np.array([[0.0, 0.0, 1.0]]), np.array([1e-4]), np.array([[1.0, 1.0, 1.0]]))  # within 0.02 % of 1
+    cases = [((0.8, 0.4, 0.2), r, m, c) for r in (0.3, 0.6, 0.95) for m in (0.0, 1.0) for c in (0.1, 0.45, 0.9)]
+    n = np.array([0.0, 0.0, 1.0])
+    views = [np.array([np.sqrt(1 - c * c), 0.0, c]) for *_, c in cases]
+    p = BRDFParams(ns.Array3f(np.array([c[0] for c in cases], np.float32).T),
+                   ns.Float(np.array([c[1] for c in cases], np.float32)),
+                   ns.Float(np.array([c[2] for c in cases], np.float32)))
+    nrm = ns.Array3f(np.tile(n, (len(cases), 1)).T.astype(np.float32))
+    view = ns.Array3f(np.array(views, np.float32).T)
+    ref = np.array([_mc_reference(sky, base, r, m, n, v)[1] for (base, r, m, _), v in zip(cases, views)])
+    errs = {}
+    for model in ("split_sum", "sg_product"):
+        ours = np.array(shade_sg(SGLight.from_lobes(sky), p, nrm, view, specular_model=model).specular).T
+        errs[model] = np.abs(ours - ref).max(-1) / ref.max(-1)
+        print(f"{model} under a constant sky: specular rel. err mean {errs[model].mean():.3f} max {errs[model].max():.3f}")
+    # measured: split_sum mean 0.1 %, max 0.1 %; sg_product mean 25 %, max 96 % (grazing, rough)
+    assert errs["split_sum"].max() < 0.02
+    assert errs["sg_product"].max() > 0.1  # the reference can tell the two apart
 
 
 def test_envmap_to_lobes_recovers_an_sg_map():

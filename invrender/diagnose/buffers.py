@@ -269,8 +269,9 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
             samples = trace_visibility(model.sdf, x, normal, mc.visibility)
             m = mc.visibility.directions
             vis = lobe_visibility(light, normal, samples, mc.visibility)
-            sh = shade_sg(light, p, normal, -view_dir, spec_level, visibility=vis if mc.shadows else None)
-            sh0 = shade_sg(light, p, normal, -view_dir, spec_level, visibility=None)
+            sh = shade_sg(light, p, normal, -view_dir, spec_level, visibility=vis if mc.shadows else None,
+                          specular_model=phys.specular_model)
+            sh0 = shade_sg(light, p, normal, -view_dir, spec_level, visibility=None, specular_model=phys.specular_model)
             # cosine-weighted ambient occlusion from the same samples
             from ..render.visibility import visibility_directions
 

@@ -116,22 +116,32 @@ def lookup_hemisphere_table(table, sharpness, cos_axis_n):
     of the flattened table) at Dr.Jit ``sharpness`` and ``cos_axis_n`` arrays."""
     import drjit as dr
 
-    from ..variant import jit
-
-    ns = jit()
     lo, hi, n_s = _TABLE_LOG_SHARPNESS
     fs = (dr.clip(dr.log(sharpness), lo, hi) - lo) / (hi - lo) * (n_s - 1)
     fc = (dr.clip(cos_axis_n, -1.0, 1.0) + 1.0) * 0.5 * (_TABLE_COS - 1)
-    i0 = dr.minimum(ns.UInt32(dr.floor(fs)), n_s - 2)
-    j0 = dr.minimum(ns.UInt32(dr.floor(fc)), _TABLE_COS - 2)
-    ws = fs - ns.Float(i0)
-    wc = fc - ns.Float(j0)
-    base = i0 * _TABLE_COS + j0
+    return bilinear_lookup(table, (n_s, _TABLE_COS), fs, fc)
+
+
+def bilinear_lookup(table, shape: tuple[int, int], fi, fj):
+    """Bilinear, differentiable lookup of a row-major ``shape`` table (a Dr.Jit Float of the
+    flattened table) at fractional Dr.Jit indices ``fi`` (rows) and ``fj`` (columns), each
+    already clipped to ``[0, n - 1]``."""
+    import drjit as dr
+
+    from ..variant import jit
+
+    ns = jit()
+    n_i, n_j = shape
+    i0 = dr.minimum(ns.UInt32(dr.floor(fi)), n_i - 2)
+    j0 = dr.minimum(ns.UInt32(dr.floor(fj)), n_j - 2)
+    wi = fi - ns.Float(i0)
+    wj = fj - ns.Float(j0)
+    base = i0 * n_j + j0
     t00 = dr.gather(ns.Float, table, base)
     t01 = dr.gather(ns.Float, table, base + 1)
-    t10 = dr.gather(ns.Float, table, base + _TABLE_COS)
-    t11 = dr.gather(ns.Float, table, base + _TABLE_COS + 1)
-    return (1 - ws) * ((1 - wc) * t00 + wc * t01) + ws * ((1 - wc) * t10 + wc * t11)
+    t10 = dr.gather(ns.Float, table, base + n_j)
+    t11 = dr.gather(ns.Float, table, base + n_j + 1)
+    return (1 - wi) * ((1 - wj) * t00 + wj * t01) + wi * ((1 - wj) * t10 + wj * t11)
 
 
 class SGLight:

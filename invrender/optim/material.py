@@ -59,6 +59,15 @@ class MaterialFitConfig:
     """Seed of the ray sampling."""
     shadows: bool = True
     """Model the visibility of the environment (shadow rays against the SDF)."""
+    specular_model: str = "sg_product"
+    """How the SG shading weights the specular lobe (:data:`invrender.render.sg_shading.SPECULAR_MODELS`):
+    ``sg_product``, PhySG's Fresnel and masking at each product lobe's axis (also how a
+    ``material_config.json`` without the key is read), or ``split_sum``, the lobe's exact
+    directional albedo times the light averaged over it. The split sum shades more
+    accurately (the lobe's energy is exact, 0.1 % under a constant sky against 25 %) and
+    recovers roughness better (`knot` MAE 0.126 -> 0.112, `bowl` 0.32-0.33 -> 0.24-0.26), but relit
+    the `bowl` 0.6 dB worse in two fits out of two (albedo 0.6 dB worse) and the `knot` the
+    same, so it is not the default (docs/benchmarks.md, "The split-sum specular")."""
     svbrdf: SVBRDFConfig = field(default_factory=SVBRDFConfig)
     """The SVBRDF network and its priors."""
     visibility: VisibilityConfig = field(default_factory=VisibilityConfig)
@@ -118,7 +127,12 @@ def load_material(run: str | Path, model):
     raw.pop("git", None)
     sv = dataclass_from_dict(SVBRDFConfig, raw.pop("svbrdf", {}), f"{path} [svbrdf]")
     vis = dataclass_from_dict(VisibilityConfig, raw.pop("visibility", {}), f"{path} [visibility]")
+    raw.setdefault("specular_model", "sg_product")  # written before the key existed
     mc = dataclass_from_dict(MaterialFitConfig, raw, str(path))
+    from ..render.sg_shading import SPECULAR_MODELS
+
+    if mc.specular_model not in SPECULAR_MODELS:
+        raise InvRenderError(f"{path}: specular_model {mc.specular_model!r} is not one of {', '.join(SPECULAR_MODELS)}")
     mc.svbrdf, mc.visibility = sv, vis
     ckpts = sorted((run / "checkpoints").glob("material-*.npz"))
     if not ckpts:
@@ -132,7 +146,8 @@ def load_material(run: str | Path, model):
 
         feature_dim = RunConfig.from_dict(json.loads((run / "source_config.json").read_text())["config"]).sdf.feature_dim
     phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, feature_dim), TrainableSGLight(initial_lobes(mc.lobes)),
-                            mc.visibility, traced_visibility(model.sdf, mc.visibility) if mc.shadows else None)
+                            mc.visibility, traced_visibility(model.sdf, mc.visibility) if mc.shadows else None,
+                            specular_model=mc.specular_model)
     state = dict(np.load(ckpts[-1]))
     ns = jit()
     params = {}
@@ -173,7 +188,8 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
     # initial light: grey, bright enough that albedo 0.5 explains the mean in-mask radiance
     mean_rad = float(imgs.reshape(-1, 3)[pix_ok].mean())
     light = TrainableSGLight(initial_lobes(mc.lobes, radiance=max(mean_rad / 0.5, 1e-3), overlap=mc.light_overlap))
-    phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, cfg.sdf.feature_dim), light, mc.visibility)
+    phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, cfg.sdf.feature_dim), light, mc.visibility,
+                            specular_model=mc.specular_model)
     t_vis = time.perf_counter()
     if mc.shadows:
         table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet)

@@ -31,11 +31,14 @@ class PhysicalRenderer:
 
     uses_hit_index = True
 
-    def __init__(self, svbrdf: SVBRDFNetwork, light: TrainableSGLight, visibility_cfg=None, visibility_source=None):
+    def __init__(self, svbrdf: SVBRDFNetwork, light: TrainableSGLight, visibility_cfg=None, visibility_source=None,
+                 specular_model: str = "sg_product"):
         self.svbrdf = svbrdf
         self.light = light
         self.visibility_cfg = visibility_cfg
         self.visibility_source = visibility_source
+        self.specular_model = specular_model
+        """:func:`~invrender.render.sg_shading.shade_sg`'s ``specular_model``."""
 
     def params(self) -> dict:
         return {**{f"svbrdf/{k}": v for k, v in self.svbrdf.params().items()},
@@ -56,7 +59,8 @@ class PhysicalRenderer:
         if self.visibility_source is not None:
             samples = self.visibility_source(x, normal, hit_index)
             vis = lobe_visibility(light, normal, samples, self.visibility_cfg)
-        return shade_sg(light, p, normal, -view_dir, self.svbrdf.cfg.specular, visibility=vis), p
+        return shade_sg(light, p, normal, -view_dir, self.svbrdf.cfg.specular, visibility=vis,
+                        specular_model=self.specular_model), p
 
     def __call__(self, x, normal, view_dir, feature, hit_index=None):
         jit()
