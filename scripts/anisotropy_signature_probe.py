@@ -27,6 +27,7 @@ from invrender.diagnose.core import make_context
 from invrender.diagnose.effects import _interior, corr
 from invrender.diagnose.where import luminance
 from invrender.render.anisotropic import specular_quadrature
+from invrender.nn import array3f
 from invrender.variant import jit
 
 ROUGHNESS_SCALES = (0.8, 1.25)
@@ -37,11 +38,7 @@ def roughness_changes(fitted, buf) -> list[np.ndarray]:
     ns = jit()
     light, level = fitted.phys.light.light(), fitted.phys.svbrdf.cfg.specular
     hit = np.nonzero(buf.hit)
-
-    def a3(a):
-        return ns.Array3f(*[ns.Float(np.ascontiguousarray(a[:, c], np.float32)) for c in range(3)])
-
-    normal, view, base = a3(buf.normal[hit]), a3(-buf.view_dir[hit]), a3(buf.albedo[hit])
+    normal, view, base = array3f(buf.normal[hit].T), array3f(-buf.view_dir[hit].T), array3f(buf.albedo[hit].T)
     rough, metal = buf.roughness[hit].astype(np.float32), ns.Float(buf.metallic[hit].astype(np.float32))
     iso, _ = specular_quadrature(light, BRDFParams(base, ns.Float(rough), metal), normal, view, [], 0.0, level)
     out = []

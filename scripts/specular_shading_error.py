@@ -24,6 +24,7 @@ from invrender.appearance.brdf import BRDFParams
 from invrender.diagnose.buffers import load_fitted_run, render_buffers
 from invrender.render.anisotropic import specular_quadrature
 from invrender.render.sg_shading import SPECULAR_MODELS, shade_sg
+from invrender.nn import array3f
 from invrender.variant import jit
 
 
@@ -42,12 +43,8 @@ def main() -> None:
     light = fitted.phys.light.light()
     level = fitted.phys.svbrdf.cfg.specular
     hit = np.nonzero(buf.hit)
-
-    def a3(a):
-        return ns.Array3f(*[ns.Float(np.ascontiguousarray(a[:, c], np.float32)) for c in range(3)])
-
-    normal, view = a3(buf.normal[hit]), a3(-buf.view_dir[hit])
-    p = BRDFParams(a3(buf.albedo[hit]), ns.Float(buf.roughness[hit].astype(np.float32)),
+    normal, view = array3f(buf.normal[hit].T), array3f(-buf.view_dir[hit].T)
+    p = BRDFParams(array3f(buf.albedo[hit].T), ns.Float(buf.roughness[hit].astype(np.float32)),
                    ns.Float(buf.metallic[hit].astype(np.float32)))
     quad, _ = specular_quadrature(light, p, normal, view, [], 0.0, level, n_samples=args.samples)
     cos_v = np.sum(buf.normal[hit] * -buf.view_dir[hit], -1)
