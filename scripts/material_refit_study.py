@@ -19,10 +19,7 @@ import time
 from pathlib import Path
 
 import invrender  # noqa: F401  (libLLVM before drjit)
-from invrender.data import load_dataset
-from invrender.diagnose.buffers import load_fitted_run, render_buffers, with_photos
-from invrender.diagnose.core import DiagnoseConfig, diagnose
-from invrender.diagnose.pathtraced import render_layers
+from invrender.diagnose.core import SharedRenders, diagnose
 from invrender.optim.material import MaterialFitConfig, evaluate_material, fit_material
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -40,15 +37,13 @@ if not (run / "material_config.json").exists():
     print("eval", json.dumps({k: v for k, v in ev.items() if k != "per_view"}), flush=True)
 if not cases:
     sys.exit(0)
-fitted = load_fitted_run(run, str(cases[0]))
+shared = SharedRenders(run)
 t = time.time()
-buf = render_buffers(fitted, quiet=True)
-layers = render_layers(fitted, list(range(buf.n_views)), DiagnoseConfig.pathtrace_spp, DiagnoseConfig.bounces, quiet=True)
+shared.inputs(str(cases[0]))
 print("buffers and layers", round(time.time() - t), "s", flush=True)
 for c in cases:
-    vs = load_dataset(str(c))
     t = time.time()
-    rep = diagnose(run, str(c), out / c.name, quiet=True, buffers=with_photos(buf, vs), layers=layers)
+    rep = diagnose(run, str(c), out / c.name, quiet=True, **shared.inputs(str(c)))
     eff = {e["name"]: e for e in rep["effects"]}
     true = c.name.split("-")[1]
     row = {"case": c.name, "verdict": rep["verdict"]["effect"], "heldout_l1": round(rep["gap"]["heldout_l1"], 5),

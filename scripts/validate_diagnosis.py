@@ -39,11 +39,8 @@ import numpy as np
 
 import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender import synth
-from invrender.data import load_dataset
 from invrender.data.image_io import read_exr, read_exr_channels
-from invrender.diagnose.buffers import load_fitted_run, render_buffers, with_photos
-from invrender.diagnose.core import DiagnoseConfig, diagnose
-from invrender.diagnose.pathtraced import render_layers
+from invrender.diagnose.core import DiagnoseConfig, SharedRenders, diagnose
 from invrender.synthetic.effects import EFFECTS
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -177,7 +174,7 @@ def main() -> None:
             earlier = [r for r in stored["results"] if r["case"] not in names_now]
     results = list(earlier)
     t_all = time.perf_counter()
-    shared_cache: dict = {}
+    shared = None
     for scene, effect, mult, seed in cases:
         name = case_name(scene, effect, mult, seed)
         case = out / "cases" / name
@@ -196,16 +193,9 @@ def main() -> None:
                 run = out / "fits" / f"{scene}-shared"
                 fit_case(out / "cases" / case_name(scene, "none", 0.0, clean_seed(args.first_seed)), run,
                          args.fit_iters, args.material_iters)
-            vs = load_dataset(str(case))
-            key = (str(run), vs.c2w.tobytes())
-            if key not in shared_cache:
-                shared_cache.clear()
-                fitted = load_fitted_run(run, str(case))
-                buf = render_buffers(fitted, quiet=True)
-                shared_cache[key] = (buf, render_layers(fitted, list(range(buf.n_views)),
-                                                        DiagnoseConfig.pathtrace_spp, DiagnoseConfig.bounces))
-            buf, layers = shared_cache[key]
-            kw = {"buffers": with_photos(buf, vs), "layers": layers}
+            if shared is None or shared.run != Path(run):
+                shared = SharedRenders(run)
+            kw = shared.inputs(str(case))
         t_fit = time.perf_counter() - t0
         diag = out / "diagnoses" / name
         t1 = time.perf_counter()

@@ -751,20 +751,28 @@ def test_where_ranks_the_region_that_holds_the_gap(tmp_path):
     assert ranked.index("silhouette_band") < ranked.index("interior") and ranked.index("silhouette_band") <= 1
 
 
+def _exposed_copy(capture, dest, seed: int):
+    """A copy of *capture* whose 16 photos each have a random exposure of up to ±0.8 stops."""
+    import shutil
+
+    from invrender.data.image_io import read_exr, write_exr
+
+    shutil.copytree(capture, dest)
+    gains = 2.0 ** np.random.default_rng(seed).uniform(-0.8, 0.8, 16)
+    for i, p in enumerate(sorted((dest / "image_hdr").glob("*.exr"))):
+        write_exr(p, read_exr(p) * gains[i])
+    return dest
+
+
 def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_path):
     """End to end on the tiny fitted blob: photos with strong per-view exposure are diagnosed
     as ``exposure``; every output file is written."""
     import shutil
 
     from invrender.cli import main
-    from invrender.data.image_io import read_exr, write_exr
 
     run, _ = blob_material_run
-    data = tmp_path / "exposed"
-    shutil.copytree(blob_capture, data)
-    gains = 2.0 ** np.random.default_rng(3).uniform(-0.8, 0.8, 16)
-    for i, p in enumerate(sorted((data / "image_hdr").glob("*.exr"))):
-        write_exr(p, read_exr(p) * gains[i])
+    data = _exposed_copy(blob_capture, tmp_path / "exposed", seed=3)
     out = tmp_path / "diag"
     assert main(["diagnose", str(run), str(data), "--out", str(out), "--quiet",
                  "--effects", "exposure,white_balance,vignetting,interreflection,pose_error"]) == 0
@@ -794,6 +802,35 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     # an exposure moves no camera's image by a pixel (the view's gain is profiled out of the
     # refinement; without that the cameras moved by up to 0.78 units, a quarter of their distance)
     assert max(c["median_motion_px"] for c in pose["params"]["cameras"]) < 1.0 and moved.max() < 0.2
+
+
+def test_shared_renders_render_once_per_camera_set_and_diagnose_as_a_fresh_render(blob_material_run, blob_capture,
+                                                                                  tmp_path):
+    """Captures of the object through the same cameras reuse one render of the model; the
+    diagnosis with it is the one a fresh render gives; other cameras are rendered anew."""
+    import shutil
+
+    from invrender.diagnose.core import DiagnoseConfig, SharedRenders, diagnose
+
+    run, _ = blob_material_run
+    data = _exposed_copy(blob_capture, tmp_path / "exposed", seed=5)
+    cfg = DiagnoseConfig(effects=("exposure", "white_balance"))
+    shared = SharedRenders(run, cfg)
+    own, other = shared.inputs(blob_capture), shared.inputs(data)
+    assert own["layers"] is None  # neither effect needs the path-traced layers
+    assert own["buffers"].radiance is other["buffers"].radiance  # rendered once
+    assert not np.allclose(own["buffers"].photo, other["buffers"].photo)
+    fresh = diagnose(run, data, tmp_path / "fresh", cfg, quiet=True)
+    reused = diagnose(run, data, tmp_path / "reused", cfg, quiet=True, **other)
+    assert reused["verdict"] == fresh["verdict"] and fresh["verdict"]["effect"] == "exposure"
+    assert reused["gap"]["heldout_l1"] == pytest.approx(fresh["gap"]["heldout_l1"], rel=1e-6)
+    moved = tmp_path / "moved"
+    shutil.copytree(blob_capture, moved)
+    cams = dict(np.load(moved / "cameras.npz"))
+    cams["world_mat_0"] = cams["world_mat_0"].copy()
+    cams["world_mat_0"][0, 3] += 2.0  # view 0's camera shifted: its image moves
+    np.savez(moved / "cameras.npz", **cams)
+    assert shared.inputs(moved)["buffers"].radiance is not other["buffers"].radiance
 
 
 def test_pixel_footprint_filters_radiance_and_keeps_the_area_sampled_coverage():

@@ -240,3 +240,55 @@ def test_sg_shading_matches_a_mitsuba_render():
     print(f"SG shading vs Mitsuba path tracing (sphere, {m} px): mean rel. err {rel_mean.max():.3f}, "
           f"per-pixel rel. err {rel_px:.3f}")
     assert rel_mean.max() < 0.03 and rel_px < 0.08
+
+
+def test_lobe_visibility_against_the_integral_over_each_lobe():
+    """A ball floating over points of a floor shadows part of each light lobe: the per-lobe
+    visibility from the traced directions approaches the lobe- and cosine-weighted integral
+    of the true visibility (dense quadrature, exact ray-ball test), and the default number of
+    directions is closer to it than the 32 of the first version."""
+    import dataclasses
+
+    import drjit as dr
+
+    from invrender.geometry.sdf import SphereSDF
+    from invrender.light.sg import SGLight
+    from invrender.render.visibility import VisibilityConfig, lobe_visibility, trace_visibility
+    from invrender.variant import jit
+
+    ns = jit()
+    centre, radius = np.array([0.0, 0.45, 0.0]), 0.3
+    rng = np.random.default_rng(4)
+    x = np.c_[rng.uniform(-0.5, 0.5, 64), np.zeros(64), rng.uniform(-0.5, 0.5, 64)]  # the floor y = 0
+    normal = np.tile([0.0, 1.0, 0.0], (64, 1))
+    lobes = _random_lobes(12, 7, (4.0, 40.0))
+    axis = lobes.axis.copy()
+    axis[:, 1] = np.abs(axis[:, 1]) + 0.5  # from above, where the ball is
+    lobes = SGLobes(axis / np.linalg.norm(axis, axis=1, keepdims=True), lobes.sharpness, lobes.amplitude)
+    # reference: 20k directions over the upper hemisphere, the ball hit analytically
+    d = fibonacci_sphere(40000)
+    d = d[d[:, 1] > 0]
+    oc = x[:, None, :] - centre  # [P, 1, 3]
+    b = np.einsum("pjc,jc->pj", np.broadcast_to(oc, (64, len(d), 3)), d)
+    disc = b * b - ((oc * oc).sum(-1) - radius ** 2)
+    blocked = (disc > 0) & (-b - np.sqrt(np.maximum(disc, 0)) > 0)
+    w = np.exp(lobes.sharpness[None, :] * (d @ lobes.axis.T - 1.0)) * d[:, 1:2]  # [J, K]
+    reference = ((~blocked).astype(float) @ w) / w.sum(0)  # [P, K]
+    assert 0.1 < reference.mean() < 0.95  # the ball shadows part of the light
+
+    light = SGLight.from_lobes(lobes)
+
+    def estimate(cfg):
+        xs = ns.Array3f(x.T.astype(np.float32))
+        ns_ = ns.Array3f(normal.T.astype(np.float32))
+        samples = trace_visibility(SphereSDF(tuple(centre), radius), xs, ns_, cfg)
+        return np.array(lobe_visibility(light, ns_, samples, cfg)).reshape(64, -1)
+
+    default = VisibilityConfig()
+    err_default = np.abs(estimate(dataclasses.replace(default, offset=1e-4)) - reference).mean()
+    err_32 = np.abs(estimate(dataclasses.replace(default, offset=1e-4, directions=32)) - reference).mean()
+    err_256 = np.abs(estimate(dataclasses.replace(default, offset=1e-4, directions=256)) - reference).mean()
+    print(f"mean |V_k error|: 32 dirs {err_32:.4f}, default ({default.directions}) {err_default:.4f}, 256 {err_256:.4f}")
+    assert err_256 < err_default < err_32
+    assert err_256 < 0.03
+    dr.sync_thread()

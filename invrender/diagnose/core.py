@@ -345,6 +345,42 @@ def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, qu
     return Prepared(fitted, buf, layers, {"render_model": t_render, "pathtrace": t_pt})
 
 
+class SharedRenders:
+    """The model's renders of one run, made once and reused to diagnose several captures of
+    the object taken with the same cameras (another effect, another seed): ``diagnose(run,
+    capture, out, buffers=..., layers=...)`` with :meth:`inputs`. The renders do not depend
+    on the photos, only on the run and the cameras, so they are made again only when the
+    cameras change."""
+
+    def __init__(self, run: str | Path, cfg: DiagnoseConfig | None = None, quiet: bool = True):
+        self.run = Path(run)
+        self.cfg = cfg or DiagnoseConfig()
+        self.quiet = quiet
+        self._key: bytes | None = None
+        self._renders: tuple = (None, None)
+
+    def inputs(self, dataset) -> dict:
+        """``{"buffers", "layers"}`` for :func:`diagnose` on *dataset* (a capture's path or
+        ``ViewSet``): the renders against its cameras (resampled as the run was fitted), with
+        its photos."""
+        from .buffers import load_fitted_run, render_buffers, with_photos
+
+        fitted = load_fitted_run(self.run, dataset)
+        vs = fitted.vs
+        key = np.asarray(vs.c2w).tobytes() + np.asarray(vs.K).tobytes()
+        if key != self._key:
+            buf = render_buffers(fitted, quiet=self.quiet, anisotropy="anisotropy" in self.cfg.effects)
+            layers = None
+            if any(LIBRARY[e].needs == "pathtraced" for e in self.cfg.effects):
+                from .pathtraced import render_layers
+
+                layers = render_layers(fitted, list(range(buf.n_views)), self.cfg.pathtrace_spp, self.cfg.bounces,
+                                       quiet=self.quiet)
+            self._key, self._renders = key, (buf, layers)
+        buf, layers = self._renders
+        return {"buffers": with_photos(buf, vs), "layers": layers}
+
+
 def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: DiagnoseConfig | None = None,
              quiet: bool = False, buffers=None, layers=None) -> dict:
     """Diagnose the gap between *dataset* (default: the run's captures) and the fitted *run*;

@@ -1,7 +1,7 @@
 """Visibility of the environment from surface points: shadow rays traced against the SDF.
 
 Per point, ``M`` fixed directions (a Fibonacci sphere; those below the point's horizon are
-occluded by definition) are traced with the sphere tracer. A light lobe's visibility is the
+occluded by definition and not traced) are traced with the sphere tracer. A light lobe's visibility is the
 lobe- and cosine-weighted mean of those samples:
 
     V_k(x) = sum_j G_k(d_j) max(n . d_j, 0) V(x, d_j) / sum_j G_k(d_j) max(n . d_j, 0)
@@ -28,8 +28,12 @@ from ..variant import jit
 class VisibilityConfig:
     """Shadow rays (the ``visibility`` table of the material stage)."""
 
-    directions: int = 32
-    """Directions ``M`` sampled per point over the whole sphere (about half are above the horizon)."""
+    directions: int = 64
+    """Directions ``M`` over the whole sphere; those above a point's horizon (about half) are
+    traced from it. 32 until 2026-12-18: on the default scene the lobe visibility from 32
+    left the true geometry, material and light 50 % further from the photos than the noise
+    (sRGB L1 0.029 against 0.019), 64 0.025, 128 0.024, 512 0.023
+    (``scripts/model_error_budget.py``, docs/benchmarks.md)."""
     offset: float = 0.01
     """Shadow rays start this far off the surface along the normal (normalised units)."""
     max_steps: int = 32

@@ -128,20 +128,26 @@ def _read_envmap(path: str, width: int, height: int) -> np.ndarray:
     return np.maximum(env, 0.0)
 
 
+def sg_mixture_lobes(light) -> SGMixture:
+    """The random lobes of an ``sg_mixture`` light (:class:`~invrender.synthetic.spec.LightSpec`,
+    world frame, before ``intensity``; its ``ambient`` comes on top of them)."""
+    rng = np.random.default_rng(light.seed)
+    axis = rng.normal(size=(light.lobes, 3))
+    axis[:, 1] = np.abs(axis[:, 1]) + 0.3  # mostly from above
+    axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
+    sharpness = rng.uniform(4.0, 40.0, light.lobes)
+    hue = rng.uniform(0.6, 1.0, (light.lobes, 3))
+    amplitude = hue * rng.uniform(1.0, 4.0, (light.lobes, 1))
+    return SGMixture(axis, sharpness, amplitude)
+
+
 def environment_map(spec: SceneSpec) -> np.ndarray:
     """The procedural HDR environment ``[H, W, 3]`` (linear, Mitsuba envmap convention)."""
     light = spec.light
     width = light.width
     height = width // 2
     if light.type == "sg_mixture":
-        rng = np.random.default_rng(light.seed)
-        axis = rng.normal(size=(light.lobes, 3))
-        axis[:, 1] = np.abs(axis[:, 1]) + 0.3  # mostly from above
-        axis /= np.linalg.norm(axis, axis=-1, keepdims=True)
-        sharpness = rng.uniform(4.0, 40.0, light.lobes)
-        hue = rng.uniform(0.6, 1.0, (light.lobes, 3))
-        amplitude = hue * rng.uniform(1.0, 4.0, (light.lobes, 1))
-        env = sg_mixture_map(SGMixture(axis, sharpness, amplitude), np.asarray(light.ambient), height, width)
+        env = sg_mixture_map(sg_mixture_lobes(light), np.asarray(light.ambient), height, width)
     elif light.type == "sun_sky":
         e, a = math.radians(light.sun_elevation_deg), math.radians(light.sun_azimuth_deg)
         sun = np.array([math.cos(e) * math.sin(a), math.sin(e), math.cos(e) * math.cos(a)])
