@@ -11,12 +11,12 @@ by the fitted SDF), it measures the sRGB L1 between the photos and
   ``gt/`` normals and depths), the true material (``gt/albedo``, ``roughness``,
   ``metallic``) and the true light (the ``sg_mixture`` lobes of the scene, its ambient as a
   lobe of sharpness 1e-4), shaded by the model's own closed form with each specular form,
-  with shadows from the same 32 directions as the fit's visibility table, traced against
-  the true mesh. The last replaces the SG specular by a 256-direction quadrature of the
+  with shadows from the run's own visibility directions (its ``material_config.json``: 64,
+  or 32 for runs fitted before 2026-12-18), traced against the true mesh. The last replaces the SG specular by a 256-direction quadrature of the
   GGX lobe under the same light: what is left is the closed-form diffuse and the
   visibility's direction sampling;
 - ``truth, 512 visibility directions``: the product form with the visibility sampled in
-  512 directions instead of 32 (what the fit's coarse table costs);
+  512 directions instead of the run's (what the fit's coarser table costs);
 - ``truth, no shadows``: the product form without visibility;
 - one fitted part swapped in at a time (``fitted light`` / ``fitted material``, and of
   it the albedo alone or roughness and metallic alone / ``fitted geometry``), the rest
@@ -49,7 +49,7 @@ import invrender  # noqa: F401,E402  (sets the Mitsuba variant before drjit)
 
 
 FINE_DIRECTIONS = 512
-"""Visibility directions of the ``truth, fine visibility`` row (the fit's table has 32)."""
+"""Visibility directions of the ``truth, 512 visibility directions`` row (a run's table has 64, or 32)."""
 
 
 def _gt(vs, name: str, view_id: int) -> np.ndarray:
@@ -77,14 +77,14 @@ def true_light(spec):
     return SGLobes(axis, sharp, amp)
 
 
-def mesh_visibility(mesh_path: Path, x_world: np.ndarray, n: np.ndarray, offset_world: float, cfg) -> np.ndarray:
+def mesh_visibility(scene, x_world: np.ndarray, n: np.ndarray, offset_world: float, cfg) -> np.ndarray:
     """``[N * M]`` visibility samples as :func:`trace_visibility` lays them out, traced with
-    Mitsuba against the true mesh: 1 above the horizon and unoccluded, else 0."""
+    Mitsuba against the true mesh (*scene*, a Mitsuba scene of ``gt/mesh.ply``): 1 above the
+    horizon and unoccluded, else 0."""
     import mitsuba as mi
 
     from invrender.render.visibility import visibility_directions
 
-    scene = mi.load_dict({"type": "scene", "mesh": {"type": "ply", "filename": str(mesh_path)}})
     dirs = visibility_directions(cfg)  # [M, 3]
     m = len(dirs)
     o = np.repeat(x_world + offset_world * n, m, axis=0)
@@ -104,6 +104,7 @@ def main() -> None:
     args = ap.parse_args()
 
     import drjit as dr
+    import mitsuba as mi
     from scipy import ndimage
 
     from invrender.appearance.brdf import BRDFParams
@@ -135,9 +136,8 @@ def main() -> None:
     s_world = float(vs.scale_mat[0, 0])
     vis_fine = dataclasses.replace(mc.visibility, directions=FINE_DIRECTIONS)
 
-    second = None
-    if args.second_capture:
-        second = Path(args.second_capture)
+    second = Path(args.second_capture) if args.second_capture else None
+    true_mesh = mi.load_dict({"type": "scene", "mesh": {"type": "ply", "filename": str(Path(vs.gt_dir) / "mesh.ply")}})
 
     def view_pixels(v: int):
         """Interior pixels of view position v and the true points there."""
@@ -184,15 +184,13 @@ def main() -> None:
         x_world = (np.c_[x_norm, np.ones(len(x_norm))] @ np.asarray(vs.scale_mat).T)[:, :3]
         p_true = BRDFParams(a3(mat["base"]), ns.Float(mat["rough"].astype(np.float32)),
                             ns.Float(mat["metal"].astype(np.float32)))
-        samples = mesh_visibility(Path(vs.gt_dir) / "mesh.ply", x_world, n, mc.visibility.offset * s_world,
-                                  mc.visibility)
+        samples = mesh_visibility(true_mesh, x_world, n, mc.visibility.offset * s_world, mc.visibility)
         rows["photo"][part].append(buf.photo[v, yy, xx])
         rows["model"][part].append(buf.radiance[v, yy, xx])
         for form, key in (("sg_product", "truth_product"), ("split_sum", "truth_split"),
                           ("quadrature", "truth_quadrature")):
             rows[key][part].append(shade(light_true, x_norm, n, view, p_true, samples, form))
-        samples_fine = mesh_visibility(Path(vs.gt_dir) / "mesh.ply", x_world, n, mc.visibility.offset * s_world,
-                                       vis_fine)
+        samples_fine = mesh_visibility(true_mesh, x_world, n, mc.visibility.offset * s_world, vis_fine)
         rows["truth_fine_visibility"][part].append(
             shade(light_true, x_norm, n, view, p_true, samples_fine, "sg_product", vis_cfg=vis_fine))
         rows["truth_unshadowed"][part].append(shade(light_true, x_norm, n, view, p_true, None, "sg_product"))

@@ -350,7 +350,8 @@ class SharedRenders:
     the object taken with the same cameras (another effect, another seed): ``diagnose(run,
     capture, out, buffers=..., layers=...)`` with :meth:`inputs`. The renders do not depend
     on the photos, only on the run and the cameras, so they are made again only when the
-    cameras change."""
+    cameras change. *cfg*: the configuration the captures are diagnosed with (its effects
+    decide whether the anisotropic change and the path-traced layers are rendered)."""
 
     def __init__(self, run: str | Path, cfg: DiagnoseConfig | None = None, quiet: bool = True):
         self.run = Path(run)

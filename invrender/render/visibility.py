@@ -1,8 +1,8 @@
 """Visibility of the environment from surface points: shadow rays traced against the SDF.
 
 Per point, ``M`` fixed directions (a Fibonacci sphere; those below the point's horizon are
-occluded by definition and not traced) are traced with the sphere tracer. A light lobe's visibility is the
-lobe- and cosine-weighted mean of those samples:
+occluded by definition and not traced) are traced with the sphere tracer. A light lobe's
+visibility is the lobe- and cosine-weighted mean of those samples:
 
     V_k(x) = sum_j G_k(d_j) max(n . d_j, 0) V(x, d_j) / sum_j G_k(d_j) max(n . d_j, 0)
 
