@@ -249,8 +249,6 @@ def test_lobe_visibility_against_the_integral_over_each_lobe():
     directions is closer to it than the 32 of the first version."""
     import dataclasses
 
-    import drjit as dr
-
     from invrender.geometry.sdf import SphereSDF
     from invrender.light.sg import SGLight
     from invrender.render.visibility import VisibilityConfig, lobe_visibility, trace_visibility
@@ -291,4 +289,3 @@ def test_lobe_visibility_against_the_integral_over_each_lobe():
     print(f"mean |V_k error|: 32 dirs {err_32:.4f}, default ({default.directions}) {err_default:.4f}, 256 {err_256:.4f}")
     assert err_256 < err_default < err_32
     assert err_256 < 0.03
-    dr.sync_thread()
