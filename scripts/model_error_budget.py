@@ -123,6 +123,9 @@ def main() -> None:
     vs = fitted.vs
     if vs.gt_dir is None:
         raise SystemExit(f"{args.dataset}: no gt/ directory; the budget needs a synthetic capture")
+    if vs.K_files is not None:
+        raise SystemExit(f"{args.run} was fitted at another resolution than {args.dataset}'s files (--downscale or "
+                         "--res); the budget reads gt/ at the files' resolution, so it needs a run fitted at it")
     buf = render_buffers(fitted, anisotropy=False)
     t_render = time.perf_counter() - t0
     scene = json.loads((Path(vs.gt_dir) / "scene.json").read_text())
@@ -176,6 +179,7 @@ def main() -> None:
              "truth_unshadowed",
              "fitted_light", "fitted_material", "fitted_albedo", "fitted_roughness", "fitted_geometry", "second")}
     band_err = {"interior": [0.0, 0], "band": [0.0, 0]}
+    composite = buf.composite()  # [V, H, W, 3] the model's image over the background plate
     for v in range(buf.n_views):
         part = "held" if v in buf.held else "train"
         interior, band, yy, xx, x_norm, n, view, mat = view_pixels(v)
@@ -213,7 +217,7 @@ def main() -> None:
         if second is not None:
             rows["second"][part].append(read_exr(second / "image_hdr" / f"{vs.view_ids[v]:04d}.exr")[yy, xx, :3])
         if part == "held":
-            srgb_err = np.abs(linear_to_srgb(buf.composite()[v]) - linear_to_srgb(buf.photo[v])).mean(-1)
+            srgb_err = np.abs(linear_to_srgb(composite[v]) - linear_to_srgb(buf.photo[v])).mean(-1)
             for name, m in (("interior", interior), ("band", band)):
                 band_err[name][0] += float(srgb_err[m].sum())
                 band_err[name][1] += int(m.sum())
