@@ -279,7 +279,9 @@ def diagnose_cmd(
         if not r.get("skipped"):
             print(f"  {r['name']:16s} gap closed {r['gap_closed']:+.2f}  signature {r['signature']:.3f}"
                   f"{'' if r['supported'] else ' (not supported)'}")
-    print(f"verdict: {v['effect']} (gap closed {v['gap_closed']:.2f}, confidence {v['confidence']:.2f}) -> {out / 'report.html'}")
+    absorbed = ", absorbed by the fit: see the report's reason" if v.get("absorbed") else ""
+    print(f"verdict: {v['effect']} (gap closed {v['gap_closed']:.2f}, confidence {v['confidence']:.2f}{absorbed})"
+          f" -> {out / 'report.html'}")
 
 
 @app.command("transfer")

@@ -1239,3 +1239,87 @@ def test_none_confidence_counts_supported_candidates_only():
     assert insignificant["effect"] == "none" and insignificant["confidence"] == 0.0
     found = verdict([row("defocus", 0.3, True), row("noise", 0.4, False)], cfg)
     assert found["effect"] == "defocus"
+
+
+def _baked_interreflection_buffers(baked: float, indirect: bool = True, seed: int = 3):
+    """Fake views of a two-colour disc lit by one light, whose photos have indirect light
+    I = r x D on top of the direct D (*indirect*; else none), r a smooth bump on the surface
+    (up to 0.5). The model is a fit that baked the fraction *baked* (in log) of the gain
+    1 + r into its albedo; its path-traced layers are its own direct light and that light
+    times 1 + r, with Monte Carlo noise."""
+    import dataclasses
+
+    from invrender.diagnose.pathtraced import PathTracedLayers
+
+    buf, rng = fake_buffers(seed=seed)
+    p = buf.p_norm
+    two_colours = (np.sin(p[..., 0] * 40.0) > 0)[..., None]
+    rho = np.where(two_colours, [0.7, 0.3, 0.15], [0.15, 0.35, 0.7]).astype(np.float32)
+    r = 0.5 * np.exp(-((p[..., 0] - 0.12) ** 2 + (p[..., 1] + 0.08) ** 2) / (2 * 0.1**2))
+    irradiance = (buf.radiance.mean(-1) / 0.5)[..., None]  # the fixture's shading over its albedo
+    rho_fit = rho * ((1 + r) ** baked)[..., None]
+    hit = buf.hit[..., None]
+    radiance = (rho_fit * irradiance * hit).astype(np.float32)
+    model = dataclasses.replace(buf, albedo=rho_fit.astype(np.float32), radiance=radiance,
+                                radiance_unshadowed=radiance, diffuse=radiance)
+    photo_obj = rho * irradiance * (1 + r * indirect)[..., None] * hit
+    img = model.composite(photo_obj)
+    img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
+    direct = model.coverage[..., None] * radiance
+    full = direct * (1 + r)[..., None] + rng.normal(size=direct.shape) * 0.01 * direct
+    layers = PathTracedLayers(list(range(buf.n_views)), direct.astype(np.float32), full.astype(np.float32), 0.0)
+    return with_photo(model, img), layers, r
+
+
+def test_interreflection_the_fit_baked_into_its_albedo_is_the_verdict_without_a_held_out_shrink(tmp_path):
+    """A fit under one lighting reproduces diffuse indirect light in every view with a
+    brighter albedo, rho' = rho (1 + I / D), so no held-out residual is left to explain.
+    The albedo then rises within each material with the model's own indirect gain at slope
+    1: the verdict is ``interreflection``, marked absorbed, with half confidence at most,
+    and its map is the predicted indirect light. A fit that baked none of it leaves it in
+    the held-out residual, where the extension finds it, not absorbed. Clean photos fitted
+    with the true albedo (slope 0), or with an albedo that follows a third of the indirect
+    gain (slope 0.35, under the bar of 1/2), answer ``none``."""
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose import DiagnoseConfig
+    from invrender.diagnose.core import analyse
+
+    cfg = DiagnoseConfig(effects=("interreflection", "exposure", "white_balance", "vignetting"), pixel_filter_sigma=0.0)
+    for baked, indirect, expected, absorbed in ((1.0, True, "interreflection", True), (0.0, True, "interreflection", False),
+                                                (0.0, False, "none", False), (0.35, False, "none", False)):
+        buf, layers, r = _baked_interreflection_buffers(baked, indirect)
+        out = tmp_path / f"b{baked}-{indirect}"
+        rep = analyse(buf, out, cfg, layers=layers, quiet=True)
+        row = next(e for e in rep["effects"] if e["name"] == "interreflection")
+        slope = row["signature_stats"]["albedo_follows_indirect_gain"]["slope"]
+        assert slope == pytest.approx(baked, abs=0.1), (baked, row["signature_stats"])
+        assert rep["verdict"]["effect"] == expected, (baked, indirect, rep["verdict"], row["absorbed"])
+        assert bool(rep["verdict"].get("absorbed")) == absorbed, rep["verdict"]
+        if absorbed:
+            assert 0 < rep["verdict"]["confidence"] <= 0.5
+            assert abs(rep["verdict"]["gap_closed"]) < 0.1  # nothing left in the held-out views to close
+            assert rep["where"]["map_source"].startswith("interreflection: the light the model predicts")
+            where = read_exr(out / "where" / "0000.exr", names=("Y",))[..., 0]
+            assert top_iou(where, np.where(buf.hit[0], r[0], 0.0)) > 0.8
+
+
+def test_an_absorbed_effect_is_the_verdict_only_where_no_effect_closes_the_held_out_gap():
+    """The verdict's order: an effect that closes the held-out gap wins over evidence that
+    the fit absorbed another; absorbed evidence below its bar is no verdict."""
+    from invrender.diagnose.core import DiagnoseConfig, verdict
+
+    cfg = DiagnoseConfig()
+
+    def row(name, gap, supported, absorbed=None):
+        return {"name": name, "gap_closed": gap, "supported": supported, "shrink": 1.0, "shrink_se": 0.1,
+                "beyond_scale_gap_closed": gap, "beyond_scale_shrink": 1.0, "beyond_scale_se": 0.1,
+                "absorbed": absorbed}
+
+    def evidence(value, se=0.05):
+        return {"supported": value > 0.5 + 2 * se, "value": value, "se": se, "bar": 0.5, "reason": "baked"}
+
+    assert verdict([row("interreflection", 0.0, False, evidence(0.95)), row("defocus", 0.3, True)], cfg)["effect"] == "defocus"
+    absorbed = verdict([row("interreflection", -0.01, False, evidence(0.95)), row("defocus", 0.01, True)], cfg)
+    assert absorbed["effect"] == "interreflection" and absorbed["absorbed"]
+    assert absorbed["confidence"] == pytest.approx(0.5 * 0.45 / 0.5) and absorbed["gap_closed"] == -0.01
+    assert verdict([row("interreflection", 0.0, False, evidence(0.55))], cfg)["effect"] == "none"

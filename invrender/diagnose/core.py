@@ -178,6 +178,29 @@ def _none_confidence(nearest: float, bar: float) -> float:
     return float(1.0 - np.clip(nearest / bar, 0.0, 1.0))
 
 
+def _absorbed_or(rows: list[dict], none: dict) -> dict:
+    """The verdict when no effect closes the held-out gap: an effect whose fit absorbed it
+    into the fitted parameters (its row's ``absorbed`` evidence supported; the one furthest
+    above its bar, in standard errors), else *none*. Such an effect changes every view
+    alike, so the fitted albedo reproduces it in the held-out views as well and no held-out
+    shrink can confirm it: the verdict reports the extension's held-out ``gap_closed`` as
+    measured (about 0), says ``absorbed``, and its confidence is at most 1/2, reached at the
+    slope of light baked in whole (twice the bar)."""
+    found = [r for r in rows if not r.get("skipped") and (r.get("absorbed") or {}).get("supported")]
+    if not found:
+        return none
+
+    def z(r):
+        a = r["absorbed"]
+        return (a["value"] - a["bar"]) / max(a["se"], 1e-9)
+
+    top = max(found, key=z)
+    a = top["absorbed"]
+    return {"effect": top["name"], "gap_closed": float(top["gap_closed"]),
+            "confidence": float(0.5 * np.clip((a["value"] - a["bar"]) / a["bar"], 0.0, 1.0)),
+            "absorbed": True, "reason": a["reason"], "heldout_reason": none["reason"]}
+
+
 def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
     """The report's ``verdict`` from its ``effects`` rows (a pure function of them: stored
     reports can be re-scored, ``scripts/validate_diagnosis.py --rescore``)."""
@@ -187,19 +210,20 @@ def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
     ok = [r for r in candidates if r["gap_closed"] >= cfg.min_gap_closed and r["shrink"] > cfg.significance * r["shrink_se"]]
     if not ok:
         # how near the verdict came to an effect: the candidates' gap closed against the bar
-        return {"effect": "none", "gap_closed": 0.0,
-                "confidence": _none_confidence(max((r["gap_closed"] for r in candidates), default=0.0),
-                                               cfg.min_gap_closed),
-                "reason": "no supported effect closes enough of the held-out gap beyond the noise floor"}
+        return _absorbed_or(rows, {
+            "effect": "none", "gap_closed": 0.0,
+            "confidence": _none_confidence(max((r["gap_closed"] for r in candidates), default=0.0), cfg.min_gap_closed),
+            "reason": "no supported effect closes enough of the held-out gap beyond the noise floor"})
     # reports written before the scale reference have no beyond-scale fields: not applied
     beyond = [r for r in ok if r.get("beyond_scale_gap_closed") is None
               or (r["beyond_scale_gap_closed"] >= cfg.min_beyond_scale
                   and r["beyond_scale_shrink"] > cfg.significance * r["beyond_scale_se"])]
     if not beyond:
         near = max((r["beyond_scale_gap_closed"] for r in ok), default=0.0)
-        return {"effect": "none", "gap_closed": 0.0, "confidence": _none_confidence(near, cfg.min_beyond_scale),
-                "reason": "the supported effects close no more of the held-out gap than the light/material "
-                          "scale refit alone (`scale_refit`): the model's overall scale is off, no effect is shown"}
+        return _absorbed_or(rows, {
+            "effect": "none", "gap_closed": 0.0, "confidence": _none_confidence(near, cfg.min_beyond_scale),
+            "reason": "the supported effects close no more of the held-out gap than the light/material "
+                      "scale refit alone (`scale_refit`): the model's overall scale is off, no effect is shown"})
     ok = beyond
     # noise is the explanation of last resort: an unmodelled effect that changes the mean
     # (a near light's Monte Carlo noise, a blur) also adds variance the noise model absorbs,
@@ -434,7 +458,10 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     # ---- where map: the verdict's own map (Extension.where), else its predicted change of the
     # image, else (none) the residual
     ext = extensions.get(decision["effect"])
-    if ext is not None and ext.where is not None:
+    if ext is not None and decision.get("absorbed") and ext.absorbed_where is not None:
+        where = ext.absorbed_where
+        where_source = f"{decision['effect']}: the light the model predicts for it (absorbed by the fit)"
+    elif ext is not None and ext.where is not None:
         where = ext.where
         where_source = (f"{decision['effect']}: expected |effect| given the residual" if ext.prediction is None
                         else f"|model with {decision['effect']} - model at the same scale|")
@@ -545,6 +572,7 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
         else:  # noise: explains variance, not the mean, and has no scale to compare with
             beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
         rows.append({"name": name, "signature": sig.score, "supported": bool(sig.supported), "signature_stats": sig.stats,
+                     "absorbed": sig.absorbed,
                      **sc, "gap_closed": gap_closed, "region_gap_closed": rg, **beyond, "params": ext.params,
                      "seconds": time.perf_counter() - t1})
         extensions[name] = ext

@@ -101,6 +101,11 @@ class Signature:
     score: float
     supported: bool
     stats: dict = field(default_factory=dict)
+    absorbed: dict | None = None
+    """Evidence that the fit absorbed the effect into its own parameters, for effects that a
+    fit can reproduce in held-out views too (so no held-out shrink can confirm them):
+    ``{"supported": bool, "statistic": name, "value": .., "se": .., "bar": .., "reason": ..}``,
+    read by the verdict only when no effect closes the held-out gap. None: not measured."""
 
 
 @dataclass
@@ -116,6 +121,10 @@ class Extension:
     expected |extra noise|, for an effect that adds light or moves the image the change
     beyond the extension's own scale refit; None: the diagnosis maps the whole change the
     extension makes to the image (camera effects, whose scale is part of the effect)."""
+    absorbed_where: np.ndarray | None = None
+    """``[V, H, W]`` where the effect lies when the fit absorbed it (:attr:`Signature.absorbed`):
+    the light the model predicts for it, which the fitted parameters already reproduce, so
+    the extension's change of the image does not show it."""
 
 
 # ---------------------------------------------------------------- helpers
@@ -1588,6 +1597,103 @@ def back_shading(ctx: Context, shading: np.ndarray) -> np.ndarray:
     return np.where(ctx.buf.hit[..., None], e, 0.0)
 
 
+BAKED_CELL = 0.05
+"""Edge of the surface cells (normalised units: the object lies in the unit sphere) over
+which :func:`baked_gain_slope` averages the fitted albedo. A cell gathers one patch of the
+surface from every view that saw it, so the statistic treats the albedo as the function on
+the surface that it is, not once per pixel of each view (0.1 gives the same slopes within
+0.07 on the `knot`)."""
+BAKED_SLOPE = 0.5
+"""An absorbed effect is supported when the fitted albedo follows its predicted gain at a
+slope above this (:func:`baked_gain_slope`), by :data:`BAKED_SIGNIFICANCE` standard errors:
+a slope above 1/2 is where dividing the gain out leaves the albedo flatter within each
+material than the fit left it, the albedo then owes more to the light than to the
+surface. Measured on own fits of the `knot` (docs/benchmarks.md): clean -0.06 +- 0.03,
+interreflection 1x 0.90 +- 0.11."""
+BAKED_SIGNIFICANCE = 2.0
+BAKED_BLOCK = 0.25
+"""Edge of the coarse surface blocks left out in turn by the jackknife of
+:func:`baked_gain_slope`: the fitted albedo is smooth over a few cells, so cells are not
+independent samples, blocks nearly are."""
+
+
+def chroma_clusters(albedo: np.ndarray, k: int = 3, seed: int = 0) -> np.ndarray:
+    """``[N]`` int: k-means cluster of the chromaticity of the albedos ``[N, 3]``. Light
+    that a fit baked into its albedo scales its brightness far more than its colour, so the
+    chromaticity still tells the object's materials apart where the brightness does not."""
+    from scipy.cluster.vq import kmeans2
+
+    c = albedo / np.maximum(albedo.sum(-1, keepdims=True), 1e-6)
+    if len(c) < k or float(c.std(0).max()) < 1e-3:
+        return np.zeros(len(c), np.int64)
+    rng = np.random.default_rng(seed)
+    sample = c[rng.choice(len(c), min(len(c), 20000), replace=False), :2]
+    import warnings
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")  # an empty cluster on a one-colour object is harmless
+        centres, _ = kmeans2(sample.astype(np.float64), k, seed=seed, minit="++")
+    return ((c[:, None, :2] - centres[None]) ** 2).sum(-1).argmin(1)
+
+
+def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray) -> dict:
+    """How much of the fitted albedo follows a predicted log gain *log_gain* ``[V, H, W]``
+    (at the pixels *m*). A fit that baked some light into its albedo has log rho' = log rho
+    + log_gain wherever that light falls, so within one material the albedo rises with the
+    gain at slope 1; an albedo that owes nothing to it has slope 0.
+
+    Over surface cells (:data:`BAKED_CELL`) within each material
+    (:func:`chroma_clusters`, k = 3), the least-squares slope of log luminance(albedo) on
+    the gain, its standard error (jackknife over the blocks of :data:`BAKED_BLOCK`), the
+    correlation, and ``flatter``: the albedo's variance within materials with the gain
+    divided out, over its variance as fitted. Below 1 (a slope above 1/2), the albedo is
+    flatter without the light than with it."""
+    b = ctx.buf
+    alb = b.albedo[m]
+    a = np.log(np.maximum(luminance(alb), 1e-3))
+    g = log_gain[m]
+    out = {"slope": 0.0, "slope_se": np.inf, "correlation": 0.0, "flatter": 1.0, "cells": 0}
+    if len(a) < 100:
+        return out
+    mat = chroma_clusters(alb)
+    p = b.p_norm[m]
+    keys = np.concatenate([np.floor(p / BAKED_CELL).astype(np.int64), mat[:, None]], 1)
+    _, inv, count = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    cell_a = np.bincount(inv, a) / count
+    cell_g = np.bincount(inv, g) / count
+    cell_mat = np.zeros(len(count), np.int64)
+    cell_mat[inv] = mat
+    cell_block = np.zeros((len(count), 3), np.int64)
+    cell_block[inv] = np.floor(p / BAKED_BLOCK).astype(np.int64)
+    keep = count >= 3  # a patch seen in at least 3 pixels
+    cell_a, cell_g, cell_mat, cell_block = cell_a[keep], cell_g[keep], cell_mat[keep], cell_block[keep]
+    if len(cell_a) < 30:
+        return out
+    for j in np.unique(cell_mat):
+        s = cell_mat == j
+        cell_a[s] -= cell_a[s].mean()
+        cell_g[s] -= cell_g[s].mean()
+    gg = float(cell_g @ cell_g)
+    if gg < 1e-12:
+        return out
+    slope = float(cell_g @ cell_a) / gg
+    _, block = np.unique(cell_block, axis=0, return_inverse=True)
+    block = block.reshape(-1)
+    n_blocks = int(block.max()) + 1
+    jack = []
+    for k in range(n_blocks):
+        s = block != k
+        d = float(cell_g[s] @ cell_g[s])
+        if d > 1e-12:
+            jack.append(float(cell_g[s] @ cell_a[s]) / d)
+    jack = np.asarray(jack)
+    se = float(np.sqrt((len(jack) - 1) / len(jack) * ((jack - jack.mean()) ** 2).sum())) if len(jack) > 2 else np.inf
+    return {"slope": slope, "slope_se": se, "correlation": corr(cell_a, cell_g),
+            "flatter": float(((cell_a - cell_g) ** 2).sum() / max(float(cell_a @ cell_a), 1e-12)),
+            "cells": int(len(cell_a)), "blocks": n_blocks}
+
+
 class Interreflection(Effect):
     name = "interreflection"
     needs = "pathtraced"
@@ -1604,11 +1710,22 @@ class Interreflection(Effect):
         # fit to the photos bakes it in and leaves no residual. What it leaves is in the
         # fitted albedo: brighter where the indirect-to-direct ratio is high. Reported, not
         # scored (the verdict needs a held-out shrink, which a baked effect does not give).
-        ratio = ind / np.maximum(luminance(ctx.layers.direct), 1e-4)
-        c_baked = corr(np.log(np.maximum(alb, 1e-3))[m], np.log1p(np.maximum(ratio, 0.0))[m]) if m.any() else 0.0
+        direct = luminance(ctx.layers.direct)
+        log_gain = np.log1p(np.maximum(ind / np.maximum(direct, 1e-4), 0.0))
+        c_baked = corr(np.log(np.maximum(alb, 1e-3))[m], log_gain[m]) if m.any() else 0.0
+        baked = baked_gain_slope(ctx, log_gain, m & (alb > 0.02) & (direct > 1e-3))
+        absorbed = {"supported": bool(baked["slope"] > BAKED_SLOPE + BAKED_SIGNIFICANCE * baked["slope_se"]),
+                    "statistic": "albedo_follows_indirect_gain", "value": baked["slope"], "se": baked["slope_se"],
+                    "bar": BAKED_SLOPE,
+                    "reason": (f"absorbed by the fit: no effect closes the held-out gap, but within each material "
+                               f"the fitted albedo rises with the model's own indirect-to-direct gain log(1 + I/D) "
+                               f"at slope {baked['slope']:.2f} +- {baked['slope_se']:.2f} (1 where indirect light "
+                               f"was baked into the albedo, 0 where none was): the fit took interreflection for "
+                               f"surface colour, and the albedo is flatter with it divided out")}
         return Signature(c, c > CORRELATION_SUPPORT, {"correlation_with_indirect": c,
                                                       "correlation_with_cavity_x_albedo": c_cav,
-                                                      "albedo_correlation_with_indirect_ratio": c_baked})
+                                                      "albedo_correlation_with_indirect_ratio": c_baked,
+                                                      "albedo_follows_indirect_gain": baked}, absorbed=absorbed)
 
     def extend(self, ctx):
         """Object layer + alpha x (path traced with more bounces - direct), alpha >= 0 and a
@@ -1624,7 +1741,8 @@ class Interreflection(Effect):
         return Extension(pred, {"rgb_gain": coef[:, 0].round(4).tolist(),
                                 "indirect_weight": coef[:, 1].round(4).tolist(),
                                 "bounces": "see pathtraced layers"},
-                         where=change_beyond_gain(ctx, pred, coef[:, 0]))
+                         where=change_beyond_gain(ctx, pred, coef[:, 0]),
+                         absorbed_where=np.maximum(luminance(ctx.cov * ind), 0.0))
 
 
 ANISOTROPY_SUPPORT = 0.08

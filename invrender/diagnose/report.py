@@ -143,7 +143,7 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
              "<h1>Sim-to-real gap diagnosis</h1>",
              f"<p>run <code>{html.escape(str(report.get('run')))}</code>, captures <code>{html.escape(str(report.get('dataset')))}</code>"
              f", git {html.escape(_short_git(report.get('git')))}</p>",
-             f"<h2>Verdict: {html.escape(verdict['effect'])}</h2>",
+             f"<h2>Verdict: {html.escape(verdict['effect'])}{' (absorbed by the fit)' if verdict.get('absorbed') else ''}</h2>",
              f"<p>gap closed on held-out pixels {_fmt(verdict['gap_closed'], 3)}, confidence {_fmt(verdict['confidence'], 3)}."
              f" Gap: PSNR {gap['psnr']:.2f} dB, L1 {gap['l1']:.5f} (noise floor {gap['floor_l1']:.5f}).</p>",
              (f"<p>{html.escape(verdict['reason'])}.</p>" if verdict.get("reason") else ""),
