@@ -243,9 +243,13 @@ ABSORBED_STATS = (("interreflection", "albedo_correlation_with_indirect_ratio"),
 
 
 def absorbed_stats(rep: dict) -> dict:
-    """The report's statistics of absorbed effects, by name (None where a row lacks one)."""
+    """The report's statistics of absorbed effects, by name (None where a row lacks one), and
+    the slope at which the fitted albedo follows the indirect gain (``baked_slope``, ``_se``),
+    which decides an absorbed ``interreflection`` verdict."""
     rows = {r["name"]: r for r in rep["effects"]}
-    return {stat: (rows.get(eff, {}).get("signature_stats") or {}).get(stat) for eff, stat in ABSORBED_STATS}
+    out = {stat: (rows.get(eff, {}).get("signature_stats") or {}).get(stat) for eff, stat in ABSORBED_STATS}
+    baked = (rows.get("interreflection", {}).get("signature_stats") or {}).get("albedo_follows_indirect_gain") or {}
+    return {**out, "baked_slope": baked.get("slope"), "baked_slope_se": baked.get("slope_se")}
 
 
 def rescore(res: dict, out: Path, mode: str) -> dict:
@@ -322,12 +326,17 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
     if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics
         lines.append("")
-        lines.append("Report-only statistics of the effects a fit absorbs into the albedo (not in the verdict):")
+        lines.append("Statistics of the effects a fit absorbs into the albedo: the slope at which the albedo "
+                     "follows the model's indirect gain decides an absorbed `interreflection` verdict (above 0.5 "
+                     "by 2 standard errors); the correlations are reported only:")
         lines.append("")
-        lines.append("| case | " + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
-        lines.append("|---" * (len(ABSORBED_STATS) + 1) + "|")
+        lines.append("| case | albedo_follows_indirect_gain slope (interreflection) | "
+                     + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
+        lines.append("|---" * (len(ABSORBED_STATS) + 2) + "|")
         for r in sorted(absorbed, key=lambda r: (r["effect"], r["case"])):
-            lines.append(f"| {r['case']} | " + " | ".join(
+            slope = (f"{r['baked_slope']:+.2f} ± {r['baked_slope_se']:.2f}" if r.get("baked_slope") is not None
+                     else "–")
+            lines.append(f"| {r['case']} | {slope} | " + " | ".join(
                 f"{r[stat]:+.2f}" if r.get(stat) is not None else "–" for _, stat in ABSORBED_STATS) + " |")
     lines.append("")
     lines.append(f"Mean diagnosis time {np.mean([r['seconds_diagnose'] for r in results]):.0f} s per case.")

@@ -1608,8 +1608,9 @@ BAKED_SLOPE = 0.5
 slope above this (:func:`baked_gain_slope`), by :data:`BAKED_SIGNIFICANCE` standard errors:
 a slope above 1/2 is where dividing the gain out leaves the albedo flatter within each
 material than the fit left it, the albedo then owes more to the light than to the
-surface. Measured on own fits of the `knot` (docs/benchmarks.md): clean -0.06 +- 0.03,
-interreflection 1x 0.90 +- 0.11."""
+surface. Measured on own fits of the `knot` (docs/benchmarks.md): clean -0.06 +- 0.03 and
+-0.13 +- 0.04, tone curve 0.5x 0.08 +- 0.05, near light 1x 0.04 +- 0.09; interreflection
+0.5x 0.95 +- 0.12 and 1x 0.90 +- 0.11."""
 BAKED_SIGNIFICANCE = 2.0
 BAKED_BLOCK = 0.25
 """Edge of the coarse surface blocks left out in turn by the jackknife of
