@@ -334,7 +334,7 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
                      + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
         lines.append("|---" * (len(ABSORBED_STATS) + 2) + "|")
         for r in sorted(absorbed, key=lambda r: (r["effect"], r["case"])):
-            slope = (f"{r['baked_slope']:+.2f} ± {r['baked_slope_se']:.2f}" if r.get("baked_slope") is not None
+            slope = (f"{r['baked_slope']:+.2f} ± {r['baked_slope_se']:.2f}" if r.get("baked_slope_se") is not None
                      else "–")
             lines.append(f"| {r['case']} | {slope} | " + " | ".join(
                 f"{r[stat]:+.2f}" if r.get(stat) is not None else "–" for _, stat in ABSORBED_STATS) + " |")

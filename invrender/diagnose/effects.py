@@ -23,7 +23,7 @@ import numpy as np
 
 from .buffers import PROBE_ANISOTROPIC, ModelBuffers
 from ..nn import array3f
-from .where import NoiseModel, Split, fit_noise, image_radius, luminance, quantisation_variance
+from .where import NoiseModel, Split, fit_noise, image_radius, kmeans_labels, luminance, quantisation_variance
 
 EFFECT_NAMES = ["interreflection", "shadowing", "exposure", "white_balance", "tone_curve", "vignetting",
                 "defocus", "noise", "subsurface", "anisotropy", "near_light", "pose_error"]
@@ -1622,19 +1622,8 @@ def chroma_clusters(albedo: np.ndarray, k: int = 3, seed: int = 0) -> np.ndarray
     """``[N]`` int: k-means cluster of the chromaticity of the albedos ``[N, 3]``. Light
     that a fit baked into its albedo scales its brightness far more than its colour, so the
     chromaticity still tells the object's materials apart where the brightness does not."""
-    from scipy.cluster.vq import kmeans2
-
-    c = albedo / np.maximum(albedo.sum(-1, keepdims=True), 1e-6)
-    if len(c) < k or float(c.std(0).max()) < 1e-3:
-        return np.zeros(len(c), np.int64)
-    rng = np.random.default_rng(seed)
-    sample = c[rng.choice(len(c), min(len(c), 20000), replace=False), :2]
-    import warnings
-
-    with warnings.catch_warnings():
-        warnings.simplefilter("ignore")  # an empty cluster on a one-colour object is harmless
-        centres, _ = kmeans2(sample.astype(np.float64), k, seed=seed, minit="++")
-    return ((c[:, None, :2] - centres[None]) ** 2).sum(-1).argmin(1)
+    chroma = albedo / np.maximum(albedo.sum(-1, keepdims=True), 1e-6)
+    return kmeans_labels(chroma[:, :2], k, seed)
 
 
 def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray) -> dict:
@@ -1653,7 +1642,7 @@ def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray) -> dict:
     alb = b.albedo[m]
     a = np.log(np.maximum(luminance(alb), 1e-3))
     g = log_gain[m]
-    out = {"slope": 0.0, "slope_se": np.inf, "correlation": 0.0, "flatter": 1.0, "cells": 0}
+    out = {"slope": 0.0, "slope_se": None, "correlation": 0.0, "flatter": 1.0, "cells": 0}  # not measurable
     if len(a) < 100:
         return out
     mat = chroma_clusters(alb)
@@ -1689,7 +1678,7 @@ def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray) -> dict:
         if d > 1e-12:
             jack.append(float(cell_g[s] @ cell_a[s]) / d)
     jack = np.asarray(jack)
-    se = float(np.sqrt((len(jack) - 1) / len(jack) * ((jack - jack.mean()) ** 2).sum())) if len(jack) > 2 else np.inf
+    se = float(np.sqrt((len(jack) - 1) / len(jack) * ((jack - jack.mean()) ** 2).sum())) if len(jack) > 2 else None
     return {"slope": slope, "slope_se": se, "correlation": corr(cell_a, cell_g),
             "flatter": float(((cell_a - cell_g) ** 2).sum() / max(float(cell_a @ cell_a), 1e-12)),
             "cells": int(len(cell_a)), "blocks": n_blocks}
@@ -1715,12 +1704,13 @@ class Interreflection(Effect):
         log_gain = np.log1p(np.maximum(ind / np.maximum(direct, 1e-4), 0.0))
         c_baked = corr(np.log(np.maximum(alb, 1e-3))[m], log_gain[m]) if m.any() else 0.0
         baked = baked_gain_slope(ctx, log_gain, m & (alb > 0.02) & (direct > 1e-3))
-        absorbed = {"supported": bool(baked["slope"] > BAKED_SLOPE + BAKED_SIGNIFICANCE * baked["slope_se"]),
-                    "statistic": "albedo_follows_indirect_gain", "value": baked["slope"], "se": baked["slope_se"],
+        se = baked["slope_se"]
+        absorbed = {"supported": se is not None and baked["slope"] > BAKED_SLOPE + BAKED_SIGNIFICANCE * se,
+                    "statistic": "albedo_follows_indirect_gain", "value": baked["slope"], "se": se,
                     "bar": BAKED_SLOPE,
                     "reason": (f"absorbed by the fit: no effect closes the held-out gap, but within each material "
                                f"the fitted albedo rises with the model's own indirect-to-direct gain log(1 + I/D) "
-                               f"at slope {baked['slope']:.2f} +- {baked['slope_se']:.2f} (1 where indirect light "
+                               f"at slope {baked['slope']:.2f} +- {se or 0.0:.2f} (1 where indirect light "
                                f"was baked into the albedo, 0 where none was): the fit took interreflection for "
                                f"surface colour, and the albedo is flatter with it divided out")}
         return Signature(c, c > CORRELATION_SUPPORT, {"correlation_with_indirect": c,

@@ -120,17 +120,13 @@ def image_radius(h: int, w: int) -> np.ndarray:
     return np.sqrt((x[None, :] ** 2 + y[:, None] ** 2) / 2.0)
 
 
-def material_clusters(buf: ModelBuffers, k: int = 3, seed: int = 0) -> np.ndarray:
-    """``[V, H, W]`` int: k-means cluster of the fitted albedo and roughness at hits (-1 elsewhere)."""
+def kmeans_labels(feats: np.ndarray, k: int = 3, seed: int = 0) -> np.ndarray:
+    """``[N]`` int: k-means cluster of the feature rows ``[N, F]`` (centres from a sample of
+    20000 rows; all 0 when the features are one material, within 1e-3)."""
     from scipy.cluster.vq import kmeans2
 
-    feats = np.concatenate([buf.albedo, buf.roughness[..., None]], -1)[buf.hit]
-    labels = -np.ones(buf.hit.shape, np.int64)
-    if len(feats) < k:
-        return labels
-    if float(feats.std(0).max()) < 1e-3:  # one material
-        labels[buf.hit] = 0
-        return labels
+    if len(feats) < k or float(feats.std(0).max()) < 1e-3:
+        return np.zeros(len(feats), np.int64)
     import warnings
 
     rng = np.random.default_rng(seed)
@@ -138,8 +134,16 @@ def material_clusters(buf: ModelBuffers, k: int = 3, seed: int = 0) -> np.ndarra
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # an empty cluster on near-uniform materials is harmless
         centres, _ = kmeans2(sample.astype(np.float64), k, seed=seed, minit="++")
-    d = ((feats[:, None, :] - centres[None]) ** 2).sum(-1)
-    labels[buf.hit] = d.argmin(1)
+    return ((feats[:, None, :] - centres[None]) ** 2).sum(-1).argmin(1)
+
+
+def material_clusters(buf: ModelBuffers, k: int = 3, seed: int = 0) -> np.ndarray:
+    """``[V, H, W]`` int: k-means cluster of the fitted albedo and roughness at hits (-1 elsewhere)."""
+    feats = np.concatenate([buf.albedo, buf.roughness[..., None]], -1)[buf.hit]
+    labels = -np.ones(buf.hit.shape, np.int64)
+    if len(feats) < k:
+        return labels
+    labels[buf.hit] = kmeans_labels(feats, k, seed)
     return labels
 
 
