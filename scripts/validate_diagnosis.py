@@ -243,13 +243,17 @@ ABSORBED_STATS = (("interreflection", "albedo_correlation_with_indirect_ratio"),
 
 
 def absorbed_stats(rep: dict) -> dict:
-    """The report's statistics of absorbed effects, by name (None where a row lacks one), and
-    the slope at which the fitted albedo follows the indirect gain (``baked_slope``, ``_se``),
-    which decides an absorbed ``interreflection`` verdict."""
+    """The report's statistics of absorbed effects, by name (None where a row lacks one), the
+    slope at which the fitted albedo follows the indirect gain (``baked_slope``, ``_se``),
+    which decides an absorbed ``interreflection`` verdict, and the partial correlation with
+    which it follows the near light's gain (``near_baked_correlation``, ``_se``), which
+    decides an absorbed ``near_light``."""
     rows = {r["name"]: r for r in rep["effects"]}
     out = {stat: (rows.get(eff, {}).get("signature_stats") or {}).get(stat) for eff, stat in ABSORBED_STATS}
     baked = (rows.get("interreflection", {}).get("signature_stats") or {}).get("albedo_follows_indirect_gain") or {}
-    return {**out, "baked_slope": baked.get("slope"), "baked_slope_se": baked.get("slope_se")}
+    near = (rows.get("near_light", {}).get("signature_stats") or {}).get("albedo_follows_near_light_gain") or {}
+    return {**out, "baked_slope": baked.get("slope"), "baked_slope_se": baked.get("slope_se"),
+            "near_baked_correlation": near.get("correlation"), "near_baked_correlation_se": near.get("correlation_se")}
 
 
 def rescore(res: dict, out: Path, mode: str) -> dict:
@@ -328,15 +332,20 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
         lines.append("")
         lines.append("Statistics of the effects a fit absorbs into the albedo: the slope at which the albedo "
                      "follows the model's indirect gain decides an absorbed `interreflection` verdict (above 0.5 "
-                     "by 2 standard errors); the correlations are reported only:")
+                     "by 2 standard errors), the partial correlation with which it follows the gain of the near "
+                     "light its highlights place an absorbed `near_light` (above 0.4 by 2 standard errors); the "
+                     "other correlations are reported only:")
         lines.append("")
         lines.append("| case | albedo_follows_indirect_gain slope (interreflection) | "
+                     "albedo_follows_near_light_gain correlation (near_light) | "
                      + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
-        lines.append("|---" * (len(ABSORBED_STATS) + 2) + "|")
+        lines.append("|---" * (len(ABSORBED_STATS) + 3) + "|")
         for r in sorted(absorbed, key=lambda r: (r["effect"], r["case"])):
             slope = (f"{r['baked_slope']:+.2f} ± {r['baked_slope_se']:.2f}" if r.get("baked_slope_se") is not None
                      else "–")
-            lines.append(f"| {r['case']} | {slope} | " + " | ".join(
+            near = (f"{r['near_baked_correlation']:+.2f} ± {r['near_baked_correlation_se']:.2f}"
+                    if r.get("near_baked_correlation_se") is not None else "–")
+            lines.append(f"| {r['case']} | {slope} | {near} | " + " | ".join(
                 f"{r[stat]:+.2f}" if r.get(stat) is not None else "–" for _, stat in ABSORBED_STATS) + " |")
     lines.append("")
     lines.append(f"Mean diagnosis time {np.mean([r['seconds_diagnose'] for r in results]):.0f} s per case.")

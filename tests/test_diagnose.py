@@ -1303,6 +1303,71 @@ def test_interreflection_the_fit_baked_into_its_albedo_is_the_verdict_without_a_
             assert top_iou(where, np.where(buf.hit[0], r[0], 0.0)) > 0.8
 
 
+def _baked_near_light_buffers(albedo_gain, seed: int = 4):
+    """Fake views of a two-colour bumpy disc whose model is lit by a distant light
+    (irradiance E_env, a function of the normal), with an albedo rho x *albedo_gain*
+    (``[V, H, W]``, from the buffers' normals and hit points) as a fit would have left it."""
+    import dataclasses
+
+    buf, rng = fake_buffers(seed=seed)
+    p = buf.p_norm
+    bump = np.stack([np.sin(p[..., 0] * 31.0 + 1.0), np.cos(p[..., 1] * 27.0), np.zeros_like(p[..., 0])], -1)
+    n = buf.normal + 0.6 * bump * buf.hit[..., None]
+    n = (n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-6)).astype(np.float32)
+    two_colours = (np.sin(p[..., 0] * 40.0) > 0)[..., None]
+    rho = np.where(two_colours, [0.7, 0.3, 0.15], [0.15, 0.35, 0.7])
+    e_env = 0.6 + 0.3 * n @ np.array([0.3, -0.5, -0.8])
+    gain = albedo_gain(n, p, e_env)
+    alb = (rho * gain[..., None] * (1 + 0.03 * rng.normal(size=gain.shape))[..., None]).astype(np.float32)
+    hit = buf.hit[..., None]
+    radiance = (alb * e_env[..., None] * hit).astype(np.float32)
+    model = dataclasses.replace(buf, normal=n, albedo=alb, radiance=radiance, radiance_unshadowed=radiance,
+                                diffuse=radiance)
+    return with_photo(model, model.composite())
+
+
+NEAR = np.array([0.12, -0.08, -0.3])
+"""Where the fake near light is (the fake disc faces -z; normalised units)."""
+
+
+def _near_gain(n, p, e_env, k, pos=NEAR):
+    """1 + k E_near / E_env: the albedo gain of a near light at *pos* baked into it (E_near
+    over its median on the lit surface, so k is the light's typical share)."""
+    to_l = pos - p
+    d2 = (to_l**2).sum(-1)
+    e_near = np.maximum((n * to_l).sum(-1) / np.sqrt(d2), 0.0) / d2
+    return 1 + k * e_near / np.median(e_near[e_near > 0]) / e_env
+
+
+def test_a_near_light_the_fit_baked_into_its_albedo_is_found_beyond_a_distant_lights_error():
+    """A fit under one lighting takes a near light's diffuse part into its albedo,
+    rho' = rho (1 + k E_near / E_env). Within each material the albedo then follows that gain
+    beyond what a distant light explains (log E_env and the normal's spherical harmonics
+    held fixed): supported for the light's own position, at any k. Not supported for an
+    albedo that owes nothing to the light, for one that a distant light's error shaped (a
+    function of the normal), nor for the baked albedo tested against a far light, whose gain
+    is a function of the normal."""
+    from invrender.diagnose.core import make_context
+    from invrender.diagnose.effects import NearLight
+
+    light = NearLight()
+    cases = {
+        "baked": (lambda n, p, e: _near_gain(n, p, e, 1.0), NEAR, True),
+        "baked, weak": (lambda n, p, e: _near_gain(n, p, e, 0.2), NEAR, True),
+        "clean": (lambda n, p, e: np.ones(n.shape[:-1]), NEAR, False),
+        "distant light's error": (lambda n, p, e: np.exp(0.4 * n[..., 0] - 0.3 * n[..., 1] ** 2) / e**0.3, NEAR, False),
+        "baked, tested far away": (lambda n, p, e: _near_gain(n, p, e, 1.0), np.array([20.0, -15.0, -30.0]), False),
+    }
+    for name, (gain, pos, expected) in cases.items():
+        ctx = make_context(_baked_near_light_buffers(gain))
+        absorbed, baked = light.absorbed_evidence(ctx, pos)
+        assert absorbed["supported"] == expected, (name, baked)
+        if expected:
+            assert baked["correlation"] > 0.8 and baked["slope"] > 0, (name, baked)
+        else:
+            assert baked["correlation"] < 0.4, (name, baked)
+
+
 def test_an_absorbed_effect_is_the_verdict_only_where_no_effect_closes_the_held_out_gap():
     """The verdict's order: an effect that closes the held-out gap wins over evidence that
     the fit absorbed another; absorbed evidence below its bar is no verdict."""

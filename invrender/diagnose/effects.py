@@ -1626,7 +1626,8 @@ def chroma_clusters(albedo: np.ndarray, k: int = 3, seed: int = 0) -> np.ndarray
     return kmeans_labels(chroma[:, :2], k, seed)
 
 
-def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray) -> dict:
+def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray,
+                     controls: np.ndarray | None = None) -> dict:
     """How much of the fitted albedo follows a predicted log gain *log_gain* ``[V, H, W]``
     (at the pixels *m*). A fit that baked some light into its albedo has log rho' = log rho
     + log_gain wherever that light falls, so within one material the albedo rises with the
@@ -1634,17 +1635,24 @@ def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray) -> dict:
 
     Over surface cells (:data:`BAKED_CELL`) within each material
     (:func:`chroma_clusters`, k = 3), the least-squares slope of log luminance(albedo) on
-    the gain, its standard error (jackknife over the blocks of :data:`BAKED_BLOCK`), the
-    correlation, and ``flatter``: the albedo's variance within materials with the gain
-    divided out, over its variance as fitted. Below 1 (a slope above 1/2), the albedo is
-    flatter without the light than with it."""
+    the gain and the correlation, each with its standard error (jackknife over the blocks of
+    :data:`BAKED_BLOCK`), and ``flatter``: the albedo's
+    variance within materials with the gain divided out, over its variance as fitted. Below
+    1 (a slope above 1/2), the albedo is flatter without the light than with it.
+
+    *controls* ``[V, H, W, C]``: what else the albedo may follow, held fixed in the
+    regression (log a = slope g + C c within each material): the slope is then the
+    albedo's change with the part of the gain that the controls do not predict (still 1
+    where the light was baked in), and the correlation is the partial one."""
     b = ctx.buf
     alb = b.albedo[m]
     a = np.log(np.maximum(luminance(alb), 1e-3))
     g = log_gain[m]
-    out = {"slope": 0.0, "slope_se": None, "correlation": 0.0, "flatter": 1.0, "cells": 0}  # not measurable
+    out = {"slope": 0.0, "slope_se": None, "correlation": 0.0, "correlation_se": None, "flatter": 1.0,
+           "cells": 0}  # not measurable
     if len(a) < 100:
         return out
+    C = np.zeros((len(a), 0)) if controls is None else controls[m].reshape(len(a), -1)
     mat = chroma_clusters(alb)
     p = b.p_norm[m]
     keys = np.concatenate([np.floor(p / BAKED_CELL).astype(np.int64), mat[:, None]], 1)
@@ -1652,34 +1660,52 @@ def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray) -> dict:
     inv = inv.reshape(-1)
     cell_a = np.bincount(inv, a) / count
     cell_g = np.bincount(inv, g) / count
+    cell_c = np.stack([np.bincount(inv, C[:, j], minlength=len(count)) / count for j in range(C.shape[1])], -1) \
+        if C.shape[1] else np.zeros((len(count), 0))
     cell_mat = np.zeros(len(count), np.int64)
     cell_mat[inv] = mat
     cell_block = np.zeros((len(count), 3), np.int64)
     cell_block[inv] = np.floor(p / BAKED_BLOCK).astype(np.int64)
     keep = count >= 3  # a patch seen in at least 3 pixels
-    cell_a, cell_g, cell_mat, cell_block = cell_a[keep], cell_g[keep], cell_mat[keep], cell_block[keep]
+    cell_a, cell_g, cell_c, cell_mat, cell_block = (x[keep] for x in (cell_a, cell_g, cell_c, cell_mat, cell_block))
     if len(cell_a) < 30:
         return out
     for j in np.unique(cell_mat):
         s = cell_mat == j
         cell_a[s] -= cell_a[s].mean()
         cell_g[s] -= cell_g[s].mean()
-    gg = float(cell_g @ cell_g)
-    if gg < 1e-12:
+        cell_c[s] -= cell_c[s].mean(0)
+
+    def partial(s) -> tuple[np.ndarray, np.ndarray]:
+        """The albedo and the gain over the cells *s*, the controls' part taken out."""
+        g_s, a_s = cell_g[s], cell_a[s]
+        if cell_c.shape[1]:
+            c_s = cell_c[s]
+            g_s = g_s - c_s @ np.linalg.lstsq(c_s, g_s, rcond=None)[0]
+            a_s = a_s - c_s @ np.linalg.lstsq(c_s, a_s, rcond=None)[0]
+        return a_s, g_s
+
+    def slope_of(s) -> tuple[float, float] | None:
+        """(slope, correlation) over the cells *s*; None where the gain has no variation of its own there."""
+        a_s, g_s = partial(s)
+        d = float(g_s @ g_s)
+        return (float(g_s @ a_s) / d, corr(a_s, g_s)) if d > 1e-12 else None
+
+    def jackknife_se(values: np.ndarray) -> float | None:
+        n = len(values)
+        return float(np.sqrt((n - 1) / n * ((values - values.mean()) ** 2).sum())) if n > 2 else None
+
+    everywhere = np.ones(len(cell_a), bool)
+    whole = slope_of(everywhere)
+    if whole is None:
         return out
-    slope = float(cell_g @ cell_a) / gg
     _, block = np.unique(cell_block, axis=0, return_inverse=True)
     block = block.reshape(-1)
     n_blocks = int(block.max()) + 1
-    jack = []
-    for k in range(n_blocks):
-        s = block != k
-        d = float(cell_g[s] @ cell_g[s])
-        if d > 1e-12:
-            jack.append(float(cell_g[s] @ cell_a[s]) / d)
-    jack = np.asarray(jack)
-    se = float(np.sqrt((len(jack) - 1) / len(jack) * ((jack - jack.mean()) ** 2).sum())) if len(jack) > 2 else None
-    return {"slope": slope, "slope_se": se, "correlation": corr(cell_a, cell_g),
+    jack = np.asarray([j for j in (slope_of(block != k) for k in range(n_blocks)) if j is not None]).reshape(-1, 2)
+    cell_a, cell_g = partial(everywhere)
+    return {"slope": whole[0], "slope_se": jackknife_se(jack[:, 0]), "correlation": whole[1],
+            "correlation_se": jackknife_se(jack[:, 1]),
             "flatter": float(((cell_a - cell_g) ** 2).sum() / max(float(cell_a @ cell_a), 1e-12)),
             "cells": int(len(cell_a)), "blocks": n_blocks}
 
@@ -1836,6 +1862,18 @@ class Shadowing(Effect):
         return Extension(ctx.image(obj), {"rgb_gain": g.round(4).tolist()})
 
 
+NEAR_BAKED_K = (0.03, 0.1, 0.3, 1.0, 3.0, 10.0)
+"""Intensities of a near light relative to the environment (times the median ratio of their
+irradiances over the lit surface) that :meth:`NearLight.baked` scans."""
+NEAR_BAKED_CORRELATION = 0.4
+"""An absorbed near light is supported when the fitted albedo follows its gain at a partial
+correlation above this by :data:`BAKED_SIGNIFICANCE` standard errors (and rises with it).
+Measured on own fits (docs/benchmarks.md, round of the fourteenth session): `knot` near
+light 1x 0.70 +- 0.03 and 0.5x 0.57 +- 0.04; clean `knot` 0.13 +- 0.05 (its light found 18
+units away), clean `bowl` -0.61 (the albedo falls with it); over 16 positions 1.3 and 2
+radii from the centre, clean `knot` -0.17 to +0.21 and clean `bowl` -0.35 to +0.25."""
+
+
 class NearLight(Effect):
     """A point light near the object: the fitted BRDF lit from a position found by search,
     with inverse-square falloff and shadow rays against the SDF.
@@ -1964,10 +2002,80 @@ class NearLight(Effect):
         ctx.cache["near"] = (pos, coef, 1.0 - e_light / max(e_gain, 1e-12))
         return ctx.cache["near"]
 
+    def _irradiance(self, ctx, pos) -> np.ndarray:
+        """``[V, H, W]`` the irradiance a unit point light at *pos* gives the surface at the hit
+        pixels (cosine over squared distance, shadow rays against the SDF), 0 elsewhere."""
+        key = ("near_irradiance", *np.asarray(pos, float).round(6).tolist())
+        if key not in ctx.cache:
+            b = ctx.buf
+            x = b.p_norm[b.hit]
+            to_l = pos[None, :] - x
+            d2 = (to_l**2).sum(-1)
+            wl = to_l / np.sqrt(d2)[:, None]
+            e = np.maximum((b.normal[b.hit] * wl).sum(-1), 0.0) / d2
+            if ctx.shadow_fn is not None:
+                e = e * ~ctx.shadow_fn(x + 0.01 * b.normal[b.hit], wl, np.sqrt(d2))
+            out = np.zeros(b.hit.shape, np.float32)
+            out[b.hit] = e
+            ctx.cache[key] = out
+        return ctx.cache[key]
+
+    def baked(self, ctx, pos) -> dict:
+        """Whether the fitted albedo follows the light at *pos* (found from the residual's
+        highlights, not from the albedo), beyond what a distant light explains.
+
+        Under one lighting a fit bakes a near light's diffuse irradiance into the albedo,
+        log rho' = log rho + log(1 + k E_near / E_env), k the light's intensity relative to
+        the environment. So within each material the fitted albedo follows that gain, with the
+        model's own shadowed irradiance log E_env and the normal's degree-2 spherical
+        harmonics held fixed (:func:`baked_gain_slope` with controls): those are what an
+        error of the fitted distant light (or of its visibility) leaves in an albedo, while
+        the near light's inverse-square falloff and its own shadows are not a function of
+        the normal. k is not known (the fit took it into the albedo), so the gain is scanned
+        over :data:`NEAR_BAKED_K` times the median ratio and the scale whose gain the albedo
+        follows most closely is kept; the statistic is the partial correlation, which a
+        scale changes little (where the slope is 1 at the light's own k, the correlation is
+        how much flatter the albedo is with the light divided out)."""
+        b = ctx.buf
+        alb = luminance(b.albedo)
+        e_env = luminance(b.diffuse) / np.maximum(alb, 1e-3)
+        m = ctx.split.train_mask() & _interior(ctx) & b.hit & (alb > 0.02) & (e_env > 1e-3)
+        ratio = self._irradiance(ctx, pos) / np.maximum(e_env, 1e-3)
+        lit = m & (ratio > 0)
+        if lit.sum() < 100:
+            return {"correlation": 0.0, "correlation_se": None, "slope": 0.0, "slope_se": None, "cells": 0}
+        ratio = ratio / float(np.median(ratio[lit]))
+        n = b.normal
+        x, y, z = n[..., 0], n[..., 1], n[..., 2]
+        controls = np.stack([np.log(np.maximum(e_env, 1e-3)), x, y, z, x * y, y * z, x * z, x * x - y * y,
+                             3 * z * z - 1], -1)
+        best = None
+        for k in NEAR_BAKED_K:
+            r = baked_gain_slope(ctx, np.log1p(k * ratio), m, controls)
+            if best is None or abs(r["correlation"]) > abs(best["correlation"]):
+                best = {**r, "relative_intensity": float(k)}
+        return best
+
+    def absorbed_evidence(self, ctx, pos) -> tuple[dict, dict]:
+        """(:attr:`Signature.absorbed` evidence, the :meth:`baked` statistics) for a light at *pos*."""
+        baked = self.baked(ctx, pos)
+        c, se = baked["correlation"], baked["correlation_se"]
+        absorbed = {"supported": se is not None and baked["slope"] > 0 and c > NEAR_BAKED_CORRELATION + BAKED_SIGNIFICANCE * se,
+                    "statistic": "albedo_follows_near_light_gain", "value": c, "se": se, "bar": NEAR_BAKED_CORRELATION,
+                    "reason": (f"absorbed by the fit: no effect closes the held-out gap, but the residual's highlights "
+                               f"place a point light {np.linalg.norm(pos):.2f} units from the centre, and within "
+                               f"each material the fitted albedo follows that light's irradiance over the "
+                               f"environment's, log(1 + k E_near / E_env), at partial correlation {c:.2f} +- "
+                               f"{se or 0.0:.2f} beyond what a distant light explains: the fit took the near "
+                               f"light's diffuse part for surface colour")}
+        return absorbed, baked
+
     def signature(self, ctx):
         pos, coef, explained = self._fit(ctx)
+        absorbed, baked = self.absorbed_evidence(ctx, pos)
         return Signature(float(explained), explained > self.EXPLAINED,
-                         {"explained_beyond_gain": float(explained), "distance_from_centre": float(np.linalg.norm(pos))})
+                         {"explained_beyond_gain": float(explained), "distance_from_centre": float(np.linalg.norm(pos)),
+                          "albedo_follows_near_light_gain": baked}, absorbed=absorbed)
 
     def extend(self, ctx):
         pos, coef, _ = self._fit(ctx)
@@ -1979,7 +2087,8 @@ class NearLight(Effect):
                                 "intensity_rgb": coef[:, 2].round(5).tolist(),
                                 "diffuse_intensity_rgb": coef[:, 1].round(5).tolist(),
                                 "rgb_gain": coef[:, 0].round(4).tolist()},
-                         where=change_beyond_gain(ctx, pred, coef[:, 0]))
+                         where=change_beyond_gain(ctx, pred, coef[:, 0]),
+                         absorbed_where=np.maximum(luminance(ctx.cov * (s_diffuse + s_specular)), 0.0))
 
 
 LIBRARY: dict[str, Effect] = {e.name: e for e in [
