@@ -123,14 +123,21 @@ def test_rendered_anisotropic_change_matches_mitsuba_path_tracing(blob_material_
                               asset.metallic, principled_attribute_bsdf(asset.specular, a), uv=uv)
               for a in (PROBE_ANISOTROPIC, 0.0)]
     h, w = vs.resolution
-    ours, ref, inside = [], [], []
+    ours, ref, inside, n_bad = [], [], [], []
     for v in (0, 5, 10):
         sensor = perspective_sensor(mi, vs.K[v], world_c2w(vs, v), w, h, 4096)
         an, iso = (np.array(mi.render(mi.load_dict({"type": "scene", "sensor": sensor, "object": m, "env": emitter}),
                                       seed=v, spp=4096, integrator=integrator), np.float32)[..., :3] for m in meshes)
-        ref.append(ndimage.gaussian_filter(luminance(an - iso), 1.0))
+        # Mitsuba's principled BSDF can return a rare non-finite sample (one suite run of the
+        # fourteenth session had one NaN pixel at 4096 spp, which the filter spread): such
+        # pixels are left out with the filter's reach, and must stay rare
+        diff = luminance(an - iso)
+        bad = ~np.isfinite(diff)
+        n_bad.append(int(bad.sum()))
+        ref.append(ndimage.gaussian_filter(np.where(bad, 0.0, diff), 1.0))
         ours.append(ndimage.gaussian_filter(luminance(buf.anisotropic_change[0][v] * buf.coverage[v][..., None]), 1.0))
-        inside.append(ndimage.binary_erosion(buf.hit[v], iterations=2))
+        inside.append(ndimage.binary_erosion(buf.hit[v], iterations=2) & ~ndimage.binary_dilation(bad, np.ones((9, 9), bool)))
+    assert sum(n_bad) <= 3, n_bad
     ours, ref, inside = np.stack(ours)[np.stack(inside)], np.stack(ref)[np.stack(inside)], None
     c = corr(ours, ref)
     gain = float((ours * ref).sum() / (ours * ours).sum())

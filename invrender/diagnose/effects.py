@@ -2010,7 +2010,7 @@ class NearLight(Effect):
             b = ctx.buf
             x = b.p_norm[b.hit]
             to_l = pos[None, :] - x
-            d2 = (to_l**2).sum(-1)
+            d2 = np.maximum((to_l**2).sum(-1), 1e-6)  # a light on the surface: bounded, not inf
             wl = to_l / np.sqrt(d2)[:, None]
             e = np.maximum((b.normal[b.hit] * wl).sum(-1), 0.0) / d2
             if ctx.shadow_fn is not None:
