@@ -2045,10 +2045,8 @@ class NearLight(Effect):
         if lit.sum() < 100:
             return {"correlation": 0.0, "correlation_se": None, "slope": 0.0, "slope_se": None, "cells": 0}
         ratio = ratio / float(np.median(ratio[lit]))
-        n = b.normal
-        x, y, z = n[..., 0], n[..., 1], n[..., 2]
-        controls = np.stack([np.log(np.maximum(e_env, 1e-3)), x, y, z, x * y, y * z, x * z, x * x - y * y,
-                             3 * z * z - 1], -1)
+        sh = _direction_basis(b.normal.reshape(-1, 3), 2)[:, 1:].reshape(*b.hit.shape, 8)  # the constant: the material means
+        controls = np.concatenate([np.log(np.maximum(e_env, 1e-3))[..., None], sh], -1)
         best = None
         for k in NEAR_BAKED_K:
             r = baked_gain_slope(ctx, np.log1p(k * ratio), m, controls)
