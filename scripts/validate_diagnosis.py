@@ -242,18 +242,28 @@ ABSORBED_STATS = (("interreflection", "albedo_correlation_with_indirect_ratio"),
 """Report-only statistics of effects a fit can absorb into the albedo (docs/diagnosis.md)."""
 
 
+ABSORBED_DECIDING = (
+    ("baked_slope", "interreflection", "albedo_follows_indirect_gain", "slope",
+     "the slope at which the albedo follows the model's indirect gain (above 0.5 by 2 standard errors)"),
+    ("near_baked_correlation", "near_light", "albedo_follows_near_light_gain", "correlation",
+     "the partial correlation with which it follows the gain of the near light its highlights place "
+     "(above 0.4 by 2 standard errors)"),
+    ("tone_baked_beta", "tone_curve", "albedo_contrast_follows_irradiance", "beta",
+     "the change of its contrast per unit of log irradiance (beyond 0.03 either way by 2 standard errors)"),
+)
+"""The statistics that decide an absorbed verdict: (result key, effect, signature statistic,
+its field, what decides). The key's ``_se`` is the field's standard error."""
+
+
 def absorbed_stats(rep: dict) -> dict:
-    """The report's statistics of absorbed effects, by name (None where a row lacks one), the
-    slope at which the fitted albedo follows the indirect gain (``baked_slope``, ``_se``),
-    which decides an absorbed ``interreflection`` verdict, and the partial correlation with
-    which it follows the near light's gain (``near_baked_correlation``, ``_se``), which
-    decides an absorbed ``near_light``."""
+    """The report's statistics of absorbed effects, by name (None where a row lacks one), and
+    those that decide an absorbed verdict (:data:`ABSORBED_DECIDING`), each with its ``_se``."""
     rows = {r["name"]: r for r in rep["effects"]}
     out = {stat: (rows.get(eff, {}).get("signature_stats") or {}).get(stat) for eff, stat in ABSORBED_STATS}
-    baked = (rows.get("interreflection", {}).get("signature_stats") or {}).get("albedo_follows_indirect_gain") or {}
-    near = (rows.get("near_light", {}).get("signature_stats") or {}).get("albedo_follows_near_light_gain") or {}
-    return {**out, "baked_slope": baked.get("slope"), "baked_slope_se": baked.get("slope_se"),
-            "near_baked_correlation": near.get("correlation"), "near_baked_correlation_se": near.get("correlation_se")}
+    for key, eff, stat, field, _ in ABSORBED_DECIDING:
+        found = (rows.get(eff, {}).get("signature_stats") or {}).get(stat) or {}
+        out[key], out[key + "_se"] = found.get(field), found.get(field + "_se")
+    return out
 
 
 def rescore(res: dict, out: Path, mode: str) -> dict:
@@ -330,22 +340,17 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
     if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics
         lines.append("")
-        lines.append("Statistics of the effects a fit absorbs into the albedo: the slope at which the albedo "
-                     "follows the model's indirect gain decides an absorbed `interreflection` verdict (above 0.5 "
-                     "by 2 standard errors), the partial correlation with which it follows the gain of the near "
-                     "light its highlights place an absorbed `near_light` (above 0.4 by 2 standard errors); the "
-                     "other correlations are reported only:")
+        lines.append("Statistics of the effects a fit absorbs into the albedo: an absorbed verdict is decided by "
+                     + "; ".join(f"for `{eff}`, {what}" for _, eff, _, _, what in ABSORBED_DECIDING)
+                     + "; the other correlations are reported only:")
         lines.append("")
-        lines.append("| case | albedo_follows_indirect_gain slope (interreflection) | "
-                     "albedo_follows_near_light_gain correlation (near_light) | "
-                     + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
-        lines.append("|---" * (len(ABSORBED_STATS) + 3) + "|")
+        lines.append("| case | " + " | ".join(f"{stat} {field} ({eff})" for _, eff, stat, field, _ in ABSORBED_DECIDING)
+                     + " | " + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
+        lines.append("|---" * (len(ABSORBED_STATS) + len(ABSORBED_DECIDING) + 1) + "|")
         for r in sorted(absorbed, key=lambda r: (r["effect"], r["case"])):
-            slope = (f"{r['baked_slope']:+.2f} ± {r['baked_slope_se']:.2f}" if r.get("baked_slope_se") is not None
-                     else "–")
-            near = (f"{r['near_baked_correlation']:+.2f} ± {r['near_baked_correlation_se']:.2f}"
-                    if r.get("near_baked_correlation_se") is not None else "–")
-            lines.append(f"| {r['case']} | {slope} | {near} | " + " | ".join(
+            deciding = [f"{r[key]:+.2f} ± {r[key + '_se']:.2f}" if r.get(key + "_se") is not None else "–"
+                        for key, *_ in ABSORBED_DECIDING]
+            lines.append(f"| {r['case']} | " + " | ".join(deciding) + " | " + " | ".join(
                 f"{r[stat]:+.2f}" if r.get(stat) is not None else "–" for _, stat in ABSORBED_STATS) + " |")
     lines.append("")
     lines.append(f"Mean diagnosis time {np.mean([r['seconds_diagnose'] for r in results]):.0f} s per case.")

@@ -423,7 +423,7 @@ def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
     imaged far out) and once to the object (darker towards the disc's rim in every view, as a
     model's own error or a baked albedo would be), seen by a rig that images the disc at
     different positions. Both fit a radial gain in the image; only the first darkens the same
-    surface points as they move out (the report's surface-relative slope), and it is found."""
+    surface points as they move out (the surface-relative slope), and only it is supported."""
     from invrender.diagnose.core import analyse
     from invrender.diagnose.effects import LIBRARY, Context
     from invrender.diagnose.where import make_split
@@ -443,11 +443,12 @@ def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
             rep = analyse(b, tmp_path / name, _cfg(), quiet=True)
             assert rep["verdict"]["effect"] == "vignetting", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
             assert stats[name].supported
-    # both give the image-space radial fit a falloff; the surface-relative slope (reported,
-    # not a gate) tells them apart
+    # both give the image-space radial fit a falloff; the surface-relative slope tells them
+    # apart, and gates the second out
     assert stats["image"].stats["falloff_at_object_edge"] > 0.03 and stats["object"].stats["falloff_at_object_edge"] > 0.03
     assert stats["image"].stats["relative_slope_t"] < -10
-    assert abs(stats["object"].stats["relative_slope_t"]) < 3
+    assert abs(stats["object"].stats["relative_slope_t"]) < 2
+    assert not stats["object"].supported
 
 
 def test_clean_capture_answers_none_and_report_schema(tmp_path):
@@ -1298,15 +1299,16 @@ def test_interreflection_the_fit_baked_into_its_albedo_is_the_verdict_without_a_
         if absorbed:
             assert 0 < rep["verdict"]["confidence"] <= 0.5
             assert abs(rep["verdict"]["gap_closed"]) < 0.1  # nothing left in the held-out views to close
-            assert rep["where"]["map_source"].startswith("interreflection: the light the model predicts")
+            assert rep["where"]["map_source"].startswith("interreflection: the change the model predicts")
             where = read_exr(out / "where" / "0000.exr", names=("Y",))[..., 0]
             assert top_iou(where, np.where(buf.hit[0], r[0], 0.0)) > 0.8
 
 
-def _baked_near_light_buffers(albedo_gain, seed: int = 4):
+def _baked_albedo_buffers(fitted_albedo, seed: int = 4, ambient_occlusion=None):
     """Fake views of a two-colour bumpy disc whose model is lit by a distant light
-    (irradiance E_env, a function of the normal), with an albedo rho x *albedo_gain*
-    (``[V, H, W]``, from the buffers' normals and hit points) as a fit would have left it."""
+    (irradiance E_env, a function of the normal), with the albedo ``[V, H, W, 3]`` that
+    *fitted_albedo(rho, n, p, e_env)* makes of the true one as a fit would have left it
+    (*ambient_occlusion(n, p, e_env)*: the model's, default none)."""
     import dataclasses
 
     buf, rng = fake_buffers(seed=seed)
@@ -1317,13 +1319,20 @@ def _baked_near_light_buffers(albedo_gain, seed: int = 4):
     two_colours = (np.sin(p[..., 0] * 40.0) > 0)[..., None]
     rho = np.where(two_colours, [0.7, 0.3, 0.15], [0.15, 0.35, 0.7])
     e_env = 0.6 + 0.3 * n @ np.array([0.3, -0.5, -0.8])
-    gain = albedo_gain(n, p, e_env)
-    alb = (rho * gain[..., None] * (1 + 0.03 * rng.normal(size=gain.shape))[..., None]).astype(np.float32)
+    fitted = fitted_albedo(rho, n, p, e_env)
+    alb = (fitted * (1 + 0.03 * rng.normal(size=fitted.shape[:-1]))[..., None]).astype(np.float32)
     hit = buf.hit[..., None]
     radiance = (alb * e_env[..., None] * hit).astype(np.float32)
+    ao = buf.ambient_occlusion if ambient_occlusion is None else ambient_occlusion(n, p, e_env).astype(np.float32)
     model = dataclasses.replace(buf, normal=n, albedo=alb, radiance=radiance, radiance_unshadowed=radiance,
-                                diffuse=radiance)
+                                diffuse=radiance, ambient_occlusion=ao)
     return with_photo(model, model.composite())
+
+
+def _baked_near_light_buffers(albedo_gain, seed: int = 4):
+    """:func:`_baked_albedo_buffers` with an albedo rho x *albedo_gain* (``[V, H, W]``, from
+    the buffers' normals and hit points)."""
+    return _baked_albedo_buffers(lambda rho, n, p, e: rho * albedo_gain(n, p, e)[..., None], seed)
 
 
 NEAR = np.array([0.12, -0.08, -0.3])
@@ -1366,6 +1375,66 @@ def test_a_near_light_the_fit_baked_into_its_albedo_is_found_beyond_a_distant_li
             assert baked["correlation"] > 0.8 and baked["slope"] > 0, (name, baked)
         else:
             assert baked["correlation"] < 0.4, (name, baked)
+
+
+def _response(x, s):
+    """The response (1 + s) x / (1 + s x): compressive for s > 0, expansive for -1 < s < 0."""
+    return (1 + s) * x / (1 + s * x)
+
+
+def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_with_the_light(tmp_path):
+    """Under one lighting a fit takes a camera response f into its albedo, rho' = f(rho E) / E,
+    leaving no residual. The contrast between materials and between channels then depends on
+    the irradiance: a compressive curve flattens it where E is high (beta < 0), an expansive
+    one steepens it (beta > 0); supported both ways. Not supported for a clean albedo, for
+    one that a distant light's error shaped, grey or coloured (it multiplies every material
+    and channel alike), nor for interreflection baked in (it raises a bright material more
+    in the cavities, which lie where E is low; held fixed). The compressive case is the
+    verdict, absorbed, with its map where the curve moves the mid-tones."""
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose import DiagnoseConfig
+    from invrender.diagnose.core import analyse, make_context
+    from invrender.diagnose.effects import ToneCurve
+
+    def cavity(n, p, e):
+        """1 - AO: mostly where the light does not reach, partly the shape's own (were it a
+        function of E alone, no regression could tell its interreflection from a curve)."""
+        return 0.7 * np.clip(1.6 * (0.9 - e), 0.0, 0.9) + 0.27 * (0.5 + 0.5 * np.sin(p[..., 1] * 23.0 + 0.5))
+
+    cases = {
+        "compressive": (lambda rho, n, p, e: _response(rho * e[..., None], 0.75) / e[..., None], None, -1),
+        "expansive": (lambda rho, n, p, e: _response(rho * e[..., None], -0.4) / e[..., None], None, +1),
+        "clean": (lambda rho, n, p, e: rho, None, 0),
+        "distant light's error": (lambda rho, n, p, e: rho * (np.exp(0.4 * n[..., 0] - 0.3 * n[..., 1] ** 2)
+                                                                / e**0.3)[..., None], None, 0),
+        "coloured light's error": (lambda rho, n, p, e: rho * np.exp(0.3 * n[..., :1] * [1.0, 0.0, -1.0]
+                                                                     - 0.2 * e[..., None] * [0.0, 1.0, 1.0]), None, 0),
+        "interreflection": (lambda rho, n, p, e: rho * (1 + 0.8 * rho * cavity(n, p, e)[..., None]),
+                            lambda n, p, e: 1.0 - cavity(n, p, e), 0),
+    }
+    for name, (albedo, ao, sign) in cases.items():
+        ctx = make_context(_baked_albedo_buffers(albedo, ambient_occlusion=ao))
+        absorbed, baked = ToneCurve().absorbed_evidence(ctx)
+        assert absorbed["supported"] == (sign != 0), (name, baked)
+        if sign:
+            assert np.sign(baked["beta"]) == sign, (name, baked)
+        else:
+            assert abs(baked["beta"]) < TONE_BAKED_CONTRAST_FOR_TESTS, (name, baked)
+
+    buf = _baked_albedo_buffers(cases["compressive"][0])
+    rep = analyse(buf, tmp_path / "tone", DiagnoseConfig(effects=("tone_curve", "exposure", "white_balance"),
+                                                        pixel_filter_sigma=0.0), quiet=True)
+    assert rep["verdict"]["effect"] == "tone_curve" and rep["verdict"]["absorbed"], rep["verdict"]
+    assert 0 < rep["verdict"]["confidence"] <= 0.5
+    assert rep["where"]["map_source"].startswith("tone_curve: the change the model predicts")
+    where = read_exr(tmp_path / "tone" / "where" / "0000.exr", names=("Y",))[..., 0]
+    y = buf.radiance[0]
+    x = y / (1.75 - 0.75 * y)  # before the true curve
+    assert top_iou(where, np.where(buf.hit[0], np.abs(y - x).mean(-1), 0.0)) > 0.6
+
+
+TONE_BAKED_CONTRAST_FOR_TESTS = 0.03
+"""|beta| an albedo that owes nothing to a response curve stays under in these tests."""
 
 
 def test_an_absorbed_effect_is_the_verdict_only_where_no_effect_closes_the_held_out_gap():

@@ -123,8 +123,8 @@ class Extension:
     extension makes to the image (camera effects, whose scale is part of the effect)."""
     absorbed_where: np.ndarray | None = None
     """``[V, H, W]`` where the effect lies when the fit absorbed it (:attr:`Signature.absorbed`):
-    the light the model predicts for it, which the fitted parameters already reproduce, so
-    the extension's change of the image does not show it."""
+    the light (or the camera's change) the model predicts for it, which the fitted parameters
+    already reproduce, so the extension's change of the image does not show it."""
 
 
 # ---------------------------------------------------------------- helpers
@@ -440,6 +440,13 @@ class WhiteBalance(Effect):
         return Extension(ctx.image(ctx.obj * g[:, None, None, :]), {"rgb_gain": g.round(5).tolist()})
 
 
+TONE_BAKED_CONTRAST = 0.03
+"""A response curve absorbed by the fit is supported when the fitted albedo's contrast
+changes with the model's irradiance (:meth:`ToneCurve.baked_contrast`) by more than this
+per unit of log irradiance (2 % per stop), by :data:`BAKED_SIGNIFICANCE` standard errors.
+Measured on own fits (docs/benchmarks.md, round of the fifteenth session)."""
+
+
 class ToneCurve(Effect):
     name = "tone_curve"
     KNOTS = 8
@@ -466,6 +473,99 @@ class ToneCurve(Effect):
         slopes = prof.log_slopes() if prof is not None else None
         shaped = slopes is not None and slopes[1] < cls.NOISE_BRIGHT_SLOPE and slopes[0] - slopes[1] > cls.NOISE_SLOPE_DROP
         return bool(shaped), slopes
+
+    @staticmethod
+    def baked_contrast(ctx) -> dict:
+        """How the fitted albedo's contrast changes with the model's irradiance, within materials.
+
+        A response curve f acts on each surface point alike in every view, so under one
+        lighting a fit absorbs it into the albedo, rho' = f(rho E) / E. The albedo's level
+        then follows E, but so would an error of the fitted light (and a fit may take a power
+        of E into its light); what neither can make is a contrast that depends on E. The log
+        ratio of two materials, or of two channels of one, at the same irradiance is
+        log f(rho_1 E) - log f(rho_2 E) ~ g(rho E) (log rho_1 - log rho_2), g = d log f / d log x
+        the curve's local log-log slope: a compressive curve (g falling with x) flattens the
+        albedo's contrast where the light is bright, an expansive one steepens it, and a
+        light's error, which multiplies every material and channel alike, leaves it.
+
+        Over surface cells within each material (:class:`MaterialCells`), per channel c, the
+        cell's log albedo about the object's mean, y_c, is regressed on
+        beta ybar_c (L - L_m): ybar_c its material's mean of y_c, L the cell's log irradiance
+        log E_env (luminance of the diffuse radiance over the albedo's) and L_m its material
+        mean. Held fixed, each with its own coefficient per channel: L, the normal's degree-2
+        spherical harmonics (what a distant light's error leaves, as in
+        :meth:`NearLight.baked`), the cavity A = 1 - AO, and rho_c A and its square, rho_c the
+        material's mean albedo: interreflection bakes log(1 + k rho_c A) into the albedo, which
+        raises a bright material in the cavities more than a dark one, and so also steepens the
+        contrast where E is low. beta is then
+        d log(contrast) / d log E: 0 for a linear camera, about -s x / (1 + s x) for
+        f(x) = (1 + s) x / (1 + s x) at x. Standard errors by jackknife over the blocks of
+        :data:`BAKED_BLOCK`; ``correlation`` is the partial correlation of the regression."""
+        if "tone_contrast" not in ctx.cache:
+            ctx.cache["tone_contrast"] = ToneCurve._baked_contrast(ctx)
+        return ctx.cache["tone_contrast"]
+
+    @staticmethod
+    def _baked_contrast(ctx) -> dict:
+        b = ctx.buf
+        alb_l = luminance(b.albedo)
+        e_env = luminance(b.diffuse) / np.maximum(alb_l, 1e-3)
+        m = ctx.split.train_mask() & _interior(ctx) & b.hit & (alb_l > 0.02) & (e_env > 1e-3)
+        out = {"beta": 0.0, "beta_se": None, "correlation": 0.0, "correlation_se": None, "cells": 0}  # not measurable
+        if m.sum() < 100:
+            return out
+        alb = b.albedo[m]
+        cells = MaterialCells.of(b.p_norm[m], alb)
+        n = len(cells.count)
+        if n < 30:
+            return out
+        y = cells.mean(np.log(np.maximum(alb, 1e-3)))  # [n, 3]
+        y = y - y.mean(0)
+        y_mat = cells.material_means(y)
+        albedo_mat = cells.material_means(cells.mean(alb))
+        log_e = cells.demeaned(cells.mean(np.log(np.maximum(e_env[m], 1e-3))))
+        cavity = cells.demeaned(cells.mean(1.0 - b.ambient_occlusion[m]))
+        sh = cells.demeaned(cells.mean(_direction_basis(b.normal[m].reshape(-1, 3), 2)[:, 1:]))
+        per_channel = np.concatenate([log_e[:, None], cavity[:, None], sh], 1)  # [n, k]
+        # rows (channel, cell): the interaction, the response, the controls (block-diagonal per channel)
+        x_all = (y_mat * log_e[:, None]).T.reshape(-1)
+        y_all = cells.demeaned(y).T.reshape(-1)
+        width = per_channel.shape[1] + 2  # controls per channel
+        controls = np.zeros((3 * n, 3 * width))
+        for c in range(3):
+            interreflection = albedo_mat[:, c] * cavity  # log(1 + k rho A) to second order
+            rows, first = slice(c * n, (c + 1) * n), c * width
+            controls[rows, first:first + width - 2] = per_channel
+            controls[rows, first + width - 2] = interreflection
+            controls[rows, first + width - 1] = interreflection ** 2
+        block = np.tile(cells.block, 3)
+        n_blocks = int(block.max()) + 1
+        design = np.concatenate([x_all[:, None], y_all[:, None], controls], 1)
+        gram = np.stack([design[block == i].T @ design[block == i] for i in range(n_blocks)])  # per block
+        total = gram.sum(0)
+        whole = _partial_slope(total)
+        if whole is not None:
+            jack = np.asarray([j for j in (_partial_slope(total - g) for g in gram) if j is not None]).reshape(-1, 2)
+            out = {"beta": whole[0], "beta_se": jackknife_se(jack[:, 0]), "correlation": whole[1],
+                   "correlation_se": jackknife_se(jack[:, 1]), "cells": n, "blocks": n_blocks,
+                   "median_radiance": float(np.median(luminance(b.radiance)[m]))}
+        return out
+
+    def absorbed_evidence(self, ctx) -> tuple[dict, dict]:
+        """(:attr:`Signature.absorbed` evidence, the :meth:`baked_contrast` statistics)."""
+        baked = self.baked_contrast(ctx)
+        beta, se = baked["beta"], baked["beta_se"]
+        kind = "flattens" if beta < 0 else "steepens"
+        curve = "compressive" if beta < 0 else "expansive"
+        absorbed = {"supported": se is not None and abs(beta) > TONE_BAKED_CONTRAST + BAKED_SIGNIFICANCE * se,
+                    "statistic": "albedo_contrast_follows_irradiance", "value": abs(beta), "se": se,
+                    "bar": TONE_BAKED_CONTRAST,
+                    "reason": (f"absorbed by the fit: no effect closes the held-out gap, but within each material "
+                               f"the fitted albedo's contrast (between materials and between channels) {kind} "
+                               f"where the model's irradiance is high, by {beta:+.3f} +- {se or 0.0:.3f} per unit "
+                               f"of log irradiance, beyond a distant light's error and interreflection: the fit "
+                               f"took a {curve} camera response for surface colour")}
+        return absorbed, baked
 
     def _fit(self, ctx):
         """Monotone piecewise-linear response in log radiance, log y = a + sum_j s_j seg_j(log x)
@@ -527,10 +627,14 @@ class ToneCurve(Effect):
         # end the noise no longer grows with the intensity as a linear sensor's (or Monte
         # Carlo) noise does.
         noise_shaped, slopes = self.noise_shaped(ctx)
+        absorbed, baked = self.absorbed_evidence(ctx)
+        if view_dependent:
+            absorbed = {**absorbed, "supported": False}
         return Signature(s, (s > self.NONLINEAR_GAIN or noise_shaped) and not view_dependent,
                          {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,
                           "per_view_stops_std_after_curve": spread, "gain_after_curve_view_direction_r2": r2,
-                          "noise_log_slopes_dark_bright": slopes, "noise_shaped_by_response": noise_shaped})
+                          "noise_log_slopes_dark_bright": slopes, "noise_shaped_by_response": noise_shaped,
+                          "albedo_contrast_follows_irradiance": baked}, absorbed=absorbed)
 
     def _curved(self, ctx):
         """``[V, H, W, 3]`` the model's radiance through the fitted curve (computed once)."""
@@ -549,13 +653,44 @@ class ToneCurve(Effect):
                          {"log_knots": knots.round(4).tolist(), "log_slopes": w.round(4).tolist(), "log_offset": float(a),
                           "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0",
                           "explains_noise": shaped},
-                         noise=measured_noise(ctx) if shaped else None)
+                         noise=measured_noise(ctx) if shaped else None,
+                         absorbed_where=self.absorbed_change(ctx))
+
+    def absorbed_change(self, ctx) -> np.ndarray:
+        """``[V, H, W]`` where a response curve that the fit absorbed changes the photos:
+        |f(x) - x| (per channel, averaged as the diagnosis's change maps are) at the model's
+        linear radiance x, for the one-parameter response
+        f(x) = (1 + s) x / (1 + s x) (f(0) = 0, f(1) = 1; compressive for s > 0) whose contrast
+        change at the median radiance x_m, -s x_m / (1 + s x_m), is the albedo's measured
+        ``beta`` (:meth:`baked_contrast`). The model's radiance is the photos' own, after the
+        curve, so x = f^-1(y). Its shape, x (1 - x) / (1 + s x) up to scale, is the mid-tones
+        a curve through black and white moves most."""
+        baked = self.baked_contrast(ctx)
+        x_m = max(baked.get("median_radiance", 0.5), 1e-3)
+        beta = float(np.clip(baked["beta"], -0.9, 0.9))
+        s = float(np.clip(-beta / ((1.0 + beta) * x_m), -0.9, 50.0))
+        y = np.clip(ctx.cov * ctx.buf.radiance, 0.0, 1.0)  # per channel; a response maps [0, 1] onto itself
+        x = y / np.maximum(1.0 + s - s * y, 1e-3)
+        return np.where(ctx.buf.hit, np.abs(y - x).mean(-1), 0.0)
+
+
+RELATIVE_R2_SPREAD = 0.01
+"""The views must image a surface point at squared radii (1 at the corners) that differ by
+this much (rms about the point's mean) for :meth:`Vignetting.relative_falloff` to measure
+anything."""
 
 
 class Vignetting(Effect):
     name = "vignetting"
     FALLOFF = 0.03
     """The fitted radial gain must fall by more than 3 % across the object's radial range."""
+    RELATIVE_T = 2.0
+    """... and, where the rig images the same surface points at different radii, those points
+    must darken where they are imaged further out (:meth:`relative_falloff`), at a t below
+    -2. Measured (docs/benchmarks.md): own-fit `knot` vignetting 0.5x t = -30, shared `bowl`
+    vignetting 1x -2.3 (the clean `bowl` captures' bias, +5.8, takes it towards 0); clean
+    captures +5.6 to +6.2 (`knot`), +5.8 (shared `bowl`), -0.6 (own-fit `statue`, whose
+    image-space fall-off, 11.7 %, is its silhouette's error: the gate's reason)."""
 
     def _fit(self, ctx):
         if "vig" in ctx.cache:
@@ -637,6 +772,17 @@ class Vignetting(Effect):
         spread = [float(np.sqrt(np.mean(c * c))) for c in cs[1:]]
         if spread[0] < 1e-4 or len(cs[0]) < 1000:
             return none
+        # ... nor where the views image each point at about the same radius (a rig that keeps
+        # the object in one place): r^2 then varies only across a cell's own pixels, which are
+        # other surface points, and the slope is the surface's, not the lens's
+        cv = cell[keep] * v + view[keep]
+        _, cv_k = np.unique(cv, return_inverse=True)
+        cv_r2 = np.bincount(cv_k, r2[keep]) / np.bincount(cv_k)
+        cv_cell = np.zeros(len(cv_r2), np.int64)
+        cv_cell[cv_k] = cell_k
+        across_views = cv_r2 - (np.bincount(cv_cell, cv_r2) / np.bincount(cv_cell))[cv_cell]
+        if float(np.sqrt(np.mean(across_views**2))) < RELATIVE_R2_SPREAD:
+            return none
         yy = cs[0]
         X = np.stack([c for c, sd in zip(cs[1:], spread) if sd >= 1e-4], -1)
         inv = np.linalg.inv(X.T @ X)
@@ -650,13 +796,16 @@ class Vignetting(Effect):
     def signature(self, ctx):
         g, a, b, r2, rmax = self._fit(ctx)
         fall = float(abs(a * rmax**2 + b * rmax**4))
-        # report only: the surface-relative slope (does the same surface point darken where it
-        # is imaged further out?). Not a gate: the clean captures' slopes are biased upwards,
-        # +0.08 on `knot`, +0.81 on `bowl`, which took the shared `bowl` vignetting 1x case's
-        # slope to t = -2.3 (docs/benchmarks.md, round of 2026-12-16)
+        # the surface-relative slope: does the same surface point darken where it is imaged
+        # further out? A gate at t < -2 only (not measurable, as on a rig that images the
+        # object at one place, it gates nothing): the clean captures' slopes are biased
+        # upwards, +0.08 on `knot`, +0.81 on `bowl`, which took the shared `bowl` vignetting
+        # 1x case's slope to t = -2.3 (docs/benchmarks.md, round of 2026-12-16)
         rel = self.relative_falloff(ctx)
         rel_fall = float(-rel["slope_r2"] * rmax**2)
-        return Signature(fall, fall > self.FALLOFF, {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall,
+        on_surface = rel["pixels"] == 0 or rel["t"] < -self.RELATIVE_T
+        return Signature(fall, fall > self.FALLOFF and on_surface,
+                         {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall,
                                            "relative_slope_r2": rel["slope_r2"], "relative_slope_t": rel["t"],
                                            "relative_falloff_at_object_edge": rel_fall,
                                            "relative_pixels": rel["pixels"]})
@@ -1626,6 +1775,77 @@ def chroma_clusters(albedo: np.ndarray, k: int = 3, seed: int = 0) -> np.ndarray
     return kmeans_labels(chroma[:, :2], k, seed)
 
 
+@dataclass
+class MaterialCells:
+    """Pixels gathered into surface cells (:data:`BAKED_CELL`) within each material
+    (:func:`chroma_clusters` of the fitted albedo): the fitted albedo as the function on the
+    surface that it is, seen once per patch, not once per pixel of each view."""
+
+    index: np.ndarray
+    """``[n_pixels]`` the cell of each pixel (into the kept cells; -1: a dropped cell)."""
+    count: np.ndarray
+    """``[n_cells]`` pixels per kept cell (at least 3)."""
+    material: np.ndarray
+    """``[n_cells]`` the cell's material cluster."""
+    block: np.ndarray
+    """``[n_cells]`` the coarse block (:data:`BAKED_BLOCK`) the jackknife leaves out in turn."""
+
+    @classmethod
+    def of(cls, p_norm: np.ndarray, albedo: np.ndarray) -> MaterialCells:
+        """Cells of the pixels at normalised positions *p_norm* ``[N, 3]`` with fitted albedos ``[N, 3]``."""
+        mat = chroma_clusters(albedo)
+        keys = np.concatenate([np.floor(p_norm / BAKED_CELL).astype(np.int64), mat[:, None]], 1)
+        _, inv, count = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+        inv = inv.reshape(-1)
+        cell_mat = np.zeros(len(count), np.int64)
+        cell_mat[inv] = mat
+        cell_block = np.zeros((len(count), 3), np.int64)
+        cell_block[inv] = np.floor(p_norm / BAKED_BLOCK).astype(np.int64)
+        keep = count >= 3  # a patch seen in at least 3 pixels
+        renumber = np.full(len(count), -1, np.int64)
+        renumber[keep] = np.arange(int(keep.sum()))
+        block = np.unique(cell_block[keep], axis=0, return_inverse=True)[1].reshape(-1) if keep.any() \
+            else np.zeros(0, np.int64)
+        return cls(renumber[inv], count[keep], cell_mat[keep], block)
+
+    def mean(self, values: np.ndarray) -> np.ndarray:
+        """``[n_cells, ...]`` the mean of per-pixel *values* ``[N, ...]`` over each cell."""
+        ok = self.index >= 0
+        flat = values.reshape(len(values), -1)[ok]
+        out = np.stack([np.bincount(self.index[ok], flat[:, j], minlength=len(self.count)) for j in range(flat.shape[1])], -1)
+        return (out / self.count[:, None]).reshape(len(self.count), *values.shape[1:])
+
+    def demeaned(self, values: np.ndarray) -> np.ndarray:
+        """*values* ``[n_cells, ...]`` less their mean over the cells of the same material."""
+        out = values.astype(np.float64).copy()
+        for j in np.unique(self.material):
+            s = self.material == j
+            out[s] -= out[s].mean(0)
+        return out
+
+    def material_means(self, values: np.ndarray) -> np.ndarray:
+        """``[n_cells, ...]`` each cell's material mean of *values* ``[n_cells, ...]``."""
+        return values - self.demeaned(values)
+
+
+def _partial_slope(gram: np.ndarray) -> tuple[float, float] | None:
+    """(slope, partial correlation) of y on x with the controls held fixed, from the Gram
+    matrix ``[2 + k, 2 + k]`` of the columns (x, y, controls...); None where x has no
+    variation of its own beyond the controls."""
+    g_cc = gram[2:, 2:]
+    proj = np.linalg.pinv(g_cc) @ gram[2:, :2] if len(g_cc) else np.zeros((0, 2))
+    resid = gram[:2, :2] - gram[:2, 2:] @ proj  # [[x'Mx, x'My], [y'Mx, y'My]]
+    if resid[0, 0] <= 1e-12 * max(gram[0, 0], 1e-300) or resid[1, 1] <= 0:
+        return None
+    return float(resid[0, 1] / resid[0, 0]), float(resid[0, 1] / np.sqrt(resid[0, 0] * resid[1, 1]))
+
+
+def jackknife_se(values: np.ndarray) -> float | None:
+    """The delete-one jackknife's standard error of the estimates *values* ``[n]`` (None under 3)."""
+    n = len(values)
+    return float(np.sqrt((n - 1) / n * ((values - values.mean()) ** 2).sum())) if n > 2 else None
+
+
 def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray,
                      controls: np.ndarray | None = None) -> dict:
     """How much of the fitted albedo follows a predicted log gain *log_gain* ``[V, H, W]``
@@ -1633,10 +1853,9 @@ def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray,
     + log_gain wherever that light falls, so within one material the albedo rises with the
     gain at slope 1; an albedo that owes nothing to it has slope 0.
 
-    Over surface cells (:data:`BAKED_CELL`) within each material
-    (:func:`chroma_clusters`, k = 3), the least-squares slope of log luminance(albedo) on
-    the gain and the correlation, each with its standard error (jackknife over the blocks of
-    :data:`BAKED_BLOCK`), and ``flatter``: the albedo's
+    Over surface cells within each material (:class:`MaterialCells`), the least-squares
+    slope of log luminance(albedo) on the gain and the correlation, each with its standard
+    error (jackknife over the blocks of :data:`BAKED_BLOCK`), and ``flatter``: the albedo's
     variance within materials with the gain divided out, over its variance as fitted. Below
     1 (a slope above 1/2), the albedo is flatter without the light than with it.
 
@@ -1653,28 +1872,12 @@ def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray,
     if len(a) < 100:
         return out
     C = np.zeros((len(a), 0)) if controls is None else controls[m].reshape(len(a), -1)
-    mat = chroma_clusters(alb)
-    p = b.p_norm[m]
-    keys = np.concatenate([np.floor(p / BAKED_CELL).astype(np.int64), mat[:, None]], 1)
-    _, inv, count = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
-    inv = inv.reshape(-1)
-    cell_a = np.bincount(inv, a) / count
-    cell_g = np.bincount(inv, g) / count
-    cell_c = np.stack([np.bincount(inv, C[:, j], minlength=len(count)) / count for j in range(C.shape[1])], -1) \
-        if C.shape[1] else np.zeros((len(count), 0))
-    cell_mat = np.zeros(len(count), np.int64)
-    cell_mat[inv] = mat
-    cell_block = np.zeros((len(count), 3), np.int64)
-    cell_block[inv] = np.floor(p / BAKED_BLOCK).astype(np.int64)
-    keep = count >= 3  # a patch seen in at least 3 pixels
-    cell_a, cell_g, cell_c, cell_mat, cell_block = (x[keep] for x in (cell_a, cell_g, cell_c, cell_mat, cell_block))
-    if len(cell_a) < 30:
+    cells = MaterialCells.of(b.p_norm[m], alb)
+    if len(cells.count) < 30:
         return out
-    for j in np.unique(cell_mat):
-        s = cell_mat == j
-        cell_a[s] -= cell_a[s].mean()
-        cell_g[s] -= cell_g[s].mean()
-        cell_c[s] -= cell_c[s].mean(0)
+    cell_a = cells.demeaned(cells.mean(a))
+    cell_g = cells.demeaned(cells.mean(g))
+    cell_c = cells.demeaned(cells.mean(C)) if C.shape[1] else np.zeros((len(cells.count), 0))
 
     def partial(s) -> tuple[np.ndarray, np.ndarray]:
         """The albedo and the gain over the cells *s*, the controls' part taken out."""
@@ -1691,18 +1894,12 @@ def baked_gain_slope(ctx: Context, log_gain: np.ndarray, m: np.ndarray,
         d = float(g_s @ g_s)
         return (float(g_s @ a_s) / d, corr(a_s, g_s)) if d > 1e-12 else None
 
-    def jackknife_se(values: np.ndarray) -> float | None:
-        n = len(values)
-        return float(np.sqrt((n - 1) / n * ((values - values.mean()) ** 2).sum())) if n > 2 else None
-
     everywhere = np.ones(len(cell_a), bool)
     whole = slope_of(everywhere)
     if whole is None:
         return out
-    _, block = np.unique(cell_block, axis=0, return_inverse=True)
-    block = block.reshape(-1)
-    n_blocks = int(block.max()) + 1
-    jack = np.asarray([j for j in (slope_of(block != k) for k in range(n_blocks)) if j is not None]).reshape(-1, 2)
+    n_blocks = int(cells.block.max()) + 1
+    jack = np.asarray([j for j in (slope_of(cells.block != k) for k in range(n_blocks)) if j is not None]).reshape(-1, 2)
     cell_a, cell_g = partial(everywhere)
     return {"slope": whole[0], "slope_se": jackknife_se(jack[:, 0]), "correlation": whole[1],
             "correlation_se": jackknife_se(jack[:, 1]),
@@ -1914,10 +2111,27 @@ class NearLight(Effect):
             terms = eval_terms(p, a3(b.normal[m]), a3(-b.view_dir[m]), a3(wo))
             diffuse = np.array(terms.diffuse, np.float32).T / d2[:, None]
             specular = np.array(terms.specular, np.float32).T / d2[:, None]
-        if shadows and ctx.shadow_fn is not None:
-            lit = ~ctx.shadow_fn(x + 0.01 * b.normal[m], wo, np.sqrt(d2))
-            diffuse, specular = diffuse * lit[:, None], specular * lit[:, None]
+        if shadows:
+            lit = self._lit(ctx, pos)[m][:, None]
+            diffuse, specular = diffuse * lit, specular * lit
         return diffuse, specular
+
+    @staticmethod
+    def _lit(ctx, pos) -> np.ndarray:
+        """``[V, H, W]`` 1 where a point light at *pos* reaches the surface (a shadow ray
+        against the SDF from every hit pixel, traced once per position and shared by the
+        fit, the extension and the baked-albedo test), 0 in its shadow and off the object."""
+        key = ("near_lit", *np.asarray(pos, float).round(6).tolist())
+        if key not in ctx.cache:
+            b = ctx.buf
+            out = b.hit.astype(np.float32)
+            if ctx.shadow_fn is not None:
+                x = b.p_norm[b.hit]
+                to_l = pos[None, :] - x
+                dist = np.sqrt(np.maximum((to_l**2).sum(-1), 1e-6))  # a light on the surface: bounded
+                out[b.hit] = ~ctx.shadow_fn(x + 0.01 * b.normal[b.hit], to_l / dist[:, None], dist)
+            ctx.cache[key] = out
+        return ctx.cache[key]
 
     @staticmethod
     def _mirror_ray_candidates(ctx, train: np.ndarray, top: float = 0.02) -> list[np.ndarray]:
@@ -2012,9 +2226,7 @@ class NearLight(Effect):
             to_l = pos[None, :] - x
             d2 = np.maximum((to_l**2).sum(-1), 1e-6)  # a light on the surface: bounded, not inf
             wl = to_l / np.sqrt(d2)[:, None]
-            e = np.maximum((b.normal[b.hit] * wl).sum(-1), 0.0) / d2
-            if ctx.shadow_fn is not None:
-                e = e * ~ctx.shadow_fn(x + 0.01 * b.normal[b.hit], wl, np.sqrt(d2))
+            e = np.maximum((b.normal[b.hit] * wl).sum(-1), 0.0) / d2 * self._lit(ctx, pos)[b.hit]
             out = np.zeros(b.hit.shape, np.float32)
             out[b.hit] = e
             ctx.cache[key] = out

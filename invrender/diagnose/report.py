@@ -73,9 +73,10 @@ def _noise_section(noise: dict | None) -> str:
     series = [("measured white noise", np.asarray(prof["white_variance"], float), "#d6604d"),
               ("floor", np.asarray(prof["floor_variance"], float), "#4393c3"),
               ("read + shot x", noise["read_variance"] + noise["shot_variance_per_unit"] * x, "#999999")]
-    ys = np.concatenate([s[1][s[1] > 0] for s in series if (s[1] > 0).any()])
-    if ys.size == 0 or (x <= 0).any():
-        return ""
+    positive = [s[1][s[1] > 0] for s in series if (s[1] > 0).any()]
+    if not positive or (x <= 0).any():  # noise-free photos (a rendered capture without noise)
+        return "<h2>Noise</h2><p>No noise measurable in the photos: the profile is zero in every bin.</p>"
+    ys = np.concatenate(positive)
     w, h, pad = 360, 220, 40
     lx0, lx1 = np.log10(x.min()), np.log10(x.max()) + 1e-9
     ly0, ly1 = np.log10(ys.min()), np.log10(ys.max()) + 1e-9
