@@ -242,25 +242,27 @@ ABSORBED_STATS = (("interreflection", "albedo_correlation_with_indirect_ratio"),
 """Report-only statistics of effects a fit can absorb into the albedo (docs/diagnosis.md)."""
 
 
-ABSORBED_DECIDING = (
+ABSORBED_WITH_SE = (
     ("baked_slope", "interreflection", "albedo_follows_indirect_gain", "slope",
-     "the slope at which the albedo follows the model's indirect gain (above 0.5 by 2 standard errors)"),
+     "the slope at which the albedo follows the model's indirect gain decides an absorbed `interreflection` "
+     "(above 0.5 by 2 standard errors)"),
     ("near_baked_correlation", "near_light", "albedo_follows_near_light_gain", "correlation",
-     "the partial correlation with which it follows the gain of the near light its highlights place "
-     "(above 0.4 by 2 standard errors)"),
+     "the partial correlation with which it follows the gain of the near light its highlights place decides "
+     "an absorbed `near_light` (above 0.4 by 2 standard errors)"),
     ("tone_baked_beta", "tone_curve", "albedo_contrast_follows_irradiance", "beta",
-     "the change of its contrast per unit of log irradiance (beyond 0.03 either way by 2 standard errors)"),
+     "the change of its contrast per unit of log irradiance is reported only (`tone_curve`; a clean `statue` "
+     "fit reads -0.29)"),
 )
-"""The statistics that decide an absorbed verdict: (result key, effect, signature statistic,
-its field, what decides). The key's ``_se`` is the field's standard error."""
+"""Statistics of the fitted albedo that come with a standard error: (result key, effect,
+signature statistic, its field, what it does). The key's ``_se`` is the field's standard error."""
 
 
 def absorbed_stats(rep: dict) -> dict:
     """The report's statistics of absorbed effects, by name (None where a row lacks one), and
-    those that decide an absorbed verdict (:data:`ABSORBED_DECIDING`), each with its ``_se``."""
+    those with a standard error (:data:`ABSORBED_WITH_SE`), each with its ``_se``."""
     rows = {r["name"]: r for r in rep["effects"]}
     out = {stat: (rows.get(eff, {}).get("signature_stats") or {}).get(stat) for eff, stat in ABSORBED_STATS}
-    for key, eff, stat, field, _ in ABSORBED_DECIDING:
+    for key, eff, stat, field, _ in ABSORBED_WITH_SE:
         found = (rows.get(eff, {}).get("signature_stats") or {}).get(stat) or {}
         out[key], out[key + "_se"] = found.get(field), found.get(field + "_se")
     return out
@@ -340,16 +342,16 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
     if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics
         lines.append("")
-        lines.append("Statistics of the effects a fit absorbs into the albedo: an absorbed verdict is decided by "
-                     + "; ".join(f"for `{eff}`, {what}" for _, eff, _, _, what in ABSORBED_DECIDING)
+        lines.append("Statistics of the effects a fit absorbs into the albedo: "
+                     + "; ".join(what for *_, what in ABSORBED_WITH_SE)
                      + "; the other correlations are reported only:")
         lines.append("")
-        lines.append("| case | " + " | ".join(f"{stat} {field} ({eff})" for _, eff, stat, field, _ in ABSORBED_DECIDING)
+        lines.append("| case | " + " | ".join(f"{stat} {field} ({eff})" for _, eff, stat, field, _ in ABSORBED_WITH_SE)
                      + " | " + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
-        lines.append("|---" * (len(ABSORBED_STATS) + len(ABSORBED_DECIDING) + 1) + "|")
+        lines.append("|---" * (len(ABSORBED_STATS) + len(ABSORBED_WITH_SE) + 1) + "|")
         for r in sorted(absorbed, key=lambda r: (r["effect"], r["case"])):
             deciding = [f"{r[key]:+.2f} ± {r[key + '_se']:.2f}" if r.get(key + "_se") is not None else "–"
-                        for key, *_ in ABSORBED_DECIDING]
+                        for key, *_ in ABSORBED_WITH_SE]
             lines.append(f"| {r['case']} | " + " | ".join(deciding) + " | " + " | ".join(
                 f"{r[stat]:+.2f}" if r.get(stat) is not None else "–" for _, stat in ABSORBED_STATS) + " |")
     lines.append("")

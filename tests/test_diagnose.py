@@ -1299,7 +1299,7 @@ def test_interreflection_the_fit_baked_into_its_albedo_is_the_verdict_without_a_
         if absorbed:
             assert 0 < rep["verdict"]["confidence"] <= 0.5
             assert abs(rep["verdict"]["gap_closed"]) < 0.1  # nothing left in the held-out views to close
-            assert rep["where"]["map_source"].startswith("interreflection: the change the model predicts")
+            assert rep["where"]["map_source"].startswith("interreflection: the light the model predicts")
             where = read_exr(out / "where" / "0000.exr", names=("Y",))[..., 0]
             assert top_iou(where, np.where(buf.hit[0], r[0], 0.0)) > 0.8
 
@@ -1382,18 +1382,17 @@ def _response(x, s):
     return (1 + s) * x / (1 + s * x)
 
 
-def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_with_the_light(tmp_path):
+def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_with_the_light():
     """Under one lighting a fit takes a camera response f into its albedo, rho' = f(rho E) / E,
     leaving no residual. The contrast between materials and between channels then depends on
     the irradiance: a compressive curve flattens it where E is high (beta < 0), an expansive
-    one steepens it (beta > 0); supported both ways. Not supported for a clean albedo, for
-    one that a distant light's error shaped, grey or coloured (it multiplies every material
-    and channel alike), nor for interreflection baked in (it raises a bright material more
-    in the cavities, which lie where E is low; held fixed). The compressive case is the
-    verdict, absorbed, with its map where the curve moves the mid-tones."""
-    from invrender.data.image_io import read_exr
-    from invrender.diagnose import DiagnoseConfig
-    from invrender.diagnose.core import analyse, make_context
+    one steepens it (beta > 0), both by more than 2 standard errors. It stays near 0 for a
+    clean albedo, for one that a distant light's error shaped, grey or coloured (it
+    multiplies every material and channel alike), and for interreflection baked in (it
+    raises a bright material more in the cavities, which lie where E is low; held fixed).
+    ``ToneCurve.baked_contrast`` is reported, not scored (a clean own-fit `statue` reads
+    -0.29, docs/benchmarks.md)."""
+    from invrender.diagnose.core import make_context
     from invrender.diagnose.effects import ToneCurve
 
     def cavity(n, p, e):
@@ -1413,28 +1412,11 @@ def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_wit
                             lambda n, p, e: 1.0 - cavity(n, p, e), 0),
     }
     for name, (albedo, ao, sign) in cases.items():
-        ctx = make_context(_baked_albedo_buffers(albedo, ambient_occlusion=ao))
-        absorbed, baked = ToneCurve().absorbed_evidence(ctx)
-        assert absorbed["supported"] == (sign != 0), (name, baked)
+        baked = ToneCurve.baked_contrast(make_context(_baked_albedo_buffers(albedo, ambient_occlusion=ao)))
         if sign:
-            assert np.sign(baked["beta"]) == sign, (name, baked)
+            assert sign * baked["beta"] > 0.03 + 2 * baked["beta_se"], (name, baked)
         else:
-            assert abs(baked["beta"]) < TONE_BAKED_CONTRAST_FOR_TESTS, (name, baked)
-
-    buf = _baked_albedo_buffers(cases["compressive"][0])
-    rep = analyse(buf, tmp_path / "tone", DiagnoseConfig(effects=("tone_curve", "exposure", "white_balance"),
-                                                        pixel_filter_sigma=0.0), quiet=True)
-    assert rep["verdict"]["effect"] == "tone_curve" and rep["verdict"]["absorbed"], rep["verdict"]
-    assert 0 < rep["verdict"]["confidence"] <= 0.5
-    assert rep["where"]["map_source"].startswith("tone_curve: the change the model predicts")
-    where = read_exr(tmp_path / "tone" / "where" / "0000.exr", names=("Y",))[..., 0]
-    y = buf.radiance[0]
-    x = y / (1.75 - 0.75 * y)  # before the true curve
-    assert top_iou(where, np.where(buf.hit[0], np.abs(y - x).mean(-1), 0.0)) > 0.6
-
-
-TONE_BAKED_CONTRAST_FOR_TESTS = 0.03
-"""|beta| an albedo that owes nothing to a response curve stays under in these tests."""
+            assert abs(baked["beta"]) < 0.03, (name, baked)
 
 
 def test_an_absorbed_effect_is_the_verdict_only_where_no_effect_closes_the_held_out_gap():

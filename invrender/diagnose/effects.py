@@ -123,8 +123,8 @@ class Extension:
     extension makes to the image (camera effects, whose scale is part of the effect)."""
     absorbed_where: np.ndarray | None = None
     """``[V, H, W]`` where the effect lies when the fit absorbed it (:attr:`Signature.absorbed`):
-    the light (or the camera's change) the model predicts for it, which the fitted parameters
-    already reproduce, so the extension's change of the image does not show it."""
+    the light the model predicts for it, which the fitted parameters already reproduce, so
+    the extension's change of the image does not show it."""
 
 
 # ---------------------------------------------------------------- helpers
@@ -440,13 +440,6 @@ class WhiteBalance(Effect):
         return Extension(ctx.image(ctx.obj * g[:, None, None, :]), {"rgb_gain": g.round(5).tolist()})
 
 
-TONE_BAKED_CONTRAST = 0.03
-"""A response curve absorbed by the fit is supported when the fitted albedo's contrast
-changes with the model's irradiance (:meth:`ToneCurve.baked_contrast`) by more than this
-per unit of log irradiance (2 % per stop), by :data:`BAKED_SIGNIFICANCE` standard errors.
-Measured on own fits (docs/benchmarks.md, round of the fifteenth session)."""
-
-
 class ToneCurve(Effect):
     name = "tone_curve"
     KNOTS = 8
@@ -500,7 +493,8 @@ class ToneCurve(Effect):
         contrast where E is low. beta is then
         d log(contrast) / d log E: 0 for a linear camera, about -s x / (1 + s x) for
         f(x) = (1 + s) x / (1 + s x) at x. Standard errors by jackknife over the blocks of
-        :data:`BAKED_BLOCK`; ``correlation`` is the partial correlation of the regression."""
+        :data:`BAKED_BLOCK`; ``correlation`` is the partial correlation of the regression.
+        Reported in the signature's statistics, not scored (:meth:`signature`)."""
         if "tone_contrast" not in ctx.cache:
             ctx.cache["tone_contrast"] = ToneCurve._baked_contrast(ctx)
         return ctx.cache["tone_contrast"]
@@ -547,25 +541,8 @@ class ToneCurve(Effect):
         if whole is not None:
             jack = np.asarray([j for j in (_partial_slope(total - g) for g in gram) if j is not None]).reshape(-1, 2)
             out = {"beta": whole[0], "beta_se": jackknife_se(jack[:, 0]), "correlation": whole[1],
-                   "correlation_se": jackknife_se(jack[:, 1]), "cells": n, "blocks": n_blocks,
-                   "median_radiance": float(np.median(luminance(b.radiance)[m]))}
+                   "correlation_se": jackknife_se(jack[:, 1]), "cells": n, "blocks": n_blocks}
         return out
-
-    def absorbed_evidence(self, ctx) -> tuple[dict, dict]:
-        """(:attr:`Signature.absorbed` evidence, the :meth:`baked_contrast` statistics)."""
-        baked = self.baked_contrast(ctx)
-        beta, se = baked["beta"], baked["beta_se"]
-        kind = "flattens" if beta < 0 else "steepens"
-        curve = "compressive" if beta < 0 else "expansive"
-        absorbed = {"supported": se is not None and abs(beta) > TONE_BAKED_CONTRAST + BAKED_SIGNIFICANCE * se,
-                    "statistic": "albedo_contrast_follows_irradiance", "value": abs(beta), "se": se,
-                    "bar": TONE_BAKED_CONTRAST,
-                    "reason": (f"absorbed by the fit: no effect closes the held-out gap, but within each material "
-                               f"the fitted albedo's contrast (between materials and between channels) {kind} "
-                               f"where the model's irradiance is high, by {beta:+.3f} +- {se or 0.0:.3f} per unit "
-                               f"of log irradiance, beyond a distant light's error and interreflection: the fit "
-                               f"took a {curve} camera response for surface colour")}
-        return absorbed, baked
 
     def _fit(self, ctx):
         """Monotone piecewise-linear response in log radiance, log y = a + sum_j s_j seg_j(log x)
@@ -598,14 +575,22 @@ class ToneCurve(Effect):
         ctx.cache["tone"] = (curve, knots, slopes, a)
         return ctx.cache["tone"]
 
+    def _beyond_gain(self, ctx) -> tuple[float, float]:
+        """(how much less training L1 residual the curve leaves than one grey gain, as a
+        fraction of the gain's; that gain), on the interior training pixels."""
+        if "tone_beyond_gain" not in ctx.cache:
+            curve, *_ = self._fit(ctx)
+            m = ctx.split.train_mask() & _interior(ctx)
+            x, y = ctx.buf.radiance[m], ctx.buf.photo[m]
+            g = float(channel_gain(x.reshape(-1, 1)[::7], y.reshape(-1)[::7, None])[0])
+            e_gain = np.abs(y - g * x).mean()
+            e_curve = np.abs(y - curve(x)).mean()
+            ctx.cache["tone_beyond_gain"] = (float(1.0 - e_curve / max(e_gain, 1e-12)), g)
+        return ctx.cache["tone_beyond_gain"]
+
     def signature(self, ctx):
-        curve, *_ = self._fit(ctx)
         m = ctx.split.train_mask() & _interior(ctx)
-        x, y = ctx.buf.radiance[m], ctx.buf.photo[m]
-        g = channel_gain(x.reshape(-1, 1)[::7], y.reshape(-1)[::7, None])[0]
-        e_gain = np.abs(y - g * x).mean()
-        e_curve = np.abs(y - curve(x)).mean()
-        s = float(1.0 - e_curve / max(e_gain, 1e-12))
+        s, _ = self._beyond_gain(ctx)
         # A response curve f acts on each surface point alike in every view, so on diffuse
         # parts a fit absorbs it into the albedo, rho' = f(rho E) / E, leaving no residual but
         # an albedo that falls (compressive f) or rises with the irradiance E. Reported, not
@@ -627,14 +612,15 @@ class ToneCurve(Effect):
         # end the noise no longer grows with the intensity as a linear sensor's (or Monte
         # Carlo) noise does.
         noise_shaped, slopes = self.noise_shaped(ctx)
-        absorbed, baked = self.absorbed_evidence(ctx)
-        if view_dependent:
-            absorbed = {**absorbed, "supported": False}
+        # Reported, not scored: the albedo's contrast against the irradiance (baked_contrast)
+        # finds the own-fit `knot` 0.5x curve (-0.13 +- 0.02, clean `knot` fits -0.01 and
+        # -0.02), but a clean `statue` fit reads -0.29 +- 0.09 (docs/benchmarks.md, fifteenth
+        # session): something of that scene's own flattens its albedo's contrast where it is lit.
         return Signature(s, (s > self.NONLINEAR_GAIN or noise_shaped) and not view_dependent,
                          {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,
                           "per_view_stops_std_after_curve": spread, "gain_after_curve_view_direction_r2": r2,
                           "noise_log_slopes_dark_bright": slopes, "noise_shaped_by_response": noise_shaped,
-                          "albedo_contrast_follows_irradiance": baked}, absorbed=absorbed)
+                          "albedo_contrast_follows_irradiance": self.baked_contrast(ctx)})
 
     def _curved(self, ctx):
         """``[V, H, W, 3]`` the model's radiance through the fitted curve (computed once)."""
@@ -646,32 +632,22 @@ class ToneCurve(Effect):
         """The curve on the model's radiance; where the photos' noise shows the curve's slope
         (:meth:`noise_shaped`), the curve also explains that noise: photo = f(x + n), whose
         noise f'(x) n is the measured one, beyond the floor as for ``noise``. A fit to the
-        curved photos has absorbed the mean, f(rho E) = rho' E, but not the noise."""
+        curved photos has absorbed the mean, f(rho E) = rho' E, but not the noise; where the
+        curve leaves the training pixels no less residual than one grey gain, the mean is
+        that gain (``curve_applied`` false), so that a curve fitted to nothing left does not
+        add its own error to the noise it explains."""
         _, knots, w, a = self._fit(ctx)
         shaped, _ = self.noise_shaped(ctx)
-        return Extension(ctx.image(ctx.cov * self._curved(ctx)),
+        beyond, g = self._beyond_gain(ctx)
+        # fitted on the training pixels: a curve that leaves them no less residual than one
+        # gain (the fit absorbed the curve's mean) is that gain, and the noise is what is left
+        curved = self._curved(ctx) if beyond > 0 else g * ctx.buf.radiance
+        return Extension(ctx.image(ctx.cov * curved),
                          {"log_knots": knots.round(4).tolist(), "log_slopes": w.round(4).tolist(), "log_offset": float(a),
                           "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0",
+                          "curve_applied": bool(beyond > 0), "gain_instead": None if beyond > 0 else g,
                           "explains_noise": shaped},
-                         noise=measured_noise(ctx) if shaped else None,
-                         absorbed_where=self.absorbed_change(ctx))
-
-    def absorbed_change(self, ctx) -> np.ndarray:
-        """``[V, H, W]`` where a response curve that the fit absorbed changes the photos:
-        |f(x) - x| (per channel, averaged as the diagnosis's change maps are) at the model's
-        linear radiance x, for the one-parameter response
-        f(x) = (1 + s) x / (1 + s x) (f(0) = 0, f(1) = 1; compressive for s > 0) whose contrast
-        change at the median radiance x_m, -s x_m / (1 + s x_m), is the albedo's measured
-        ``beta`` (:meth:`baked_contrast`). The model's radiance is the photos' own, after the
-        curve, so x = f^-1(y). Its shape, x (1 - x) / (1 + s x) up to scale, is the mid-tones
-        a curve through black and white moves most."""
-        baked = self.baked_contrast(ctx)
-        x_m = max(baked.get("median_radiance", 0.5), 1e-3)
-        beta = float(np.clip(baked["beta"], -0.9, 0.9))
-        s = float(np.clip(-beta / ((1.0 + beta) * x_m), -0.9, 50.0))
-        y = np.clip(ctx.cov * ctx.buf.radiance, 0.0, 1.0)  # per channel; a response maps [0, 1] onto itself
-        x = y / np.maximum(1.0 + s - s * y, 1e-3)
-        return np.where(ctx.buf.hit, np.abs(y - x).mean(-1), 0.0)
+                         noise=measured_noise(ctx) if shaped else None)
 
 
 RELATIVE_R2_SPREAD = 0.01
