@@ -350,9 +350,9 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
                      + " | " + " | ".join(f"{stat} ({eff})" for eff, stat in ABSORBED_STATS) + " |")
         lines.append("|---" * (len(ABSORBED_STATS) + len(ABSORBED_WITH_SE) + 1) + "|")
         for r in sorted(absorbed, key=lambda r: (r["effect"], r["case"])):
-            deciding = [f"{r[key]:+.2f} ± {r[key + '_se']:.2f}" if r.get(key + "_se") is not None else "–"
-                        for key, *_ in ABSORBED_WITH_SE]
-            lines.append(f"| {r['case']} | " + " | ".join(deciding) + " | " + " | ".join(
+            with_se = [f"{r[key]:+.2f} ± {r[key + '_se']:.2f}" if r.get(key + "_se") is not None else "–"
+                       for key, *_ in ABSORBED_WITH_SE]
+            lines.append(f"| {r['case']} | " + " | ".join(with_se) + " | " + " | ".join(
                 f"{r[stat]:+.2f}" if r.get(stat) is not None else "–" for _, stat in ABSORBED_STATS) + " |")
     lines.append("")
     lines.append(f"Mean diagnosis time {np.mean([r['seconds_diagnose'] for r in results]):.0f} s per case.")

@@ -1377,6 +1377,31 @@ def test_a_near_light_the_fit_baked_into_its_albedo_is_found_beyond_a_distant_li
             assert baked["correlation"] < 0.4, (name, baked)
 
 
+def test_tone_curve_extension_is_a_gain_where_the_curve_explains_nothing_beyond_one():
+    """The tone curve's extension is fitted on the training pixels: on photos that a curve
+    changed, the curve is applied; on photos that differ from the model by a grey gain and
+    strong noise alone (a fit that absorbed a curve's mean), the curve, fitted in log
+    radiance where the noise biases the darks, explains the pixels worse than one gain (here
+    by about 1 %, as on the own-fit `bowl` tone curve 0.5x), and the extension's mean is that
+    gain."""
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers()
+    tone = LIBRARY["tone_curve"]
+    curved = inject(buf, rng, "tone_curve")
+    ext = tone.extend(Context(curved, make_split(curved), 0.07, 0.003))
+    assert ext.params["curve_applied"] and ext.params["gain_instead"] is None
+    img = buf.composite(buf.radiance * 1.1)
+    noisy = with_photo(buf, img + rng.normal(size=img.shape) * 0.1 * np.sqrt(np.maximum(img, 0)))
+    ctx = Context(noisy, make_split(noisy), 0.07, 0.003)
+    ext = tone.extend(ctx)
+    assert not ext.params["curve_applied"], ext.params
+    g = ext.params["gain_instead"]
+    assert g == pytest.approx(1.1, abs=0.03)
+    np.testing.assert_allclose(ext.prediction, ctx.image(ctx.cov * g * noisy.radiance), rtol=1e-6)
+
+
 def _response(x, s):
     """The response (1 + s) x / (1 + s x): compressive for s > 0, expansive for -1 < s < 0."""
     return (1 + s) * x / (1 + s * x)

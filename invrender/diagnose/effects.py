@@ -663,9 +663,10 @@ class Vignetting(Effect):
     RELATIVE_T = 2.0
     """... and, where the rig images the same surface points at different radii, those points
     must darken where they are imaged further out (:meth:`relative_falloff`), at a t below
-    -2. Measured (docs/benchmarks.md): own-fit `knot` vignetting 0.5x t = -30, shared `bowl`
-    vignetting 1x -2.3 (the clean `bowl` captures' bias, +5.8, takes it towards 0); clean
-    captures +5.6 to +6.2 (`knot`), +5.8 (shared `bowl`), -0.6 (own-fit `statue`, whose
+    -2. Measured (docs/benchmarks.md): own-fit `knot` vignetting 0.5x t = -30 and -37.6 (two
+    fits), shared `statue` 1x -28, shared `bowl` 1x -2.3 and -4.0 (two clean fits), shared
+    `bowl` 0.5x -0.31, which the gate loses (the clean `bowl` fits' bias, t = +4.4 to +5.8,
+    takes it towards 0); clean captures +5.6 to +6.2 (`knot`), -0.6 (own-fit `statue`, whose
     image-space fall-off, 11.7 %, is its silhouette's error: the gate's reason)."""
 
     def _fit(self, ctx):
