@@ -1299,7 +1299,7 @@ def test_interreflection_the_fit_baked_into_its_albedo_is_the_verdict_without_a_
         if absorbed:
             assert 0 < rep["verdict"]["confidence"] <= 0.5
             assert abs(rep["verdict"]["gap_closed"]) < 0.1  # nothing left in the held-out views to close
-            assert rep["where"]["map_source"].startswith("interreflection: the light the model predicts")
+            assert rep["where"]["map_source"].startswith("interreflection: the change the model predicts")
             where = read_exr(out / "where" / "0000.exr", names=("Y",))[..., 0]
             assert top_iou(where, np.where(buf.hit[0], r[0], 0.0)) > 0.8
 
@@ -1415,10 +1415,16 @@ def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_wit
     clean albedo, for one that a distant light's error shaped, grey or coloured (it
     multiplies every material and channel alike), and for interreflection baked in (it
     raises a bright material more in the cavities, which lie where E is low; held fixed).
-    ``ToneCurve.baked_contrast`` is reported, not scored (a clean own-fit `statue` reads
-    -0.29, docs/benchmarks.md)."""
+    An albedo texture that desaturates along a gradient across the object which the light
+    shares is left out by taking every cell about its neighbourhood (``CONTRAST_RADIUS``):
+    about its material's mean over the whole object it reads as a strong curve (a clean
+    own-fit `statue`'s soft checker reads -0.29 that way, docs/benchmarks.md)."""
+    import invrender.diagnose.effects as effects
     from invrender.diagnose.core import make_context
     from invrender.diagnose.effects import ToneCurve
+
+    def supported(baked):  # the absorbed evidence's rule (ToneCurve.signature)
+        return -baked["beta"] > effects.TONE_CONTRAST_BAR + effects.BAKED_SIGNIFICANCE * baked["beta_se"]
 
     def cavity(n, p, e):
         """1 - AO: mostly where the light does not reach, partly the shape's own (were it a
@@ -1442,6 +1448,52 @@ def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_wit
             assert sign * baked["beta"] > 0.03 + 2 * baked["beta_se"], (name, baked)
         else:
             assert abs(baked["beta"]) < 0.03, (name, baked)
+        assert supported(baked) == (sign < 0), (name, baked)
+
+    def along_the_light(rho, n, p, e):
+        """Contrast falling by 30 % per unit of a gradient across the disc (its rim at 1) that
+        the irradiance also rises along."""
+        grey = np.sqrt(np.array([0.7, 0.3, 0.15]) * np.array([0.15, 0.35, 0.7]))
+        gradient = (0.3 * p[..., 0] - 0.5 * p[..., 1]) / 0.36
+        return grey * (rho / grey) ** (1 - 0.3 * gradient)[..., None]
+
+    buffers = _baked_albedo_buffers(along_the_light)
+    baked = ToneCurve.baked_contrast(make_context(buffers))
+    assert not supported(baked) and abs(baked["beta"]) < 0.05, baked
+    radius = effects.CONTRAST_RADIUS
+    try:
+        effects.CONTRAST_RADIUS = 1e3  # every cell about its material's mean
+        whole = ToneCurve.baked_contrast(make_context(buffers))
+    finally:
+        effects.CONTRAST_RADIUS = radius
+    assert supported(whole) and whole["beta"] < -0.2, whole
+
+
+def test_a_response_curve_the_fit_baked_into_its_albedo_is_the_verdict_where_nothing_is_left(tmp_path):
+    """Photos the model reproduces exactly, its albedo a compressive response baked in:
+    no effect closes any held-out gap, and the verdict is the absorbed ``tone_curve``, its map
+    the curve's change at the model's radiance (largest where the model is brightest); the
+    same buffers with the true albedo answer ``none``."""
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose.core import analyse
+    from invrender.diagnose.effects import luminance
+
+    def compressive(rho, n, p, e):
+        return _response(rho * e[..., None], 0.75) / e[..., None]
+
+    buf = _baked_albedo_buffers(compressive)
+    rep = analyse(buf, tmp_path / "curve", _cfg(), quiet=True)
+    v = rep["verdict"]
+    assert v["effect"] == "tone_curve" and v["absorbed"] and 0 < v["confidence"] <= 0.5, v
+    assert "absorbed" in rep["where"]["map_source"], rep["where"]["map_source"]
+    row = next(r for r in rep["effects"] if r["name"] == "tone_curve")
+    s = row["params"]["absorbed_curve_s"]  # the curve's strength, from the contrast's slope
+    assert s == pytest.approx(0.75, abs=0.15), row["params"]
+    where = read_exr(tmp_path / "curve" / "where" / "0001.exr", ("Y",))[..., 0]
+    r, inside = buf.radiance[1], buf.coverage[1] >= 1
+    np.testing.assert_allclose(where[inside], luminance(r - r / (1 + s - s * r))[inside], rtol=1e-4)  # f(x) - x at r = f(x)
+    rep = analyse(_baked_albedo_buffers(lambda rho, n, p, e: rho), tmp_path / "clean", _cfg(), quiet=True)
+    assert rep["verdict"]["effect"] == "none", rep["verdict"]
 
 
 def test_an_absorbed_effect_is_the_verdict_only_where_no_effect_closes_the_held_out_gap():

@@ -460,7 +460,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     ext = extensions.get(decision["effect"])
     if ext is not None and decision.get("absorbed") and ext.absorbed_where is not None:
         where = ext.absorbed_where
-        where_source = f"{decision['effect']}: the light the model predicts for it (absorbed by the fit)"
+        where_source = f"{decision['effect']}: the change the model predicts for it (absorbed by the fit)"
     elif ext is not None and ext.where is not None:
         where = ext.where
         where_source = (f"{decision['effect']}: expected |effect| given the residual" if ext.prediction is None

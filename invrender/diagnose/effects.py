@@ -123,8 +123,9 @@ class Extension:
     extension makes to the image (camera effects, whose scale is part of the effect)."""
     absorbed_where: np.ndarray | None = None
     """``[V, H, W]`` where the effect lies when the fit absorbed it (:attr:`Signature.absorbed`):
-    the light the model predicts for it, which the fitted parameters already reproduce, so
-    the extension's change of the image does not show it."""
+    the change the model predicts for it (the indirect or near light; a response curve's
+    change of the radiance), which the fitted parameters already reproduce, so the
+    extension's change of the image does not show it."""
 
 
 # ---------------------------------------------------------------- helpers
@@ -440,6 +441,25 @@ class WhiteBalance(Effect):
         return Extension(ctx.image(ctx.obj * g[:, None, None, :]), {"rgb_gain": g.round(5).tolist()})
 
 
+CONTRAST_RADIUS = 0.5
+"""Radius, as a fraction of the object's rms radius (that of its surface cells about their
+centroid: 0.57-0.69 normalised units on the built-in scenes), of the neighbourhood of each
+surface cell, within its material, about which :meth:`ToneCurve.baked_contrast` takes the
+cell's albedo, irradiance and controls. A response curve changes the albedo's contrast
+wherever the irradiance changes, at every scale; an albedo texture can follow the light by
+chance at the scale of the object, where there are few independent patches to average over.
+Measured on own fits (docs/benchmarks.md, sixteenth session), beta +- se with the material
+means (no radius) and with this one: clean `statue` -0.29 +- 0.09 and -0.08 +- 0.17 (its true
+albedo, a soft checker, reads -0.24 +- 0.06 and -0.18 +- 0.07 against the model's light),
+`knot` tone curve 0.5x -0.127 +- 0.022 and -0.103 +- 0.021, clean `knot` -0.011 and -0.024
+(+- 0.018 with the radius), clean `bowl` -0.04 +- 0.31 and +0.45 +- 0.51."""
+TONE_CONTRAST_BAR = 0.03
+"""An absorbed compressive response is supported where the albedo's contrast falls with the
+irradiance faster than this (beta < -0.03) by :data:`BAKED_SIGNIFICANCE` standard errors.
+One-sided: an expansive curve (beta > 0) is left to the residual's own tests (the clean
+`bowl` fit's +0.45 +- 0.51 is its fitted light's error, not a curve)."""
+
+
 class ToneCurve(Effect):
     name = "tone_curve"
     KNOTS = 8
@@ -484,8 +504,11 @@ class ToneCurve(Effect):
         Over surface cells within each material (:class:`MaterialCells`), per channel c, the
         cell's log albedo about the object's mean, y_c, is regressed on
         beta ybar_c (L - L_m): ybar_c its material's mean of y_c, L the cell's log irradiance
-        log E_env (luminance of the diffuse radiance over the albedo's) and L_m its material
-        mean. Held fixed, each with its own coefficient per channel: L, the normal's degree-2
+        log E_env (luminance of the diffuse radiance over the albedo's) and L_m its mean over
+        the cells of the same material within :data:`CONTRAST_RADIUS` (y, L and the controls
+        are all taken about that local mean, so that what a texture shares with the light at
+        the object's scale is left out). Held fixed, each with its own coefficient per
+        channel: L, the normal's degree-2
         spherical harmonics (what a distant light's error leaves, as in
         :meth:`NearLight.baked`), the cavity A = 1 - AO, and rho_c A and its square, rho_c the
         material's mean albedo: interreflection bakes log(1 + k rho_c A) into the albedo, which
@@ -493,8 +516,9 @@ class ToneCurve(Effect):
         contrast where E is low. beta is then
         d log(contrast) / d log E: 0 for a linear camera, about -s x / (1 + s x) for
         f(x) = (1 + s) x / (1 + s x) at x. Standard errors by jackknife over the blocks of
-        :data:`BAKED_BLOCK`; ``correlation`` is the partial correlation of the regression.
-        Reported in the signature's statistics, not scored (:meth:`signature`)."""
+        :data:`BAKED_BLOCK`; ``correlation`` is the partial correlation of the regression;
+        ``level`` the median diffuse radiance of the cells' pixels (all channels), the level
+        beta was measured at."""
         if "tone_contrast" not in ctx.cache:
             ctx.cache["tone_contrast"] = ToneCurve._baked_contrast(ctx)
         return ctx.cache["tone_contrast"]
@@ -513,17 +537,23 @@ class ToneCurve(Effect):
         n = len(cells.count)
         if n < 30:
             return out
+        centres = cells.mean(b.p_norm[m])
+        radius = CONTRAST_RADIUS * float(np.sqrt(((centres - centres.mean(0)) ** 2).sum(1).mean()))
+
+        def local(values):
+            return cells.locally_demeaned(values, centres, radius)
+
         y = cells.mean(np.log(np.maximum(alb, 1e-3)))  # [n, 3]
         y = y - y.mean(0)
         y_mat = cells.material_means(y)
         albedo_mat = cells.material_means(cells.mean(alb))
-        log_e = cells.demeaned(cells.mean(np.log(np.maximum(e_env[m], 1e-3))))
-        cavity = cells.demeaned(cells.mean(1.0 - b.ambient_occlusion[m]))
-        sh = cells.demeaned(cells.mean(_direction_basis(b.normal[m].reshape(-1, 3), 2)[:, 1:]))
+        log_e = local(cells.mean(np.log(np.maximum(e_env[m], 1e-3))))
+        cavity = local(cells.mean(1.0 - b.ambient_occlusion[m]))
+        sh = local(cells.mean(_direction_basis(b.normal[m].reshape(-1, 3), 2)[:, 1:]))
         per_channel = np.concatenate([log_e[:, None], cavity[:, None], sh], 1)  # [n, k]
         # rows (channel, cell): the interaction, the response, the controls (block-diagonal per channel)
         x_all = (y_mat * log_e[:, None]).T.reshape(-1)
-        y_all = cells.demeaned(y).T.reshape(-1)
+        y_all = local(y).T.reshape(-1)
         width = per_channel.shape[1] + 2  # controls per channel
         controls = np.zeros((3 * n, 3 * width))
         for c in range(3):
@@ -541,8 +571,27 @@ class ToneCurve(Effect):
         if whole is not None:
             jack = np.asarray([j for j in (_partial_slope(total - g) for g in gram) if j is not None]).reshape(-1, 2)
             out = {"beta": whole[0], "beta_se": jackknife_se(jack[:, 0]), "correlation": whole[1],
-                   "correlation_se": jackknife_se(jack[:, 1]), "cells": n, "blocks": n_blocks}
+                   "correlation_se": jackknife_se(jack[:, 1]), "cells": n, "blocks": n_blocks,
+                   "level": float(np.median(b.diffuse[m]))}
         return out
+
+    @staticmethod
+    def contrast_falls(baked: dict) -> bool:
+        """Whether :meth:`baked_contrast`'s beta is below -:data:`TONE_CONTRAST_BAR` by
+        :data:`BAKED_SIGNIFICANCE` standard errors (a compressive curve the fit absorbed)."""
+        se = baked["beta_se"]
+        return bool(se is not None and -baked["beta"] > TONE_CONTRAST_BAR + BAKED_SIGNIFICANCE * se)
+
+    @staticmethod
+    def absorbed_strength(baked: dict) -> float | None:
+        """The s of the response (1 + s) x / (1 + s x) whose contrast slope is *baked*'s beta
+        at its radiance level y (f maps [0, 1] onto itself): at y = f(x), beta = -s x / (1 + s x)
+        = -s y / (1 + s), so s / (1 + s) = -beta / y (capped at 0.9). None where beta is not
+        negative."""
+        if baked["beta"] >= 0 or not baked.get("level"):
+            return None
+        q = min(-baked["beta"] / baked["level"], 0.9)
+        return float(q / (1.0 - q))
 
     def _fit(self, ctx):
         """Monotone piecewise-linear response in log radiance, log y = a + sum_j s_j seg_j(log x)
@@ -612,15 +661,24 @@ class ToneCurve(Effect):
         # end the noise no longer grows with the intensity as a linear sensor's (or Monte
         # Carlo) noise does.
         noise_shaped, slopes = self.noise_shaped(ctx)
-        # Reported, not scored: the albedo's contrast against the irradiance (baked_contrast)
-        # finds the own-fit `knot` 0.5x curve (-0.13 +- 0.02, clean `knot` fits -0.01 and
-        # -0.02), but a clean `statue` fit reads -0.29 +- 0.09 (docs/benchmarks.md, fifteenth
-        # session): something of that scene's own flattens its albedo's contrast where it is lit.
+        # What a fit leaves of the curve's mean: an albedo whose contrast between materials
+        # and channels falls where the light is bright (baked_contrast)
+        baked = self.baked_contrast(ctx)
+        se = baked["beta_se"]
+        absorbed = {"supported": self.contrast_falls(baked) and not view_dependent,
+                    "statistic": "albedo_contrast_follows_irradiance", "value": -baked["beta"], "se": se,
+                    "bar": TONE_CONTRAST_BAR,
+                    "reason": (f"absorbed by the fit: no effect closes the held-out gap, but within each material "
+                               f"the fitted albedo's contrast, between materials and between channels, falls "
+                               f"where the model's irradiance is high: d log(contrast) / d log E = "
+                               f"{baked['beta']:.3f} +- {se or 0.0:.3f} (0 for a linear camera; an error of "
+                               f"the light scales every material and channel alike): the fit took a "
+                               f"compressive camera response for surface colour")}
         return Signature(s, (s > self.NONLINEAR_GAIN or noise_shaped) and not view_dependent,
                          {"explained_beyond_gain": s, "albedo_correlation_with_irradiance": c_baked,
                           "per_view_stops_std_after_curve": spread, "gain_after_curve_view_direction_r2": r2,
                           "noise_log_slopes_dark_bright": slopes, "noise_shaped_by_response": noise_shaped,
-                          "albedo_contrast_follows_irradiance": self.baked_contrast(ctx)})
+                          "albedo_contrast_follows_irradiance": baked}, absorbed=absorbed)
 
     def _curved(self, ctx):
         """``[V, H, W, 3]`` the model's radiance through the fitted curve (computed once)."""
@@ -642,12 +700,20 @@ class ToneCurve(Effect):
         # fitted on the training pixels: a curve that leaves them no less residual than one
         # gain (the fit absorbed the curve's mean) is that gain, and the noise is what is left
         curved = self._curved(ctx) if beyond > 0 else g * ctx.buf.radiance
+        # where a curve the fit absorbed lies: |f(x) - x| at the model's radiance r = f(x),
+        # f the curve whose contrast slope the albedo shows (absorbed_strength)
+        baked = self.baked_contrast(ctx)
+        s_absorbed = self.absorbed_strength(baked) if self.contrast_falls(baked) else None
+        absorbed_where = None
+        if s_absorbed is not None:
+            r = np.clip(ctx.cov * ctx.buf.radiance, 0.0, 1.0)
+            absorbed_where = luminance(r - r / (1.0 + s_absorbed - s_absorbed * r))
         return Extension(ctx.image(ctx.cov * curved),
                          {"log_knots": knots.round(4).tolist(), "log_slopes": w.round(4).tolist(), "log_offset": float(a),
                           "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0",
                           "curve_applied": bool(beyond > 0), "gain_instead": None if beyond > 0 else g,
-                          "explains_noise": shaped},
-                         noise=measured_noise(ctx) if shaped else None)
+                          "explains_noise": shaped, "absorbed_curve_s": s_absorbed},
+                         noise=measured_noise(ctx) if shaped else None, absorbed_where=absorbed_where)
 
 
 RELATIVE_R2_SPREAD = 0.01
@@ -1803,6 +1869,23 @@ class MaterialCells:
     def material_means(self, values: np.ndarray) -> np.ndarray:
         """``[n_cells, ...]`` each cell's material mean of *values* ``[n_cells, ...]``."""
         return values - self.demeaned(values)
+
+    def locally_demeaned(self, values: np.ndarray, centres: np.ndarray, radius: float) -> np.ndarray:
+        """*values* ``[n_cells, ...]`` less their mean over the cells of the same material whose
+        centres ``[n_cells, 3]`` lie within *radius* of the cell's (itself included): what
+        varies over the surface faster than that scale."""
+        from scipy.sparse import coo_matrix
+        from scipy.spatial import cKDTree
+
+        n = len(self.count)
+        pairs = cKDTree(centres).query_pairs(radius, output_type="ndarray")
+        pairs = pairs[self.material[pairs[:, 0]] == self.material[pairs[:, 1]]]
+        rows = np.concatenate([pairs[:, 0], pairs[:, 1], np.arange(n)])
+        cols = np.concatenate([pairs[:, 1], pairs[:, 0], np.arange(n)])
+        near = coo_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n)).tocsr()
+        flat = values.reshape(n, -1).astype(np.float64)
+        local = (near @ flat) / np.asarray(near.sum(1))
+        return (flat - local).reshape(values.shape)
 
 
 def _partial_slope(gram: np.ndarray) -> tuple[float, float] | None:
