@@ -449,10 +449,11 @@ cell's albedo, irradiance and controls. A response curve changes the albedo's co
 wherever the irradiance changes, at every scale; an albedo texture can follow the light by
 chance at the scale of the object, where there are few independent patches to average over.
 Measured on own fits (docs/benchmarks.md, sixteenth session), beta +- se with the material
-means (no radius) and with this one: clean `statue` -0.29 +- 0.09 and -0.08 +- 0.17 (its true
-albedo, a soft checker, reads -0.24 +- 0.06 and -0.18 +- 0.07 against the model's light),
-`knot` tone curve 0.5x -0.127 +- 0.022 and -0.103 +- 0.021, clean `knot` -0.011 and -0.024
-(+- 0.018 with the radius), clean `bowl` -0.04 +- 0.31 and +0.45 +- 0.51."""
+means (no radius) and with this one (``scripts/albedo_contrast_probe.py``): clean `statue`
+-0.29 +- 0.09 and -0.05 +- 0.17 (its true albedo, a soft checker, reads -0.235 +- 0.056 and
+-0.16 +- 0.08 against the model's light), `knot` tone curve 0.5x -0.127 +- 0.022 and
+-0.102 +- 0.020, clean `knot` -0.011 and -0.024 (+- 0.018 with the radius), clean `bowl`
+-0.04 +- 0.31 and +0.28 +- 0.52."""
 TONE_CONTRAST_BAR = 0.03
 """An absorbed compressive response is supported where the albedo's contrast falls with the
 irradiance faster than this (beta < -0.03) by :data:`BAKED_SIGNIFICANCE` standard errors.
