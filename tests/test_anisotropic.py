@@ -96,7 +96,8 @@ def test_rendered_anisotropic_change_matches_mitsuba_path_tracing(blob_material_
     """``ModelBuffers.anisotropic_change`` of the tiny fitted blob against the difference of
     two Mitsuba path-traced renders of its baked asset (direct light, shadows, the fitted
     light as an envmap), principled with and without ``anisotropic``, the tangents from
-    cylindrical UVs about the same axis: same pattern and scale."""
+    cylindrical UVs about the same axis: same pattern and scale, for the field brushed
+    around the axis (u the angle) and for the one brushed along it (u the height)."""
     from scipy import ndimage
 
     from invrender.data.image_io import read_exr
@@ -109,7 +110,8 @@ def test_rendered_anisotropic_change_matches_mitsuba_path_tracing(blob_material_
     run, _ = blob_material_run
     fitted = load_fitted_run(run, blob_capture)
     buf = render_buffers(fitted, quiet=True)
-    assert buf.anisotropic_change.shape == (3, *buf.radiance.shape)
+    n_axes = len(buf.anisotropic_axes)
+    assert n_axes == 3 and buf.anisotropic_change.shape == (2 * n_axes, *buf.radiance.shape)
     mi = set_variant()
     vs = fitted.vs
     asset = bake_asset(fitted.model, fitted.phys, vs, 96)
@@ -120,28 +122,36 @@ def test_rendered_anisotropic_change_matches_mitsuba_path_tracing(blob_material_
     integrator = mi.load_dict({"type": "path", "max_depth": 2, "hide_emitters": True})
     uv = _cylindrical_uv(asset.vertices, axis, centre)
     meshes = [attributed_mesh(mi, "object", asset.vertices, asset.faces, asset.normals, asset.albedo, asset.roughness,
-                              asset.metallic, principled_attribute_bsdf(asset.specular, a), uv=uv)
-              for a in (PROBE_ANISOTROPIC, 0.0)]
+                              asset.metallic, principled_attribute_bsdf(asset.specular, a), uv=u)
+              for a, u in ((0.0, uv), (PROBE_ANISOTROPIC, uv), (PROBE_ANISOTROPIC, uv[:, ::-1].copy()))]
     h, w = vs.resolution
-    ours, ref, inside, n_bad = [], [], [], []
+    fields = {"around": 0, "along": n_axes}  # field index of axis 0, brushed around it or along it
+    ours, ref, inside, n_bad = {k: [] for k in fields}, {k: [] for k in fields}, [], []
     for v in (0, 5, 10):
         sensor = perspective_sensor(mi, vs.K[v], world_c2w(vs, v), w, h, 4096)
-        an, iso = (np.array(mi.render(mi.load_dict({"type": "scene", "sensor": sensor, "object": m, "env": emitter}),
-                                      seed=v, spp=4096, integrator=integrator), np.float32)[..., :3] for m in meshes)
+        iso, *brushed = (np.array(mi.render(mi.load_dict({"type": "scene", "sensor": sensor, "object": m, "env": emitter}),
+                                            seed=v, spp=4096, integrator=integrator), np.float32)[..., :3] for m in meshes)
         # Mitsuba's principled BSDF can return a rare non-finite sample (one suite run of the
         # fourteenth session had one NaN pixel at 4096 spp, which the filter spread): such
         # pixels are left out with the filter's reach, and must stay rare
-        diff = luminance(an - iso)
-        bad = ~np.isfinite(diff)
+        diffs = [luminance(an - iso) for an in brushed]
+        bad = ~np.isfinite(diffs[0]) | ~np.isfinite(diffs[1])
         n_bad.append(int(bad.sum()))
-        ref.append(ndimage.gaussian_filter(np.where(bad, 0.0, diff), 1.0))
-        ours.append(ndimage.gaussian_filter(luminance(buf.anisotropic_change[0][v] * buf.coverage[v][..., None]), 1.0))
+        for (name, i), diff in zip(fields.items(), diffs):
+            ref[name].append(ndimage.gaussian_filter(np.where(bad, 0.0, diff), 1.0))
+            ours[name].append(ndimage.gaussian_filter(luminance(buf.anisotropic_change[i][v] * buf.coverage[v][..., None]), 1.0))
         inside.append(ndimage.binary_erosion(buf.hit[v], iterations=2) & ~ndimage.binary_dilation(bad, np.ones((9, 9), bool)))
     assert sum(n_bad) <= 3, n_bad
-    ours, ref, inside = np.stack(ours)[np.stack(inside)], np.stack(ref)[np.stack(inside)], None
-    c = corr(ours, ref)
-    gain = float((ours * ref).sum() / (ours * ours).sum())
-    print(f"correlation {c:.3f}, Mitsuba / ours {gain:.3f}, |change| {np.abs(ref).mean():.4f}")
-    assert np.abs(ref).mean() > 1e-3
-    assert c > 0.8
-    assert 0.75 < gain < 1.33
+    inside = np.stack(inside)
+    mine = {k: np.stack(ours[k])[inside] for k in fields}
+    for name in fields:
+        o, r = mine[name], np.stack(ref[name])[inside]
+        c = corr(o, r)
+        gain = float((o * r).sum() / (o * o).sum())
+        print(f"{name}: correlation {c:.3f}, Mitsuba / ours {gain:.3f}, |change| {np.abs(r).mean():.4f}")
+        assert np.abs(r).mean() > 1e-3
+        assert c > 0.8
+        assert 0.75 < gain < 1.33
+    # the two brushings are different changes of the image
+    print(f"around against along: correlation {corr(mine['around'], mine['along']):.3f}")
+    assert corr(mine["around"], mine["along"]) < 0.8

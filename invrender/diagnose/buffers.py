@@ -80,9 +80,10 @@ class ModelBuffers:
     timings: dict = field(default_factory=dict)
     """Seconds spent per part."""
     anisotropic_change: np.ndarray | None = None
-    """``[A, V, H, W, 3]`` how much the object radiance would change were its specular lobe
-    anisotropic (principled's ``anisotropic`` = :data:`PROBE_ANISOTROPIC`), brushed around
-    each axis of ``anisotropic_axes`` (:mod:`invrender.render.anisotropic`); None: not rendered."""
+    """``[F, V, H, W, 3]`` how much the object radiance would change were its specular lobe
+    anisotropic (principled's ``anisotropic`` = :data:`PROBE_ANISOTROPIC`), per tangent field:
+    the first A brushed around each axis of ``anisotropic_axes``, any further ones (render:
+    A more) along the same axes, in order (:mod:`invrender.render.anisotropic`); None: not rendered."""
     anisotropic_axes: np.ndarray | None = None
     """``[A, 3]`` the object's principal axes (largest extent first), normalised frame."""
     independent: bool = False
@@ -239,7 +240,7 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
 
     from ..camera.pinhole import CameraRig
     from ..geometry.trace import sphere_trace
-    from ..render.anisotropic import azimuthal_tangent, specular_quadrature
+    from ..render.anisotropic import azimuthal_tangent, meridional_tangent, specular_quadrature
     from ..render.idr import render_rays
     from ..render.sg_shading import shade_sg
     from ..render.visibility import lobe_visibility, trace_visibility
@@ -255,7 +256,7 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
                  ("coverage", "depth", "roughness", "metallic", "ambient_occlusion")})
     hit_all = np.zeros((n_v, h, w), bool)
     centre, axes = principal_axes(model) if anisotropy else (None, None)
-    aniso = np.zeros((len(axes), *shape3), np.float32) if anisotropy else None
+    aniso = np.zeros((2 * len(axes), *shape3), np.float32) if anisotropy else None
     t_aniso = 0.0
     light = phys.light.light()
     spec_level = phys.svbrdf.cfg.specular
@@ -322,6 +323,7 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
                 if aniso is not None and len(hi):
                     t2 = time.perf_counter()
                     tangents = [azimuthal_tangent(cap["x"], cap["normal"], a, centre) for a in axes]
+                    tangents += [meridional_tangent(cap["x"], cap["normal"], a, centre) for a in axes]
                     iso, changed = specular_quadrature(light, p, cap["normal"], -cap["view_dir"], tangents,
                                                        PROBE_ANISOTROPIC, spec_level, visibility=cap["vis"])
                     for i, c in enumerate(changed):

@@ -2026,15 +2026,19 @@ ANISOTROPY_SUPPORT = 0.08
 of the image, so even a true one is a small part of the residual (1x on the `knot`, shared
 fit: 0.11; the capture's true change correlates with the residual at 0.21 at best).
 Measured on the residuals of clean captures, 0.01 (`knot`) and 0.05 (`bowl`), and of the
-other effects' captures, 0.05 at most (docs/benchmarks.md). The extension has one weight
-beyond the gain and must still close the held-out gap beyond the scale refit to be the
-verdict."""
+other effects' captures, 0.05 at most (docs/benchmarks.md). With the fields along the axes
+as well (sixteenth session), on own fits of the `knot`: clean 0.009 and 0.021, the near
+light, vignetting, tone curve and interreflection captures 0.011-0.037, anisotropy 0.5x
+0.032 and 1x 0.106.
+The extension has one weight beyond the gain and must still close the held-out gap beyond
+the scale refit to be the verdict."""
 
 
 class Anisotropy(Effect):
     """Brushed anisotropy: the fitted specular lobe made anisotropic (Mitsuba principled's
-    ``anisotropic``), brushed around one of the object's principal axes. Its change of the
-    image, ``ModelBuffers.anisotropic_change`` (:mod:`invrender.render.anisotropic`), is
+    ``anisotropic``), brushed around one of the object's principal axes (a turned part) or
+    along it (a drawn one: the tangents along its meridians). Its change of the image,
+    ``ModelBuffers.anisotropic_change`` (:mod:`invrender.render.anisotropic`), is
     integrated without Monte Carlo noise: against the difference of two path-traced renders
     (85 % noise at 32 spp) the correlation and the fitted weight were diluted sixfold."""
 
@@ -2044,15 +2048,22 @@ class Anisotropy(Effect):
     def _change(self, ctx: Context, i: int) -> np.ndarray:
         return ctx.cov * ctx.buf.anisotropic_change[i]
 
+    @staticmethod
+    def field(ctx, i: int) -> tuple[int, str]:
+        """(axis, ``"around"`` or ``"along"``) of tangent field *i* of ``anisotropic_change``."""
+        n_axes = len(ctx.buf.anisotropic_axes)
+        return i % n_axes, "around" if i < n_axes else "along"
+
     def signature(self, ctx):
-        """The partial correlation of the residual with the change, per axis, controlling for
-        the model's object radiance and its specular part (what the extension's gain, or a
-        highlight of another strength, would explain; the change itself is largest where the
-        highlight is). The largest over the axes."""
+        """The partial correlation of the residual with the change, per tangent field,
+        controlling for the model's object radiance and its specular part (what the
+        extension's gain, or a highlight of another strength, would explain; the change
+        itself is largest where the highlight is). The largest over the fields."""
         m = ctx.split.train_mask() & _interior(ctx)
-        n_axes = len(ctx.buf.anisotropic_change)
+        n_fields = len(ctx.buf.anisotropic_change)
+        fields = [f"{how} axis {a}" for a, how in (self.field(ctx, i) for i in range(n_fields))]
         if not m.any():
-            return Signature(0.0, False, {"partial_correlation_per_axis": [0.0] * n_axes})
+            return Signature(0.0, False, {"partial_correlation_per_field": [0.0] * n_fields, "fields": fields})
         res = luminance(ctx.residual)[m]
         controls = np.stack([np.ones(len(res)), luminance(ctx.obj)[m], luminance(ctx.cov * ctx.buf.specular)[m]], -1)
 
@@ -2061,18 +2072,19 @@ class Anisotropy(Effect):
 
         res_b = beyond_controls(res)
         raw, partial = [], []
-        for i in range(n_axes):
+        for i in range(n_fields):
             change = luminance(self._change(ctx, i))[m]
             raw.append(round(corr(res, change), 4))
             partial.append(round(corr(res_b, beyond_controls(change)), 4))
         c = float(max(partial))
-        return Signature(c, c > ANISOTROPY_SUPPORT, {"partial_correlation_per_axis": partial,
-                                                     "correlation_per_axis": raw})
+        return Signature(c, c > ANISOTROPY_SUPPORT, {"partial_correlation_per_field": partial,
+                                                     "correlation_per_field": raw, "fields": fields})
 
     def extend(self, ctx):
-        """Object layer x per-channel gain + beta x the anisotropic change about one principal
-        axis, beta >= 0 shared by the channels; the axis, the gains and beta by least absolute
-        deviations on the training views, the axis with the smallest training residual."""
+        """Object layer x per-channel gain + beta x the anisotropic change of one tangent
+        field (around or along a principal axis), beta >= 0 shared by the channels; the
+        field, the gains and beta by least absolute deviations on the training views, the
+        field with the smallest training residual."""
         tm = ctx.split.train_mask() & (ctx.buf.coverage > 0)
         t = ctx.target_obj[tm]  # [n, 3]
         o = ctx.obj[tm]
@@ -2092,7 +2104,9 @@ class Anisotropy(Effect):
         _, i, coef = best
         gain, beta = coef[:3], float(coef[3])
         pred = ctx.image(ctx.obj * gain + beta * self._change(ctx, i))
-        return Extension(pred, {"axis_world": ctx.buf.anisotropic_axes[i].round(4).tolist(), "weight": beta,
+        axis, brushed = self.field(ctx, i)
+        return Extension(pred, {"axis_world": ctx.buf.anisotropic_axes[axis].round(4).tolist(), "brushed": brushed,
+                                "weight": beta,
                                 "probe_anisotropic": PROBE_ANISOTROPIC, "rgb_gain": gain.round(4).tolist()},
                          where=change_beyond_gain(ctx, pred, gain))
 

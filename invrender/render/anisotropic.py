@@ -67,6 +67,16 @@ def azimuthal_tangent(x, normal, axis: np.ndarray, centre: np.ndarray):
     return dr.select(length > 1e-6, t / dr.maximum(length, 1e-12), fallback)
 
 
+def meridional_tangent(x, normal, axis: np.ndarray, centre: np.ndarray):
+    """:func:`azimuthal_tangent` turned a quarter turn in each point's tangent plane: along
+    the meridians of *axis* (brushed along it, as a drawn rod or wire, rather than around it,
+    as a turned part; Mitsuba's ``dp/du`` of cylindrical UVs with u the height)."""
+    import drjit as dr
+
+    t = azimuthal_tangent(x, normal, axis, centre)
+    return dr.normalize(dr.cross(normal, t))
+
+
 def specular_quadrature(light: SGLight, p: BRDFParams, normal, view, tangents: list, anisotropic: float,
                         specular: float = 0.5, visibility=None, n_samples: int = 256,
                         chunk: int = 8192) -> tuple[np.ndarray, list[np.ndarray]]:
@@ -135,4 +145,4 @@ def specular_quadrature(light: SGLight, p: BRDFParams, normal, view, tangents: l
     return iso, aniso
 
 
-__all__ = ["azimuthal_tangent", "fibonacci_lattice", "specular_quadrature"]
+__all__ = ["azimuthal_tangent", "fibonacci_lattice", "meridional_tangent", "specular_quadrature"]
