@@ -458,7 +458,7 @@ TONE_CONTRAST_BAR = 0.03
 """An absorbed compressive response is supported where the albedo's contrast falls with the
 irradiance faster than this (beta < -0.03) by :data:`BAKED_SIGNIFICANCE` standard errors.
 One-sided: an expansive curve (beta > 0) is left to the residual's own tests (the clean
-`bowl` fit's +0.45 +- 0.51 is its fitted light's error, not a curve)."""
+`bowl` fit's +0.28 +- 0.52 is its fitted light's error, not a curve)."""
 
 
 class ToneCurve(Effect):
@@ -2029,9 +2029,8 @@ Measured on the residuals of clean captures, 0.01 (`knot`) and 0.05 (`bowl`), an
 other effects' captures, 0.05 at most (docs/benchmarks.md). With the fields along the axes
 as well (sixteenth session), on own fits of the `knot`: clean 0.009 and 0.021, the near
 light, vignetting, tone curve and interreflection captures 0.011-0.037, anisotropy 0.5x
-0.032 and 1x 0.106.
-The extension has one weight beyond the gain and must still close the held-out gap beyond
-the scale refit to be the verdict."""
+0.032 and 1x 0.106. The extension has one weight beyond the gain and must still close the
+held-out gap beyond the scale refit to be the verdict."""
 
 
 class Anisotropy(Effect):
