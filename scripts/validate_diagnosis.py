@@ -250,8 +250,8 @@ ABSORBED_WITH_SE = (
      "the partial correlation with which it follows the gain of the near light its highlights place decides "
      "an absorbed `near_light` (above 0.4 by 2 standard errors)"),
     ("tone_baked_beta", "tone_curve", "albedo_contrast_follows_irradiance", "beta",
-     "the change of its contrast per unit of log irradiance is reported only (`tone_curve`; a clean `statue` "
-     "fit reads -0.29)"),
+     "the change of its contrast per unit of log irradiance, about each cell's neighbourhood, decides an "
+     "absorbed `tone_curve` (below -0.03 by 2 standard errors)"),
 )
 """Statistics of the fitted albedo that come with a standard error: (result key, effect,
 signature statistic, its field, what it does). The key's ``_se`` is the field's standard error."""
