@@ -279,6 +279,10 @@ def diagnose_cmd(
         if not r.get("skipped"):
             print(f"  {r['name']:16s} gap closed {r['gap_closed']:+.2f}  signature {r['signature']:.3f}"
                   f"{'' if r['supported'] else ' (not supported)'}")
+    lr = (rep.get("model_limits") or {}).get("light_resolution")
+    if lr:
+        print(f"  model limit: a finer light ({lr['lobes']} lobes) closes {lr['gap_closed']:+.2f} of the held-out gap "
+              f"on sampled pixels (a gain {lr['gain_gap_closed']:+.2f}); not an effect, never the verdict")
     absorbed = ", absorbed by the fit: see the report's reason" if v.get("absorbed") else ""
     print(f"verdict: {v['effect']} (gap closed {v['gap_closed']:.2f}, confidence {v['confidence']:.2f}{absorbed})"
           f" -> {out / 'report.html'}")

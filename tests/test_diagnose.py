@@ -784,6 +784,11 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert rep["gap"]["heldout_views"] == list(range(16)) and "cross-fitting" in rep["gap"]["scoring"]
     row = next(r for r in rep["effects"] if r["name"] == "exposure")
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
+    # the model's own light-resolution limit is measured beside the effects, and a light
+    # shared by the views explains less of a per-view exposure than the exposure does
+    lr = rep["model_limits"]["light_resolution"]
+    assert lr["lobes"] == 1024 and lr["pixels_scored"] > 100 and np.isfinite(lr["l1_after"])
+    assert lr["gap_closed"] < row["gap_closed"]
     assert next(r for r in rep["effects"] if r["name"] == "interreflection").get("skipped") is None
     assert len(list((out / "where").glob("*.exr"))) == 16 and (out / "report.html").exists()
     # the camera refinement's cameras, a cameras.npz the loader reads in place of the capture's
@@ -1516,3 +1521,56 @@ def test_an_absorbed_effect_is_the_verdict_only_where_no_effect_closes_the_held_
     assert absorbed["effect"] == "interreflection" and absorbed["absorbed"]
     assert absorbed["confidence"] == pytest.approx(0.5 * 0.45 / 0.5) and absorbed["gap_closed"] == -0.01
     assert verdict([row("interreflection", 0.0, False, evidence(0.55))], cfg)["effect"] == "none"
+
+
+def _fake_light_probe(buf, n_lobes: int = 64, per_view: int = 300, seed: int = 0):
+    """A :class:`LightProbe` of the fake disc: each sampled interior pixel's response to each
+    lobe of a Fibonacci basis, a diffuse clamped cosine times the albedo plus a glossy lobe
+    about the mirror direction (the shape, not the closed form, of what the renderer gives)."""
+    from invrender.diagnose.buffers import LightProbe, probe_basis
+
+    rng = np.random.default_rng(seed)
+    basis = probe_basis(n_lobes)
+    pixels = []
+    for v in range(buf.n_views):
+        flat = np.flatnonzero(((buf.coverage[v] >= 1.0) & buf.hit[v]).reshape(-1))
+        pix = np.sort(rng.choice(flat, size=min(per_view, len(flat)), replace=False))
+        pixels.append(np.stack([np.full(len(pix), v), pix // buf.coverage.shape[2], pix % buf.coverage.shape[2]], -1))
+    pixels = np.concatenate(pixels)
+    v, y, x = pixels.T
+    n = buf.normal[v, y, x]
+    wi = -buf.view_dir[v, y, x]
+    mirror = 2.0 * (n * wi).sum(-1, keepdims=True) * n - wi
+    cos = np.clip(n @ basis.axis.T, 0.0, None)  # [n, J]
+    glossy = np.exp(40.0 * (mirror @ basis.axis.T - 1.0))
+    response = 0.05 * cos[..., None] * buf.albedo[v, y, x][:, None, :] + 0.08 * glossy[..., None]
+    return LightProbe(pixels, response.astype(np.float32), basis)
+
+
+def test_a_light_finer_than_the_fitted_lobes_is_the_models_own_limit_and_not_a_per_view_change():
+    """The light-resolution limit: photos that differ from the model by light the fitted
+    lobes lacked (a few basis lobes brighter, every view alike) are explained on the held-out
+    views by the refitted finer light and not by a gain; a per-view exposure, which no light
+    shared by the views predicts, is not; and the report carries it outside the verdict."""
+    import dataclasses
+
+    from invrender.diagnose.core import make_context
+    from invrender.diagnose.limits import light_resolution
+
+    buf, rng = fake_buffers(offsets=RIG_OFFSETS)
+    buf = dataclasses.replace(buf, light_probe=_fake_light_probe(buf))
+    probe = buf.light_probe
+    v, y, x = probe.pixels.T
+    clean = buf.composite()
+    a_true = np.zeros((probe.response.shape[1], 3))
+    a_true[rng.choice(len(a_true), 6, replace=False)] = [0.6, 0.5, 0.4]
+    lit = clean.copy()
+    lit[v, y, x] += np.einsum("njc,jc->nc", probe.response, a_true)
+    lit += rng.normal(size=lit.shape) * 0.005 * np.sqrt(np.maximum(lit, 0))
+    finer = light_resolution(make_context(with_photo(buf, lit), _cfg()))
+    exposed = light_resolution(make_context(inject(buf, rng, "exposure"), _cfg()))
+    print(f"finer light: closes {finer['gap_closed']:.3f} (gain {finer['gain_gap_closed']:.3f}); "
+          f"exposure: closes {exposed['gap_closed']:.3f} (gain {exposed['gain_gap_closed']:.3f})")
+    assert finer["pixels_scored"] > 200 and finer["gap_closed"] > 0.8
+    assert finer["beyond_gain_gap_closed"] > 0.5 and finer["beyond_gain_gap_closed"] > 4 * finer["beyond_gain_se"]
+    assert exposed["gap_closed"] < 0.3

@@ -128,6 +128,44 @@ def test_sg_shading_against_numerical_integration():
     assert spec_mean["split_sum"] < 0.95 * spec_mean["sg_product"]
 
 
+def test_each_lobes_share_of_the_shading_is_the_shading_under_that_lobe_alone():
+    """``shade_sg_lobes`` (what the diagnosis's light refit solves with) is the shading lobe by
+    lobe, point-major: lobe k's share is ``shade_sg`` under lobe k alone, with its visibility,
+    for both specular models, and the shares sum to ``shade_sg``."""
+    from invrender.appearance.brdf import BRDFParams
+    from invrender.light.sg import SGLight
+    from invrender.render.sg_shading import shade_sg, shade_sg_lobes
+    from invrender.variant import jit
+
+    ns = jit()
+    k, n_pts = 6, 5
+    lobes = _random_lobes(k, 7)
+    rng = np.random.default_rng(8)
+    nrm = rng.normal(size=(n_pts, 3))
+    nrm /= np.linalg.norm(nrm, axis=1, keepdims=True)
+    view = nrm + 0.6 * rng.normal(size=(n_pts, 3))
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    vis = rng.uniform(0.2, 1.0, size=(n_pts, k)).astype(np.float32)
+    f32 = np.float32
+    p = BRDFParams(ns.Array3f(rng.uniform(0.1, 0.9, (3, n_pts)).astype(f32)),
+                   ns.Float(rng.uniform(0.2, 0.8, n_pts).astype(f32)), ns.Float(rng.uniform(0, 1, n_pts).astype(f32)))
+    n_dr, v_dr = ns.Array3f(nrm.T.astype(f32)), ns.Array3f(view.T.astype(f32))
+    for model in ("sg_product", "split_sum"):
+        per = shade_sg_lobes(SGLight.from_lobes(lobes), p, n_dr, v_dr, visibility=ns.Float(vis.reshape(-1)),
+                             specular_model=model)
+        dif = np.array(per.diffuse).T.reshape(n_pts, k, 3)
+        spc = np.array(per.specular).T.reshape(n_pts, k, 3)
+        whole = shade_sg(SGLight.from_lobes(lobes), p, n_dr, v_dr, visibility=ns.Float(vis.reshape(-1)),
+                         specular_model=model)
+        np.testing.assert_allclose(dif.sum(1) + spc.sum(1), np.array(whole.total).T, rtol=1e-5, atol=1e-7)
+        for j in range(k):
+            one = SGLobes(lobes.axis[j:j + 1], lobes.sharpness[j:j + 1], lobes.amplitude[j:j + 1])
+            alone = shade_sg(SGLight.from_lobes(one), p, n_dr, v_dr, visibility=ns.Float(vis[:, j].copy()),
+                             specular_model=model)
+            np.testing.assert_allclose(dif[:, j], np.array(alone.diffuse).T, rtol=1e-5, atol=1e-8)
+            np.testing.assert_allclose(spc[:, j], np.array(alone.specular).T, rtol=1e-4, atol=1e-8)
+
+
 def test_split_sum_specular_is_exact_under_a_constant_light():
     """Under a constant sky the split-sum specular is the lobe's directional albedo, which the
     tables hold: against quadrature of the exact BRDF over the sphere, for rough, grazing and

@@ -22,6 +22,32 @@ from ..variant import jit
 
 
 @dataclass
+class LightProbe:
+    """How a sample of the object's pixels would change under each lobe of a fine, fixed
+    spherical-Gaussian basis added to the fitted light, geometry and material unchanged
+    (the fitted BRDF, the shadows of the fitted SDF): the image is linear in the light, so
+    these responses are all a light refit needs. It asks whether a light of finer detail
+    than the fitted lobes explains the residual (a room reflected sharply in metal)."""
+
+    pixels: np.ndarray
+    """``[n, 3]`` int (view position, row, column) of each sampled pixel (interior pixels
+    of the object: all 2 x 2 primary rays hit)."""
+    response: np.ndarray
+    """``[n, J, 3]`` float32 the linear radiance lobe ``j`` of ``lobes`` at unit (white)
+    amplitude adds to each pixel (diffuse + specular, shadowed)."""
+    lobes: object
+    """The basis, :class:`invrender.light.sg.SGLobes` of unit amplitude (normalised frame)."""
+
+
+LIGHT_PROBE_LOBES = 1024
+"""Lobes of the probe's basis (:func:`probe_basis`): Fibonacci axes 6.3 degrees apart, each
+as wide (sharpness 81); the default fitted light has 128 lobes, 18 degrees apart."""
+LIGHT_PROBE_PIXELS = 384
+"""Sampled interior pixels per view (32 views: 12 288 rows of the light refit's system); the
+run's held-out views, which alone score it on its own capture, get four times as many."""
+
+
+@dataclass
 class ModelBuffers:
     """Photos and the fitted model's renders of every view (numpy, linear)."""
 
@@ -86,6 +112,8 @@ class ModelBuffers:
     A more) along the same axes, in order (:mod:`invrender.render.anisotropic`); None: not rendered."""
     anisotropic_axes: np.ndarray | None = None
     """``[A, 3]`` the object's principal axes (largest extent first), normalised frame."""
+    light_probe: LightProbe | None = None
+    """The sampled pixels' response to a finer light (:class:`LightProbe`); None: not rendered."""
     independent: bool = False
     """The run was fitted to other photos than these (another capture of the object, e.g.
     under another effect): the fit saw none of them, so every view is held out of it, and
@@ -232,9 +260,10 @@ def principal_axes(model, resolution: int = 64) -> tuple[np.ndarray, np.ndarray]
 
 
 def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
-                   anisotropy: bool = True) -> ModelBuffers:
+                   anisotropy: bool = True, light_probe: bool = True) -> ModelBuffers:
     """Render every view of the captures with the run's physical model; with *anisotropy*
-    also the change an anisotropic specular lobe would make (``anisotropic_change``)."""
+    also the change an anisotropic specular lobe would make (``anisotropic_change``), with
+    *light_probe* the sampled pixels' response to a finer light (``light_probe``)."""
     import drjit as dr
     from tqdm import tqdm
 
@@ -335,6 +364,15 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
                     cov += np.array(sphere_trace(model.sdf, o2, d2, cfg.trace).hit, np.float32) / len(sub)
                 bufs["coverage"][v].reshape(-1)[pix] = cov
     t_render = time.perf_counter() - t1
+    probe = None
+    if light_probe:
+        t3 = time.perf_counter()
+        interior = hit_all & (bufs["coverage"] >= 1.0)
+        for arr in bufs.values():
+            interior &= np.isfinite(arr).reshape(*hit_all.shape, -1).all(-1)
+        with dr.suspend_grad():
+            probe = render_light_probe(fitted, interior, quiet=quiet)
+        t_probe = time.perf_counter() - t3
     bad = np.zeros(hit_all.shape, bool)
     for arr in bufs.values():
         bad |= ~np.isfinite(arr).reshape(*hit_all.shape, -1).all(-1)
@@ -359,8 +397,77 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
                         train=list(train), held=list(held), K=vs.K.copy(), c2w=vs.c2w.copy(),
                         scale_mat=np.array(vs.scale_mat, np.float64), K_files=vs.K_files,
                         independent=not fitted.own_capture,
-                        timings={"render": t_render, "anisotropic_quadrature": t_aniso},
-                        anisotropic_change=aniso, anisotropic_axes=axes, **bufs)
+                        timings={"render": t_render, "anisotropic_quadrature": t_aniso,
+                                 **({"light_probe": t_probe} if probe is not None else {})},
+                        anisotropic_change=aniso, anisotropic_axes=axes, light_probe=probe, **bufs)
+
+
+def probe_basis(n_lobes: int = LIGHT_PROBE_LOBES):
+    """The :class:`LightProbe`'s basis: *n_lobes* SG lobes of unit (white) amplitude on a
+    Fibonacci sphere, each as wide as the spacing between axes (their sum is constant to
+    within a percent, and detail down to the spacing is representable)."""
+    from ..light.sg import initial_lobes
+
+    basis = initial_lobes(n_lobes, radiance=1.0, overlap=1.0)
+    basis.amplitude[:] = 1.0
+    return basis
+
+
+def render_light_probe(fitted: FittedRun, interior: np.ndarray, n_lobes: int = LIGHT_PROBE_LOBES,
+                       per_view: int = LIGHT_PROBE_PIXELS, quiet: bool = True) -> LightProbe:
+    """:class:`LightProbe` of *fitted*: up to *per_view* pixels of each view drawn (seeded by
+    the view's position) from *interior* ``[V, H, W]``, each traced through its centre and
+    shaded under every lobe of an *n_lobes* basis, with the fitted BRDF and the per-lobe
+    visibility of the fitted SDF, as the model's own render shades it. On the run's own
+    capture its held-out views get 4 x *per_view* pixels (they alone score the refit)."""
+    import drjit as dr
+    from tqdm import tqdm
+
+    from ..camera.pinhole import CameraRig
+    from ..light.sg import SGLight
+    from ..render.idr import render_rays
+    from ..render.sg_shading import shade_sg_lobes
+    from ..render.visibility import lobe_visibility, trace_visibility
+
+    ns = jit()
+    cfg, vs, model, mc, phys = fitted.cfg, fitted.vs, fitted.model, fitted.material, fitted.phys
+    h, w = vs.resolution
+    basis = probe_basis(n_lobes)
+    light = SGLight.from_lobes(basis)
+    spec_level = phys.svbrdf.cfg.specular
+    pixels, responses = [], []
+    held = set(fitted.held)
+    cap: dict = {}
+
+    def shade(x, normal, view_dir, feature):
+        p = phys.svbrdf(x, feature)
+        samples = trace_visibility(model.sdf, x, normal, mc.visibility)
+        vis = lobe_visibility(light, normal, samples, mc.visibility) if mc.shadows else None
+        per_lobe = shade_sg_lobes(light, p, normal, -view_dir, spec_level, visibility=vis,
+                                  specular_model=phys.specular_model)
+        total = per_lobe.diffuse + per_lobe.specular
+        cap["response"] = np.array(total, np.float32).T.reshape(-1, n_lobes, 3)
+        return dr.zeros(ns.Array3f, dr.width(x))
+
+    for v in tqdm(range(vs.n_views), desc="light probe", disable=quiet, dynamic_ncols=True):
+        flat = np.flatnonzero(interior[v].reshape(-1))
+        if not len(flat):
+            continue
+        rng = np.random.default_rng(v)
+        n_pix = per_view * (4 if fitted.own_capture and v in held else 1)
+        pix = np.sort(rng.choice(flat, size=min(n_pix, len(flat)), replace=False))
+        rig = CameraRig(vs.K[v][None], vs.c2w[v][None])
+        o, d = rig.rays(dr.zeros(ns.UInt32, len(pix)), ns.Float((pix % w).astype(np.float32)),
+                        ns.Float((pix // w).astype(np.float32)))
+        out = render_rays(model.sdf, shade, o, d, cfg.trace)
+        hi = np.array(out.hit_index, np.int64)
+        if not len(hi):
+            continue
+        pixels.append(np.stack([np.full(len(hi), v), pix[hi] // w, pix[hi] % w], -1))
+        responses.append(cap.pop("response"))
+    if not pixels:
+        return LightProbe(np.zeros((0, 3), np.int64), np.zeros((0, n_lobes, 3), np.float32), basis)
+    return LightProbe(np.concatenate(pixels), np.concatenate(responses), basis)
 
 
 def _photo_fields(vs, covered: np.ndarray) -> dict:

@@ -27,6 +27,7 @@ from ..config import git_hash
 from ..errors import InvRenderError
 from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_variance, fold_context, measured_noise,
                       refit_gain)
+from .limits import light_resolution
 from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
 
 
@@ -76,6 +77,10 @@ class DiagnoseConfig:
     """Gaussian pixel footprint (pixels) of the model's renders (see :func:`pixel_filtered`)."""
     top_fraction: float = 0.1
     """The gap's region for 'inside the region': the top fraction of held-out residual pixels."""
+    model_limits: bool = True
+    """Also measure the model's own limits beside the effects (``report.json``
+    ``model_limits``, :mod:`invrender.diagnose.limits`): how much of the held-out gap a light
+    finer than the fitted lobes closes, on a sample of the object's pixels. Never the verdict."""
 
 
 def _psnr_srgb(photo: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
@@ -355,7 +360,8 @@ def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, qu
                              f"`invrender fit DATASET --out {run} --stage material` first")
     t0 = time.perf_counter()
     fitted = load_fitted_run(run, dataset)
-    buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects)
+    buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects,
+                                                                light_probe=cfg.model_limits)
     buf = dataclasses.replace(buf, independent=not fitted.own_capture,
                               poses_fitted=fitted.own_capture and fitted.training_poses == "refined")
     t_render = time.perf_counter() - t0
@@ -394,7 +400,8 @@ class SharedRenders:
         vs = fitted.vs
         key = np.asarray(vs.c2w).tobytes() + np.asarray(vs.K).tobytes()
         if key != self._key:
-            buf = render_buffers(fitted, quiet=self.quiet, anisotropy="anisotropy" in self.cfg.effects)
+            buf = render_buffers(fitted, quiet=self.quiet, anisotropy="anisotropy" in self.cfg.effects,
+                                 light_probe=self.cfg.model_limits)
             layers = None
             if any(LIBRARY[e].needs == "pathtraced" for e in self.cfg.effects):
                 from .pathtraced import render_layers
@@ -449,6 +456,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
 
     # ---- which / how far
     rows, extensions, scale_ref = run_effects(ctx, cfg, gap_region, floor_abs, deadline, quiet)
+    t_limits = time.perf_counter()
+    limits = {"light_resolution": light_resolution(ctx, gap_region) if cfg.model_limits else None}
+    t_limits = time.perf_counter() - t_limits
     decision = verdict(rows, cfg)
     pose = extensions.get("pose_error")
     if pose is not None and "cameras" in pose.params:
@@ -489,8 +499,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         "noise": noise_summary(ctx),
         "effects": rows,
         "scale_refit": scale_ref,
+        "model_limits": limits,
         "verdict": decision,
-        "timings": {**(timings or {}), "analysis": time.perf_counter() - t0,
+        "timings": {**(timings or {}), "model_limits": t_limits, "analysis": time.perf_counter() - t0,
                     "total": sum((timings or {}).values()) + time.perf_counter() - t0},
     }
     report = json.loads(json.dumps(report, default=_jsonable))

@@ -105,6 +105,22 @@ def _noise_section(noise: dict | None) -> str:
             + "".join(svg))
 
 
+def _limits_section(limits: dict | None) -> str:
+    """The model's own limits (:mod:`invrender.diagnose.limits`), which are not effects."""
+    lr = (limits or {}).get("light_resolution")
+    if not lr:
+        return ""
+    region = lr.get("region_gap_closed")
+    return ("<h2>The model's own limits (not effects, never the verdict)</h2>"
+            f"<p>A finer light ({lr['lobes']} fixed SG lobes of sharpness {lr['lobe_sharpness']:.0f} added to the fitted "
+            f"light, geometry and material unchanged, fitted on the training views' sampled pixels) closes "
+            f"{_fmt(lr['gap_closed'], 3)} of the held-out gap on {lr['pixels_scored']} sampled pixels"
+            + (f", {_fmt(region, 3)} inside the gap region" if region is not None else "")
+            + f"; a per-channel gain fitted the same way closes {_fmt(lr['gain_gap_closed'], 3)} (the finer light "
+            f"{_fmt(lr['beyond_gain_gap_closed'], 3)} beyond it, standard error {_fmt(lr['beyond_gain_se'], 3)}). "
+            "A large share here says the fitted light is too coarse for what the object reflects.</p>")
+
+
 def _short_git(git: str | None) -> str:
     """The report's git hash shortened to 10 digits, its ``-dirty`` mark kept."""
     if not git:
@@ -174,6 +190,7 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
             r["heldout_psnr_after"], r["gap_closed"], r.get("beyond_scale_gap_closed"), r.get("region_gap_closed")])
             + "</tr>")
     parts.append("</table>")
+    parts.append(_limits_section(report.get("model_limits")))
     parts.append(_noise_section(report.get("noise")))
     parts.append("<h2>Views</h2><p>photo · model · |residual| · where (same colour scale; where = "
                  + html.escape(str(report["where"].get("map_source", ""))) + ")</p>")

@@ -170,6 +170,21 @@ def shade_sg(light: SGLight, p: BRDFParams, normal, view, specular: float = 0.5,
     specular lobe weighted by *specular_model* (:data:`SPECULAR_MODELS`)."""
     import drjit as dr
 
+    ns = jit()
+    k = light.count
+    per_lobe = shade_sg_lobes(light, p, normal, view, specular, visibility, specular_model)
+    return SGShading(ns.Array3f(*[dr.block_sum(per_lobe.diffuse[c], k) for c in range(3)]),
+                     ns.Array3f(*[dr.block_sum(per_lobe.specular[c], k) for c in range(3)]))
+
+
+def shade_sg_lobes(light: SGLight, p: BRDFParams, normal, view, specular: float = 0.5, visibility=None,
+                   specular_model: str = "sg_product") -> SGShading:
+    """:func:`shade_sg` lobe by lobe: ``Array3f [N * K]`` (point-major, point ``i`` lobe ``k``
+    at ``i * K + k``), the radiance each lobe of *light* reflects; their sum over the lobes
+    is :func:`shade_sg`. The image is linear in the lobes' amplitudes, so this is the
+    response of every pixel to each lobe (what a light refit with the rest fixed solves for)."""
+    import drjit as dr
+
     if specular_model not in SPECULAR_MODELS:
         raise ValueError(f"specular_model {specular_model!r}: choose from {', '.join(SPECULAR_MODELS)}")
     ns = jit()
@@ -242,7 +257,6 @@ def shade_sg(light: SGLight, p: BRDFParams, normal, view, specular: float = 0.5,
     if visibility is not None:
         diffuse = diffuse * visibility
         spec = spec * visibility
-    spec_sum = ns.Array3f(*[dr.block_sum(spec[c], k) for c in range(3)])
     if split_sum:
         # the light averaged over the warped lobe (its products over its own integral, which
         # depends on the point only), times the lobe's exact energy
@@ -251,5 +265,6 @@ def shade_sg(light: SGLight, p: BRDFParams, normal, view, specular: float = 0.5,
         lobe_mass = dr.zeros(ns.Float, n_pts)
         for c_j, s_j in GGX_AS_SGS:
             lobe_mass += c_j / (math.pi * a2_pt) * hemisphere_integral(cos_v_pt, s_j / a2_pt / (4.0 * cos_v_pt))
-        spec_sum = specular_albedo(p, cos_v_pt, specular) * spec_sum / dr.maximum(lobe_mass, 1e-20)
-    return SGShading(ns.Array3f(*[dr.block_sum(diffuse[c], k) for c in range(3)]), spec_sum)
+        energy = specular_albedo(p, cos_v_pt, specular) / dr.maximum(lobe_mass, 1e-20)
+        spec = spec * dr.gather(ns.Array3f, energy, pt)
+    return SGShading(diffuse, spec)

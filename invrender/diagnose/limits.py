@@ -1,0 +1,129 @@
+"""The model's own limits, beside the effect library: how much of the held-out gap a part of
+the model would close at a finer resolution, with everything else fixed. These are not
+effects of the capture (a clean synthetic capture lit by a high-resolution map has them
+too), so they take no part in the verdict; the report lists them so that a gap no effect
+explains is not left unexplained.
+
+``light_resolution``: the fitted light is a few SG lobes (128 by default, 18 degrees
+apart). A polished object reflects its surroundings sharply, and a light that cannot hold
+that detail leaves the highlights wrong in every view alike. The image is linear in the
+light, so a finer light is a linear least-squares problem in the lobe amplitudes of a
+fixed basis (:class:`invrender.diagnose.buffers.LightProbe`): fitted on the training
+views' sampled pixels (ridge, its weight chosen by two-fold cross-validation over the
+training views), scored on the held-out views' (their scoring checkerboard half), and
+compared with a plain per-channel gain fitted the same way.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from .effects import Context, floor_variance
+
+RIDGE_GRID = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
+"""Candidate ridge weights, relative to the mean diagonal of the normal matrix."""
+
+
+def _ridge_solutions(R: np.ndarray, r: np.ndarray, mus) -> list[np.ndarray]:
+    """``[J, 3]`` amplitudes per ridge weight: per channel ``argmin |R_c a - r_c|^2 + lam |a|^2``
+    with ``lam = mu mean(diag(R_c^T R_c))``. *R* ``[n, J, 3]``, *r* ``[n, 3]``."""
+    out = [np.zeros((R.shape[1], 3)) for _ in mus]
+    for c in range(3):
+        A = R[:, :, c].astype(np.float64)
+        G = A.T @ A
+        b = A.T @ r[:, c]
+        evals, evecs = np.linalg.eigh(G)
+        evals = np.maximum(evals, 0.0)
+        proj = evecs.T @ b
+        scale = max(float(np.trace(G)) / len(G), 1e-20)
+        for k, mu in enumerate(mus):
+            out[k][:, c] = evecs @ (proj / (evals + mu * scale))
+    return out
+
+
+def _predict(R: np.ndarray, a: np.ndarray) -> np.ndarray:
+    return np.einsum("njc,jc->nc", R, a)
+
+
+def fit_finer_light(R: np.ndarray, r: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, float]:
+    """(amplitudes ``[J, 3]``, ridge weight) of the light change that best explains the
+    residual *r* ``[n, 3]`` from the responses *R* ``[n, J, 3]``: the ridge weight of
+    :data:`RIDGE_GRID` with the smallest L1 error when fitted on one half of *groups* (the
+    rows' views, halved by parity) and scored on the other, both ways; then fitted on all."""
+    halves = [np.isin(groups, np.unique(groups)[k::2]) for k in range(2)]
+    err = np.zeros(len(RIDGE_GRID))
+    if all(h.any() and (~h).any() for h in halves):
+        for h in halves:
+            for k, a in enumerate(_ridge_solutions(R[~h], r[~h], RIDGE_GRID)):
+                err[k] += np.abs(r[h] - _predict(R[h], a)).sum()
+    best = int(np.argmin(err)) if err.any() else len(RIDGE_GRID) // 2
+    mu = RIDGE_GRID[best]
+    return _ridge_solutions(R, r, [mu])[0], mu
+
+
+def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict | None:
+    """How much of the held-out gap, on the probe's sampled pixels, a finer light closes (the
+    module's docstring); None when the buffers hold no :class:`LightProbe` or no sampled
+    pixel is held out."""
+    from .core import _paired_se
+
+    probe = ctx.buf.light_probe
+    if probe is None or not len(probe.pixels):
+        return None
+    split = ctx.split
+    v, y, x = probe.pixels.T
+    keep = split.domain[v, y, x]
+    v, y, x, R = v[keep], y[keep], x[keep], probe.response[keep]
+    photo, base = ctx.buf.photo[v, y, x].astype(np.float64), ctx.base[v, y, x].astype(np.float64)
+    folds = split.folds() if split.cross_fitted else [split]
+    pred_light = np.full_like(base, np.nan)
+    pred_gain = np.full_like(base, np.nan)
+    mus, gains = [], []
+    for f in folds:
+        train = np.isin(v, f.train)
+        scored = np.isin(v, f.held) & ~split.fit_block[y, x]
+        if not train.any() or not scored.any():
+            continue
+        a, mu = fit_finer_light(R[train], photo[train] - base[train], v[train])
+        mus.append(mu)
+        pred_light[scored] = base[scored] + _predict(R[scored], a)
+        g = (photo[train] * base[train]).sum(0) / np.maximum((base[train] ** 2).sum(0), 1e-20)
+        gains.append(g)
+        pred_gain[scored] = base[scored] * g
+    scored = np.isfinite(pred_light).all(-1)
+    if not scored.any():
+        return None
+    e0 = np.abs(photo - base).mean(-1)[scored]
+    e_light = np.abs(photo - pred_light).mean(-1)[scored]
+    e_gain = np.abs(photo - pred_gain).mean(-1)[scored]
+    floor = float(np.sqrt(2 / np.pi * floor_variance(ctx, base[scored])).mean())
+    denom = max(float(e0.mean()) - floor, 1e-12)
+
+    def paired_se(diff):
+        img = np.zeros(ctx.buf.coverage.shape)
+        mask = np.zeros(img.shape, bool)
+        img[v[scored], y[scored], x[scored]] = diff
+        mask[v[scored], y[scored], x[scored]] = True
+        return _paired_se(img, mask)
+
+    out = {
+        "lobes": int(probe.response.shape[1]), "lobe_sharpness": float(probe.lobes.sharpness[0]),
+        "pixels_sampled": int(len(v)), "pixels_scored": int(scored.sum()), "ridge": mus,
+        "l1_before": float(e0.mean()), "l1_gain": float(e_gain.mean()), "l1_after": float(e_light.mean()),
+        "floor_l1": floor,
+        "gap_closed": float((e0.mean() - e_light.mean()) / denom),
+        "gain_gap_closed": float((e0.mean() - e_gain.mean()) / denom),
+        "beyond_gain_gap_closed": float((e_gain.mean() - e_light.mean()) / denom),
+        "beyond_gain_se": float(paired_se(e_gain - e_light) / denom),
+        "region_gap_closed": None,
+    }
+    if gap_region is not None:
+        reg = gap_region[v, y, x][scored]
+        if reg.sum() >= 16:
+            rd = max(float(e0[reg].mean()) - floor, 1e-12)
+            out["region_gap_closed"] = float((e0[reg].mean() - e_light[reg].mean()) / rd)
+            out["region_pixels"] = int(reg.sum())
+    return out
+
+
+__all__ = ["RIDGE_GRID", "fit_finer_light", "light_resolution"]
