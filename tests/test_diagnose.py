@@ -1574,3 +1574,25 @@ def test_a_light_finer_than_the_fitted_lobes_is_the_models_own_limit_and_not_a_p
     assert finer["pixels_scored"] > 200 and finer["gap_closed"] > 0.8
     assert finer["beyond_gain_gap_closed"] > 0.5 and finer["beyond_gain_gap_closed"] > 4 * finer["beyond_gain_se"]
     assert exposed["gap_closed"] < 0.3
+
+
+def test_the_light_probe_under_the_fitted_lobes_is_the_models_own_render(blob_material_run, blob_capture):
+    """The probe's pixels and responses are the model's: with the fitted light's own lobes as
+    the basis, the responses weighted by their amplitudes give each sampled pixel's radiance
+    in the model's buffers; the default basis samples interior pixels, the held-out views more."""
+    from invrender.diagnose.buffers import LIGHT_PROBE_LOBES, load_fitted_run, render_buffers, render_light_probe
+
+    run, _ = blob_material_run
+    fitted = load_fitted_run(run, blob_capture)
+    buf = render_buffers(fitted, quiet=True, anisotropy=False)
+    probe = buf.light_probe
+    assert probe.response.shape[1:] == (LIGHT_PROBE_LOBES, 3) and len(probe.pixels) > 0
+    v, y, x = probe.pixels.T
+    assert buf.hit[v, y, x].all() and (buf.coverage[v, y, x] >= 1.0).all()
+    lobes = fitted.phys.light.light().to_lobes()
+    own = render_light_probe(fitted, buf.hit & (buf.coverage >= 1.0), per_view=24, basis=lobes)
+    v, y, x = own.pixels.T
+    per_view = np.bincount(v, minlength=buf.n_views)
+    assert (per_view[buf.train] == 24).all() and (per_view[buf.held] == 96).all()
+    pred = np.einsum("njc,jc->nc", own.response, lobes.amplitude)
+    np.testing.assert_allclose(pred, buf.radiance[v, y, x], rtol=1e-4, atol=1e-6)

@@ -414,17 +414,18 @@ def probe_basis(n_lobes: int = LIGHT_PROBE_LOBES):
 
 
 def render_light_probe(fitted: FittedRun, interior: np.ndarray, n_lobes: int = LIGHT_PROBE_LOBES,
-                       per_view: int = LIGHT_PROBE_PIXELS, quiet: bool = True) -> LightProbe:
+                       per_view: int = LIGHT_PROBE_PIXELS, quiet: bool = True, basis=None) -> LightProbe:
     """:class:`LightProbe` of *fitted*: up to *per_view* pixels of each view drawn (seeded by
     the view's position) from *interior* ``[V, H, W]``, each traced through its centre and
     shaded under every lobe of an *n_lobes* basis, with the fitted BRDF and the per-lobe
     visibility of the fitted SDF, as the model's own render shades it. On the run's own
-    capture its held-out views get 4 x *per_view* pixels (they alone score the refit)."""
+    capture its held-out views get 4 x *per_view* pixels (they alone score the refit).
+    *basis*: other lobes (:class:`~invrender.light.sg.SGLobes`, their amplitudes ignored)."""
     import drjit as dr
     from tqdm import tqdm
 
     from ..camera.pinhole import CameraRig
-    from ..light.sg import SGLight
+    from ..light.sg import SGLight, SGLobes
     from ..render.idr import render_rays
     from ..render.sg_shading import shade_sg_lobes
     from ..render.visibility import lobe_visibility, trace_visibility
@@ -432,7 +433,11 @@ def render_light_probe(fitted: FittedRun, interior: np.ndarray, n_lobes: int = L
     ns = jit()
     cfg, vs, model, mc, phys = fitted.cfg, fitted.vs, fitted.model, fitted.material, fitted.phys
     h, w = vs.resolution
-    basis = probe_basis(n_lobes)
+    if basis is None:
+        basis = probe_basis(n_lobes)
+    else:
+        basis = SGLobes(basis.axis, basis.sharpness, np.ones_like(basis.amplitude))
+    n_lobes = len(basis.sharpness)
     light = SGLight.from_lobes(basis)
     spec_level = phys.svbrdf.cfg.specular
     pixels, responses = [], []

@@ -9,36 +9,41 @@ apart). A polished object reflects its surroundings sharply, and a light that ca
 that detail leaves the highlights wrong in every view alike. The image is linear in the
 light, so a finer light is a linear least-squares problem in the lobe amplitudes of a
 fixed basis (:class:`invrender.diagnose.buffers.LightProbe`): fitted on the training
-views' sampled pixels (ridge, its weight chosen by two-fold cross-validation over the
-training views), scored on the held-out views' (their scoring checkerboard half), and
-compared with a plain per-channel gain fitted the same way.
+views' sampled pixels (least absolute deviations with a ridge, its weight chosen by two-fold
+cross-validation over the training views), scored on the held-out views' (their scoring
+checkerboard half), and compared with a plain per-channel gain fitted the same way.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from .effects import Context, floor_variance
+from .effects import Context, _irls_l1, channel_gain, floor_variance
 
-RIDGE_GRID = (1e-5, 1e-4, 1e-3, 1e-2, 1e-1, 1.0, 10.0)
-"""Candidate ridge weights, relative to the mean diagonal of the normal matrix."""
+RIDGE_GRID = (1e-3, 1e-2, 1e-1, 1.0)
+"""Candidate ridge weights, relative to the mean diagonal of the (weighted) normal matrix."""
+IRLS_ITERS = 6
+"""Reweighting passes of the least-absolute-deviations fit."""
 
 
-def _ridge_solutions(R: np.ndarray, r: np.ndarray, mus) -> list[np.ndarray]:
-    """``[J, 3]`` amplitudes per ridge weight: per channel ``argmin |R_c a - r_c|^2 + lam |a|^2``
-    with ``lam = mu mean(diag(R_c^T R_c))``. *R* ``[n, J, 3]``, *r* ``[n, 3]``."""
-    out = [np.zeros((R.shape[1], 3)) for _ in mus]
-    for c in range(3):
-        A = R[:, :, c].astype(np.float64)
-        G = A.T @ A
-        b = A.T @ r[:, c]
-        evals, evecs = np.linalg.eigh(G)
-        evals = np.maximum(evals, 0.0)
-        proj = evecs.T @ b
-        scale = max(float(np.trace(G)) / len(G), 1e-20)
-        for k, mu in enumerate(mus):
-            out[k][:, c] = evecs @ (proj / (evals + mu * scale))
-    return out
+def fit_finer_light_channel(A: np.ndarray, y: np.ndarray, mu: float, iters: int = IRLS_ITERS) -> np.ndarray:
+    """``[J]`` amplitudes minimising ``sum |A a - y| + ridge`` for one colour channel (*A*
+    ``[n, J]``): least absolute deviations, as the diagnosis scores, by reweighted ridge
+    regression with ``lam = mu mean(diag(A^T W A))``. An L2 fit follows the few pixels with
+    the largest error (a missed highlight) and lifts the light everywhere else."""
+    A32 = np.ascontiguousarray(A, np.float32)
+
+    def solve(_, yy, w):
+        Aw = A32 * w.astype(np.float32)[:, None]
+        gram = (Aw.T @ A32).astype(np.float64)
+        lam = mu * max(float(np.trace(gram)) / len(gram), 1e-20)
+        return np.linalg.solve(gram + lam * np.eye(len(gram)), (Aw.T @ yy.astype(np.float32)).astype(np.float64))
+
+    return _irls_l1(A32, y, iters, solve)
+
+
+def _fit(R: np.ndarray, r: np.ndarray, mu: float) -> np.ndarray:
+    return np.stack([fit_finer_light_channel(R[:, :, c], r[:, c], mu) for c in range(3)], -1)
 
 
 def _predict(R: np.ndarray, a: np.ndarray) -> np.ndarray:
@@ -54,11 +59,10 @@ def fit_finer_light(R: np.ndarray, r: np.ndarray, groups: np.ndarray) -> tuple[n
     err = np.zeros(len(RIDGE_GRID))
     if all(h.any() and (~h).any() for h in halves):
         for h in halves:
-            for k, a in enumerate(_ridge_solutions(R[~h], r[~h], RIDGE_GRID)):
-                err[k] += np.abs(r[h] - _predict(R[h], a)).sum()
-    best = int(np.argmin(err)) if err.any() else len(RIDGE_GRID) // 2
-    mu = RIDGE_GRID[best]
-    return _ridge_solutions(R, r, [mu])[0], mu
+            for k, mu in enumerate(RIDGE_GRID):
+                err[k] += np.abs(r[h] - _predict(R[h], _fit(R[~h], r[~h], mu))).sum()
+    mu = RIDGE_GRID[int(np.argmin(err))] if err.any() else RIDGE_GRID[-1]
+    return _fit(R, r, mu), mu
 
 
 def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict | None:
@@ -78,7 +82,7 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict
     folds = split.folds() if split.cross_fitted else [split]
     pred_light = np.full_like(base, np.nan)
     pred_gain = np.full_like(base, np.nan)
-    mus, gains = [], []
+    mus = []
     for f in folds:
         train = np.isin(v, f.train)
         scored = np.isin(v, f.held) & ~split.fit_block[y, x]
@@ -87,8 +91,7 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict
         a, mu = fit_finer_light(R[train], photo[train] - base[train], v[train])
         mus.append(mu)
         pred_light[scored] = base[scored] + _predict(R[scored], a)
-        g = (photo[train] * base[train]).sum(0) / np.maximum((base[train] ** 2).sum(0), 1e-20)
-        gains.append(g)
+        g = channel_gain(base[train], photo[train])
         pred_gain[scored] = base[scored] * g
     scored = np.isfinite(pred_light).all(-1)
     if not scored.any():
@@ -116,6 +119,9 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict
         "beyond_gain_gap_closed": float((e_gain.mean() - e_light.mean()) / denom),
         "beyond_gain_se": float(paired_se(e_gain - e_light) / denom),
         "region_gap_closed": None,
+        # how sharply the fitted BRDF can reflect a finer light at all
+        "roughness_median": float(np.median(ctx.buf.roughness[v, y, x])),
+        "metallic_median": float(np.median(ctx.buf.metallic[v, y, x])),
     }
     if gap_region is not None:
         reg = gap_region[v, y, x][scored]
@@ -126,4 +132,4 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict
     return out
 
 
-__all__ = ["RIDGE_GRID", "fit_finer_light", "light_resolution"]
+__all__ = ["RIDGE_GRID", "fit_finer_light", "fit_finer_light_channel", "light_resolution"]

@@ -118,7 +118,10 @@ def _limits_section(limits: dict | None) -> str:
             + (f", {_fmt(region, 3)} inside the gap region" if region is not None else "")
             + f"; a per-channel gain fitted the same way closes {_fmt(lr['gain_gap_closed'], 3)} (the finer light "
             f"{_fmt(lr['beyond_gain_gap_closed'], 3)} beyond it, standard error {_fmt(lr['beyond_gain_se'], 3)}). "
-            "A large share here says the fitted light is too coarse for what the object reflects.</p>")
+            + (f"The fitted BRDF on these pixels: roughness median {lr['roughness_median']:.2f}, metallic median "
+               f"{lr['metallic_median']:.2f}; a rough lobe blurs any finer light. " if "roughness_median" in lr else "")
+            + "A large share here says the fitted light is too coarse for what the object reflects; none, with a rough "
+            "fitted BRDF, that the material cannot show what a finer light would add.</p>")
 
 
 def _short_git(git: str | None) -> str:

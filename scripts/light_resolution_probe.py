@@ -1,0 +1,55 @@
+"""The light-resolution limit (``invrender.diagnose.limits.light_resolution``) of fitted runs
+against captures, without the effects: the time of the light probe's render and of its fit,
+and the figures ``report.json`` gives as ``model_limits.light_resolution``.
+
+    python scripts/light_resolution_probe.py RUN CAPTURE [RUN CAPTURE ...] [--keep DIR]
+
+RUN is a fitted run (material stage), CAPTURE the photos (the run's own, or another capture
+of the object: then every view is scored by cross-fitting). ``--keep DIR``: also pickle each
+pair's buffers into DIR (to study the refit without rendering again). Rendering the buffers
+takes 1.5-5 min per pair on 2 cores.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+
+import invrender  # noqa: F401  (libLLVM before drjit)
+from invrender.diagnose.core import DiagnoseConfig, prepare
+from invrender.diagnose.limits import light_resolution
+from invrender.diagnose.where import abs_residual
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("pairs", nargs="+", help="RUN CAPTURE [RUN CAPTURE ...]")
+    ap.add_argument("--keep", type=Path, default=None)
+    args = ap.parse_args()
+    if len(args.pairs) % 2:
+        ap.error("give RUN CAPTURE pairs")
+    cfg = DiagnoseConfig(effects=())
+    for run, capture in zip(args.pairs[::2], args.pairs[1::2]):
+        prep = prepare(run, capture, cfg)
+        ctx = prep.context(cfg)
+        em = ctx.split.eval_mask()
+        err = abs_residual(ctx.buf.photo, ctx.base)
+        region = em & (err >= np.quantile(err[em], 1.0 - cfg.top_fraction)) if em.any() else None
+        t0 = time.perf_counter()
+        out = light_resolution(ctx, region)
+        t_fit = time.perf_counter() - t0
+        print(json.dumps({"run": run, "capture": capture, "probe_render_s": prep.buffers.timings.get("light_probe"),
+                          "fit_s": t_fit, "light_resolution": out}, indent=1))
+        if args.keep is not None:
+            args.keep.mkdir(parents=True, exist_ok=True)
+            with open(args.keep / f"{Path(run).name}--{Path(capture).name}.pkl", "wb") as f:
+                pickle.dump(prep.buffers, f)
+
+
+if __name__ == "__main__":
+    main()
