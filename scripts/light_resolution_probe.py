@@ -18,12 +18,9 @@ import pickle
 import time
 from pathlib import Path
 
-import numpy as np
-
 import invrender  # noqa: F401  (libLLVM before drjit)
-from invrender.diagnose.core import DiagnoseConfig, prepare
+from invrender.diagnose.core import DiagnoseConfig, gap_region_of, prepare
 from invrender.diagnose.limits import light_resolution
-from invrender.diagnose.where import abs_residual
 
 
 def main() -> None:
@@ -37,11 +34,8 @@ def main() -> None:
     for run, capture in zip(args.pairs[::2], args.pairs[1::2]):
         prep = prepare(run, capture, cfg)
         ctx = prep.context(cfg)
-        em = ctx.split.eval_mask()
-        err = abs_residual(ctx.buf.photo, ctx.base)
-        region = em & (err >= np.quantile(err[em], 1.0 - cfg.top_fraction)) if em.any() else None
         t0 = time.perf_counter()
-        out = light_resolution(ctx, region)
+        out = light_resolution(ctx, gap_region_of(ctx, cfg.top_fraction))
         t_fit = time.perf_counter() - t0
         print(json.dumps({"run": run, "capture": capture, "probe_render_s": prep.buffers.timings.get("light_probe"),
                           "fit_s": t_fit, "light_resolution": out}, indent=1))

@@ -24,7 +24,7 @@ import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender.appearance.brdf import BRDFParams
 from invrender.diagnose.buffers import load_fitted_run, render_light_probe
 from invrender.diagnose.core import DiagnoseConfig, prepare
-from invrender.diagnose.limits import _predict, fit_finer_light
+from invrender.diagnose.limits import fit_finer_light, predict_light_change, probe_samples
 from invrender.variant import jit
 
 
@@ -44,18 +44,15 @@ class UniformMetal:
 
 
 def whole_light_refit(ctx, probe) -> dict:
-    split, buf = ctx.split, ctx.buf
-    v, y, x = probe.pixels.T
-    keep = split.domain[v, y, x]
-    v, y, x, R = v[keep], y[keep], x[keep], probe.response[keep]
-    photo, base = buf.photo[v, y, x].astype(float), ctx.base[v, y, x].astype(float)
+    split = ctx.split
+    v, y, x, R, photo, base = probe_samples(ctx, probe)
     train = np.isin(v, split.train)
     held = np.isin(v, split.held) & ~split.fit_block[y, x]
     a, mu = fit_finer_light(R[train], photo[train], v[train])
     return {"heldout_l1_base": float(np.abs(photo[held] - base[held]).mean()),
-            "heldout_l1_refit": float(np.abs(photo[held] - _predict(R[held], a)).mean()),
+            "heldout_l1_refit": float(np.abs(photo[held] - predict_light_change(R[held], a)).mean()),
             "train_l1_base": float(np.abs(photo[train] - base[train]).mean()),
-            "train_l1_refit": float(np.abs(photo[train] - _predict(R[train], a)).mean()), "ridge": mu}
+            "train_l1_refit": float(np.abs(photo[train] - predict_light_change(R[train], a)).mean()), "ridge": mu}
 
 
 def main() -> None:

@@ -302,6 +302,15 @@ def write_refined_cameras(path: str | Path, buf, cameras: list[dict]) -> None:
     np.savez(path, **mats)
 
 
+def gap_region_of(ctx: Context, top_fraction: float, err: np.ndarray | None = None) -> np.ndarray:
+    """``[V, H, W]`` the gap's region: the *top_fraction* of the held-out (eval) pixels with
+    the largest residual (*err*: ``abs_residual`` of the photos and ``ctx.base``, if known)."""
+    err = abs_residual(ctx.buf.photo, ctx.base) if err is None else err
+    em = ctx.split.eval_mask()
+    thr = np.quantile(err[em], 1.0 - top_fraction) if em.any() else np.inf
+    return em & (err >= thr)
+
+
 def make_context(buf, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
                  shadows_modelled: bool = True) -> Context:
     """The analysis :class:`~invrender.diagnose.effects.Context` of rendered
@@ -450,8 +459,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     region_masks = regions(buf, split.domain)
     where_rows = breakdown(err, split.domain, region_masks)
     em = split.eval_mask()
-    thr = np.quantile(err[em], 1.0 - cfg.top_fraction) if em.any() else np.inf
-    gap_region = em & (err >= thr)
+    gap_region = gap_region_of(ctx, cfg.top_fraction, err)
     floor_abs = float(np.sqrt(2 / np.pi * floor_variance(ctx, ctx.base[em])).mean()) if em.any() else 0.0
 
     # ---- which / how far

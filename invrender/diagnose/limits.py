@@ -46,10 +46,6 @@ def _fit(R: np.ndarray, r: np.ndarray, mu: float) -> np.ndarray:
     return np.stack([fit_finer_light_channel(R[:, :, c], r[:, c], mu) for c in range(3)], -1)
 
 
-def _predict(R: np.ndarray, a: np.ndarray) -> np.ndarray:
-    return np.einsum("njc,jc->nc", R, a)
-
-
 def fit_finer_light(R: np.ndarray, r: np.ndarray, groups: np.ndarray) -> tuple[np.ndarray, float]:
     """(amplitudes ``[J, 3]``, ridge weight) of the light change that best explains the
     residual *r* ``[n, 3]`` from the responses *R* ``[n, J, 3]``: the ridge weight of
@@ -60,9 +56,24 @@ def fit_finer_light(R: np.ndarray, r: np.ndarray, groups: np.ndarray) -> tuple[n
     if all(h.any() and (~h).any() for h in halves):
         for h in halves:
             for k, mu in enumerate(RIDGE_GRID):
-                err[k] += np.abs(r[h] - _predict(R[h], _fit(R[~h], r[~h], mu))).sum()
+                err[k] += np.abs(r[h] - predict_light_change(R[h], _fit(R[~h], r[~h], mu))).sum()
     mu = RIDGE_GRID[int(np.argmin(err))] if err.any() else RIDGE_GRID[-1]
     return _fit(R, r, mu), mu
+
+
+def probe_samples(ctx: Context, probe) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The *probe*'s sampled pixels inside the analysis domain: (view, row, column ``[n]``,
+    responses ``[n, J, 3]``, photo ``[n, 3]``, the model's image ``ctx.base`` ``[n, 3]``)."""
+    v, y, x = probe.pixels.T
+    keep = ctx.split.domain[v, y, x]
+    v, y, x = v[keep], y[keep], x[keep]
+    return (v, y, x, probe.response[keep], ctx.buf.photo[v, y, x].astype(np.float64),
+            ctx.base[v, y, x].astype(np.float64))
+
+
+def predict_light_change(R: np.ndarray, a: np.ndarray) -> np.ndarray:
+    """``[n, 3]`` the radiance added by amplitudes *a* ``[J, 3]`` of lobes whose responses are *R*."""
+    return np.einsum("njc,jc->nc", R, a)
 
 
 def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict | None:
@@ -75,10 +86,7 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict
     if probe is None or not len(probe.pixels):
         return None
     split = ctx.split
-    v, y, x = probe.pixels.T
-    keep = split.domain[v, y, x]
-    v, y, x, R = v[keep], y[keep], x[keep], probe.response[keep]
-    photo, base = ctx.buf.photo[v, y, x].astype(np.float64), ctx.base[v, y, x].astype(np.float64)
+    v, y, x, R, photo, base = probe_samples(ctx, probe)
     folds = split.folds() if split.cross_fitted else [split]
     pred_light = np.full_like(base, np.nan)
     pred_gain = np.full_like(base, np.nan)
@@ -90,7 +98,7 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict
             continue
         a, mu = fit_finer_light(R[train], photo[train] - base[train], v[train])
         mus.append(mu)
-        pred_light[scored] = base[scored] + _predict(R[scored], a)
+        pred_light[scored] = base[scored] + predict_light_change(R[scored], a)
         g = channel_gain(base[train], photo[train])
         pred_gain[scored] = base[scored] * g
     scored = np.isfinite(pred_light).all(-1)
@@ -132,4 +140,5 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None) -> dict
     return out
 
 
-__all__ = ["RIDGE_GRID", "fit_finer_light", "fit_finer_light_channel", "light_resolution"]
+__all__ = ["RIDGE_GRID", "fit_finer_light", "fit_finer_light_channel", "light_resolution", "predict_light_change",
+           "probe_samples"]
