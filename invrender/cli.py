@@ -283,6 +283,10 @@ def diagnose_cmd(
     if lr:
         print(f"  model limit: a finer light ({lr['lobes']} lobes) closes {lr['gap_closed']:+.2f} of the held-out gap "
               f"on sampled pixels (a gain {lr['gain_gap_closed']:+.2f}); not an effect, never the verdict")
+    lp = (rep.get("model_limits") or {}).get("light_parallax")
+    if lp:
+        print(f"  model limit: the light on a sphere of radius {lp['best_radius']:g} closes "
+              f"{lp['beyond_distant_gap_closed']:+.2f} beyond a distant light (se {lp['beyond_distant_se']:.2f})")
     absorbed = ", absorbed by the fit: see the report's reason" if v.get("absorbed") else ""
     print(f"verdict: {v['effect']} (gap closed {v['gap_closed']:.2f}, confidence {v['confidence']:.2f}{absorbed})"
           f" -> {out / 'report.html'}")

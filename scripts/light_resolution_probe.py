@@ -1,6 +1,6 @@
-"""The light-resolution limit (``invrender.diagnose.limits.light_resolution``) of fitted runs
-against captures, without the effects: the time of the light probe's render and of its fit,
-and the figures ``report.json`` gives as ``model_limits.light_resolution``.
+"""The light's limits (``invrender.diagnose.limits.light_resolution`` and ``light_parallax``)
+of fitted runs against captures, without the effects: the time of the light probes' render
+and of their fits, and the figures ``report.json`` gives as ``model_limits``.
 
     python scripts/light_resolution_probe.py RUN CAPTURE [RUN CAPTURE ...] [--keep DIR]
 
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender.diagnose.core import DiagnoseConfig, gap_region_of, prepare
-from invrender.diagnose.limits import light_resolution
+from invrender.diagnose.limits import light_parallax, light_resolution
 
 
 def main() -> None:
@@ -34,11 +34,14 @@ def main() -> None:
     for run, capture in zip(args.pairs[::2], args.pairs[1::2]):
         prep = prepare(run, capture, cfg)
         ctx = prep.context(cfg)
+        region = gap_region_of(ctx, cfg.top_fraction)
         t0 = time.perf_counter()
-        out = light_resolution(ctx, gap_region_of(ctx, cfg.top_fraction))
-        t_fit = time.perf_counter() - t0
+        out = light_resolution(ctx, region)
+        t1 = time.perf_counter()
+        parallax = light_parallax(ctx, region)
         print(json.dumps({"run": run, "capture": capture, "probe_render_s": prep.buffers.timings.get("light_probe"),
-                          "fit_s": t_fit, "light_resolution": out}, indent=1))
+                          "fit_s": t1 - t0, "parallax_fit_s": time.perf_counter() - t1, "light_resolution": out,
+                          "light_parallax": parallax}, indent=1))
         if args.keep is not None:
             args.keep.mkdir(parents=True, exist_ok=True)
             with open(args.keep / f"{Path(run).name}--{Path(capture).name}.pkl", "wb") as f:

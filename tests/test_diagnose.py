@@ -789,6 +789,10 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     lr = rep["model_limits"]["light_resolution"]
     assert lr["lobes"] == 1024 and lr["pixels_scored"] > 100 and np.isfinite(lr["l1_after"])
     assert lr["gap_closed"] < row["gap_closed"]
+    # and whether the light is near (the default radii); no room explains a per-view exposure
+    lp = rep["model_limits"]["light_parallax"]
+    assert [r["radius"] for r in lp["radii"]] == [2.0, 4.0, 8.0] and lp["pixels_scored"] == lr["pixels_scored"]
+    assert lp["best_gap_closed"] < row["gap_closed"]
     assert next(r for r in rep["effects"] if r["name"] == "interreflection").get("skipped") is None
     assert len(list((out / "where").glob("*.exr"))) == 16 and (out / "report.html").exists()
     # the camera refinement's cameras, a cameras.npz the loader reads in place of the capture's
@@ -820,7 +824,7 @@ def test_shared_renders_render_once_per_camera_set_and_diagnose_as_a_fresh_rende
 
     run, _ = blob_material_run
     data = _exposed_copy(blob_capture, tmp_path / "exposed", seed=5)
-    cfg = DiagnoseConfig(effects=("exposure", "white_balance"))
+    cfg = DiagnoseConfig(effects=("exposure", "white_balance"), parallax_radii=())
     shared = SharedRenders(run, cfg)
     own, other = shared.inputs(blob_capture), shared.inputs(data)
     assert own["layers"] is None  # neither effect needs the path-traced layers
@@ -1576,6 +1580,45 @@ def test_a_light_finer_than_the_fitted_lobes_is_the_models_own_limit_and_not_a_p
     assert exposed["gap_closed"] < 0.3
 
 
+def test_a_room_near_the_object_is_found_by_the_light_parallax_limit(blob_material_run, blob_capture, tmp_path):
+    """The distant-light limit on real renders: the blob photographed in a room (its sky
+    painted on a sphere 4 bounding radii across, ``[light] room_radius``), against the fit
+    to its photos under the same sky at infinity. The light refitted on a sphere of radius
+    4 predicts the room's held-out views better than any distant light, the other radii
+    less; on the fit's own capture no sphere beats the distant light. (32 pixels, 16 views:
+    0.057 beyond the distant refit, 7 standard errors; the `knot` at 128 pixels, 0.5.)"""
+    import dataclasses
+
+    from conftest import REPO
+
+    from invrender import synth
+    from invrender.diagnose.core import DiagnoseConfig, SharedRenders, prepare
+    from invrender.diagnose.limits import light_parallax
+    from invrender.synthetic.spec import load_scene_spec
+
+    spec = load_scene_spec(REPO / "scenes" / "blob.toml")
+    spec.render = dataclasses.replace(spec.render, aov_spp=4)
+    spec.object = dataclasses.replace(spec.object, mesh_resolution=96)
+    spec.light = dataclasses.replace(spec.light, room_radius=4.0)
+    room_capture = tmp_path / "blob-room"
+    synth(spec, room_capture, views=16, res=32, spp=32, quiet=True)
+    run, _ = blob_material_run
+    cfg = DiagnoseConfig(effects=(), parallax_radii=(2.0, 4.0, 8.0))
+    shared = SharedRenders(run, cfg)  # the same cameras: the model and its probes rendered once
+    found = {}
+    for name, capture in (("room", room_capture), ("own", blob_capture)):
+        lp = light_parallax(prepare(run, capture, cfg, **shared.inputs(capture)).context(cfg))
+        found[name] = lp
+        print(name, {r["radius"]: round(r["gap_closed"], 3) for r in lp["radii"]},
+              f"distant {lp['distant_gap_closed']:.3f}, best {lp['best_radius']} closes "
+              f"{lp['beyond_distant_gap_closed']:.3f} beyond it (se {lp['beyond_distant_se']:.3f})")
+    room, own = found["room"], found["own"]
+    assert [r["radius"] for r in room["radii"]] == [2.0, 4.0, 8.0]
+    assert room["best_radius"] == 4.0
+    assert room["beyond_distant_gap_closed"] > max(0.03, 4 * room["beyond_distant_se"])
+    assert own["beyond_distant_gap_closed"] < 2 * own["beyond_distant_se"] + 0.02
+
+
 def test_the_light_probe_under_the_fitted_lobes_is_the_models_own_render(blob_material_run, blob_capture):
     """The probe's pixels and responses are the model's: with the fitted light's own lobes as
     the basis, the responses weighted by their amplitudes give each sampled pixel's radiance
@@ -1596,3 +1639,14 @@ def test_the_light_probe_under_the_fitted_lobes_is_the_models_own_render(blob_ma
     assert (per_view[buf.train] == 24).all() and (per_view[buf.held] == 96).all()
     pred = np.einsum("njc,jc->nc", own.response, lobes.amplitude)
     np.testing.assert_allclose(pred, buf.radiance[v, y, x], rtol=1e-4, atol=1e-6)
+    # the same lobes on a sphere about the object (a near-field room): far away they are the
+    # distant light; at twice the object's radius the parallax changes the responses
+    far = render_light_probe(fitted, buf.hit & (buf.coverage >= 1.0), per_view=24, basis=lobes, radius=1e4)
+    near = render_light_probe(fitted, buf.hit & (buf.coverage >= 1.0), per_view=24, basis=lobes, radius=2.0)
+    np.testing.assert_array_equal(far.pixels, own.pixels)
+    np.testing.assert_array_equal(near.pixels, own.pixels)
+    assert own.radius is None and near.radius == 2.0
+    np.testing.assert_allclose(far.response, own.response, rtol=2e-3, atol=1e-6)
+    change = np.abs(near.response - own.response).sum() / np.abs(own.response).sum()
+    print(f"near-field basis at R = 2 changes the responses by {change:.3f} (L1, relative)")
+    assert change > 0.05

@@ -166,6 +166,48 @@ def test_each_lobes_share_of_the_shading_is_the_shading_under_that_lobe_alone():
             np.testing.assert_allclose(spc[:, j], np.array(alone.specular).T, rtol=1e-4, atol=1e-8)
 
 
+def test_a_lobe_on_a_near_sphere_seen_from_inside_matches_the_ray_traced_sphere():
+    """``proxy_sphere_lobes`` (the near-field light of the diagnosis's parallax probe) against
+    ray tracing: a sphere of radius R whose surface radiance is an SG of the direction from
+    the centre sends along each direction w from a point x inside it that SG taken where the
+    ray x + t w leaves the sphere. The warped lobe matches it within 8 % of its peak at R = 2
+    and 2.5 % at R = 4, everywhere; the distant lobe (no parallax) is off by most of its peak."""
+    import drjit as dr
+
+    from invrender.light.sg import SGLight, proxy_sphere_lobes
+    from invrender.variant import jit
+
+    ns = jit()
+    w = fibonacci_sphere(100_000)
+    x = np.array([[0.6, 0.2, -0.3], [0.0, -0.8, 0.1], [0.3, 0.3, 0.3], [0.9, 0.0, 0.0]])
+    lobes = SGLobes(fibonacci_sphere(7), np.full(7, 81.0), np.ones((7, 3)))
+    light = SGLight.from_lobes(lobes)
+    for radius, tol in ((2.0, 0.08), (4.0, 0.025)):
+        worst_warped = worst_distant = 0.0
+        axis, sharp = proxy_sphere_lobes(light, ns.Array3f(x.T.astype(np.float32)), radius)
+        axis = np.array(axis, np.float64).T.reshape(len(x), 7, 3)
+        sharp = np.array(sharp, np.float64).reshape(len(x), 7)
+        assert dr.width(light.sharpness) == 7
+        for i, xi in enumerate(x):
+            xw = w @ xi
+            t = -xw + np.sqrt(xw ** 2 - xi @ xi + radius ** 2)
+            u = (xi + t[:, None] * w) / radius  # where each ray leaves the sphere
+            for k in range(7):
+                traced = np.exp(lobes.sharpness[k] * (u @ lobes.axis[k] - 1.0))
+                warped = np.exp(sharp[i, k] * (w @ axis[i, k] - 1.0))
+                distant = np.exp(lobes.sharpness[k] * (w @ lobes.axis[k] - 1.0))
+                worst_warped = max(worst_warped, np.abs(warped - traced).max())
+                worst_distant = max(worst_distant, np.abs(distant - traced).max())
+        print(f"R = {radius}: warped lobe off by {worst_warped:.4f} of its peak at most, distant {worst_distant:.4f}")
+        assert worst_warped < tol and worst_distant > 0.8
+    axis, sharp = proxy_sphere_lobes(light, ns.Array3f(x.T.astype(np.float32)), 1e5)
+    np.testing.assert_allclose(np.array(axis).T.reshape(len(x), 7, 3), np.broadcast_to(lobes.axis, (len(x), 7, 3)),
+                               atol=1e-4)
+    np.testing.assert_allclose(np.array(sharp).reshape(len(x), 7), 81.0, rtol=1e-3)
+    with pytest.raises(ValueError, match="radius"):
+        proxy_sphere_lobes(light, ns.Array3f(x.T.astype(np.float32)), 0.0)
+
+
 def test_split_sum_specular_is_exact_under_a_constant_light():
     """Under a constant sky the split-sum specular is the lobe's directional albedo, which the
     tables hold: against quadrature of the exact BRDF over the sphere, for rough, grazing and

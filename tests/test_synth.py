@@ -131,6 +131,58 @@ def test_envmap_light_type(tmp_path):
         environment_map(spec)
 
 
+def test_a_room_far_away_is_the_environment_map_and_a_near_one_shows_parallax(tmp_path):
+    """``[light] room_radius``: the map painted inside a sphere. Seen from the sphere's centre
+    it is the Mitsuba envmap (same orientation, same radiance); a capture in a room 4
+    bounding radii across lights the object otherwise than the map at infinity; a room inside
+    the camera orbit is refused."""
+    import dataclasses
+
+    from conftest import TINY, tiny_spec
+
+    from invrender import synth
+    from invrender.errors import InvRenderError
+    from invrender.synthetic.capture import environment_emitter, environment_map
+    from invrender.variant import set_variant
+
+    mi = set_variant()
+    spec = tiny_spec("knot", views=2)
+    env = environment_map(spec).astype(np.float32)
+
+    def look(emitter, d):
+        up = [0, 1, 0] if abs(d[1]) < 0.9 else [1, 0, 0]
+        sensor = {"type": "perspective", "fov": 60, "to_world": mi.ScalarTransform4f().look_at(
+            origin=[0, 0, 0], target=d, up=up), "film": {"type": "hdrfilm", "width": 16, "height": 16,
+                                                          "rfilter": {"type": "box"}},
+            "sampler": {"type": "independent", "sample_count": 16}}
+        scene = mi.load_dict({"type": "scene", "integrator": {"type": "path", "max_depth": 1}, "sensor": sensor,
+                              "env": emitter})
+        return np.array(mi.render(scene, seed=1))[..., :3]
+
+    for d in ([1, 0, 0], [0, 0, 1], [0.3, 0.8, -0.5], [-0.6, -0.5, 0.2]):
+        far = look(environment_emitter(mi, env), d)
+        room = look(environment_emitter(mi, env, ([0.0, 0.0, 0.0], 50.0)), d)
+        assert np.abs(room - far).mean() < 0.02 * far.mean()
+        assert np.corrcoef(room.ravel(), far.ravel())[0, 1] > 0.999
+
+    synth(spec, tmp_path / "far", quiet=True, **TINY)
+    spec.light = dataclasses.replace(spec.light, room_radius=4.0)
+    synth(spec, tmp_path / "room", quiet=True, **TINY)
+    meta = json.loads((tmp_path / "room" / "gt" / "scene.json").read_text())
+    radius = meta["bounding_sphere"]["radius"]
+    assert meta["room"]["radius"] == pytest.approx(4.0 * radius)
+    for v in range(2):
+        a = read_exr(tmp_path / "far" / "image_hdr" / f"{v:04d}.exr")
+        b = read_exr(tmp_path / "room" / "image_hdr" / f"{v:04d}.exr")
+        inside = a.mean(-1) > 0
+        change = np.abs(a - b)[inside].mean() / a[inside].mean()
+        print(f"view {v}: the room at 4 radii changes the photo by {change:.3f} (relative L1)")
+        assert 0.05 < change and 0.5 < b[inside].mean() / a[inside].mean() < 2.0
+    spec.light = dataclasses.replace(spec.light, room_radius=2.0)
+    with pytest.raises(InvRenderError, match="inside the camera orbit"):
+        synth(spec, tmp_path / "inside", quiet=True, **TINY)
+
+
 def test_model_rays_are_the_capture_sensors_rays(knot_capture):
     """The rays the model traces through each pixel centre (the dataset's ``cameras.npz``,
     loaded and normalised, through :class:`CameraRig`) are the rays Mitsuba's perspective

@@ -37,6 +37,10 @@ class LightProbe:
     amplitude adds to each pixel (diffuse + specular, shadowed)."""
     lobes: object
     """The basis, :class:`invrender.light.sg.SGLobes` of unit amplitude (normalised frame)."""
+    radius: float | None = None
+    """None: the basis is a distant light. Else the lobes lie on a sphere of this radius
+    about the origin of the normalised frame (the object's bounding sphere has radius 1),
+    a near-field room seen with parallax (:func:`invrender.light.sg.proxy_sphere_lobes`)."""
 
 
 LIGHT_PROBE_LOBES = 1024
@@ -114,6 +118,9 @@ class ModelBuffers:
     """``[A, 3]`` the object's principal axes (largest extent first), normalised frame."""
     light_probe: LightProbe | None = None
     """The sampled pixels' response to a finer light (:class:`LightProbe`); None: not rendered."""
+    parallax_probes: list | None = None
+    """The same pixels' responses to the basis on spheres about the object, one
+    :class:`LightProbe` per radius (a near-field room); None: not rendered."""
     independent: bool = False
     """The run was fitted to other photos than these (another capture of the object, e.g.
     under another effect): the fit saw none of them, so every view is held out of it, and
@@ -260,10 +267,12 @@ def principal_axes(model, resolution: int = 64) -> tuple[np.ndarray, np.ndarray]
 
 
 def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
-                   anisotropy: bool = True, light_probe: bool = True) -> ModelBuffers:
+                   anisotropy: bool = True, light_probe: bool = True,
+                   parallax_radii: tuple = ()) -> ModelBuffers:
     """Render every view of the captures with the run's physical model; with *anisotropy*
     also the change an anisotropic specular lobe would make (``anisotropic_change``), with
-    *light_probe* the sampled pixels' response to a finer light (``light_probe``)."""
+    *light_probe* the sampled pixels' response to a finer light (``light_probe``) and, for
+    each of *parallax_radii*, to that light on a sphere of the radius (``parallax_probes``)."""
     import drjit as dr
     from tqdm import tqdm
 
@@ -364,7 +373,7 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
                     cov += np.array(sphere_trace(model.sdf, o2, d2, cfg.trace).hit, np.float32) / len(sub)
                 bufs["coverage"][v].reshape(-1)[pix] = cov
     t_render = time.perf_counter() - t1
-    probe = None
+    probe, near = None, []
     if light_probe:
         t3 = time.perf_counter()
         interior = hit_all & (bufs["coverage"] >= 1.0)
@@ -372,6 +381,7 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
             interior &= np.isfinite(arr).reshape(*hit_all.shape, -1).all(-1)
         with dr.suspend_grad():
             probe = render_light_probe(fitted, interior, quiet=quiet)
+            near = [render_light_probe(fitted, interior, quiet=quiet, radius=float(r)) for r in parallax_radii]
         t_probe = time.perf_counter() - t3
     bad = np.zeros(hit_all.shape, bool)
     for arr in bufs.values():
@@ -399,7 +409,8 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
                         independent=not fitted.own_capture,
                         timings={"render": t_render, "anisotropic_quadrature": t_aniso,
                                  **({"light_probe": t_probe} if probe is not None else {})},
-                        anisotropic_change=aniso, anisotropic_axes=axes, light_probe=probe, **bufs)
+                        anisotropic_change=aniso, anisotropic_axes=axes, light_probe=probe,
+                        parallax_probes=near if probe is not None and parallax_radii else None, **bufs)
 
 
 def probe_basis(n_lobes: int = LIGHT_PROBE_LOBES):
@@ -414,18 +425,21 @@ def probe_basis(n_lobes: int = LIGHT_PROBE_LOBES):
 
 
 def render_light_probe(fitted: FittedRun, interior: np.ndarray, n_lobes: int = LIGHT_PROBE_LOBES,
-                       per_view: int = LIGHT_PROBE_PIXELS, quiet: bool = True, basis=None) -> LightProbe:
+                       per_view: int = LIGHT_PROBE_PIXELS, quiet: bool = True, basis=None,
+                       radius: float | None = None) -> LightProbe:
     """:class:`LightProbe` of *fitted*: up to *per_view* pixels of each view drawn (seeded by
     the view's position) from *interior* ``[V, H, W]``, each traced through its centre and
     shaded under every lobe of an *n_lobes* basis, with the fitted BRDF and the per-lobe
     visibility of the fitted SDF, as the model's own render shades it. On the run's own
     capture its held-out views get 4 x *per_view* pixels (they alone score the refit).
-    *basis*: other lobes (:class:`~invrender.light.sg.SGLobes`, their amplitudes ignored)."""
+    *basis*: other lobes (:class:`~invrender.light.sg.SGLobes`, their amplitudes ignored).
+    *radius*: the basis on a sphere of that radius (normalised frame) instead of at
+    infinity, a near-field room (:attr:`LightProbe.radius`)."""
     import drjit as dr
     from tqdm import tqdm
 
     from ..camera.pinhole import CameraRig
-    from ..light.sg import SGLight, SGLobes
+    from ..light.sg import SGLight, SGLobes, proxy_sphere_lobes
     from ..render.idr import render_rays
     from ..render.sg_shading import shade_sg_lobes
     from ..render.visibility import lobe_visibility, trace_visibility
@@ -447,9 +461,10 @@ def render_light_probe(fitted: FittedRun, interior: np.ndarray, n_lobes: int = L
     def shade(x, normal, view_dir, feature):
         p = phys.svbrdf(x, feature)
         samples = trace_visibility(model.sdf, x, normal, mc.visibility)
-        vis = lobe_visibility(light, normal, samples, mc.visibility) if mc.shadows else None
+        at = None if radius is None else proxy_sphere_lobes(light, x, radius)
+        vis = lobe_visibility(light, normal, samples, mc.visibility, lobes_at=at) if mc.shadows else None
         per_lobe = shade_sg_lobes(light, p, normal, -view_dir, spec_level, visibility=vis,
-                                  specular_model=phys.specular_model)
+                                  specular_model=phys.specular_model, lobes_at=at)
         total = per_lobe.diffuse + per_lobe.specular
         cap["response"] = np.array(total, np.float32).T.reshape(-1, n_lobes, 3)
         return dr.zeros(ns.Array3f, dr.width(x))
@@ -471,8 +486,8 @@ def render_light_probe(fitted: FittedRun, interior: np.ndarray, n_lobes: int = L
         pixels.append(np.stack([np.full(len(hi), v), pix[hi] // w, pix[hi] % w], -1))
         responses.append(cap.pop("response"))
     if not pixels:
-        return LightProbe(np.zeros((0, 3), np.int64), np.zeros((0, n_lobes, 3), np.float32), basis)
-    return LightProbe(np.concatenate(pixels), np.concatenate(responses), basis)
+        return LightProbe(np.zeros((0, 3), np.int64), np.zeros((0, n_lobes, 3), np.float32), basis, radius)
+    return LightProbe(np.concatenate(pixels), np.concatenate(responses), basis, radius)
 
 
 def _photo_fields(vs, covered: np.ndarray) -> dict:

@@ -27,7 +27,7 @@ from ..config import git_hash
 from ..errors import InvRenderError
 from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_variance, fold_context, measured_noise,
                       refit_gain)
-from .limits import light_resolution
+from .limits import light_parallax, light_resolution
 from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
 
 
@@ -80,7 +80,13 @@ class DiagnoseConfig:
     model_limits: bool = True
     """Also measure the model's own limits beside the effects (``report.json``
     ``model_limits``, :mod:`invrender.diagnose.limits`): how much of the held-out gap a light
-    finer than the fitted lobes closes, on a sample of the object's pixels. Never the verdict."""
+    finer than the fitted lobes closes, on a sample of the object's pixels; and whether the
+    light is at a finite distance (:attr:`parallax_radii`). Never the verdict."""
+    parallax_radii: tuple[float, ...] = (2.0, 4.0, 8.0)
+    """Radii of the spheres about the object (normalised frame: its bounding sphere has
+    radius 1) on which the light-parallax limit refits the light, a near-field room
+    (:func:`invrender.diagnose.limits.light_parallax`); each costs a light probe's render
+    and a refit (15-45 s each for 32 views). Empty: not measured."""
 
 
 def _psnr_srgb(photo: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
@@ -370,7 +376,8 @@ def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, qu
     t0 = time.perf_counter()
     fitted = load_fitted_run(run, dataset)
     buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects,
-                                                                light_probe=cfg.model_limits)
+                                                                light_probe=cfg.model_limits,
+                                                                parallax_radii=cfg.parallax_radii if cfg.model_limits else ())
     buf = dataclasses.replace(buf, independent=not fitted.own_capture,
                               poses_fitted=fitted.own_capture and fitted.training_poses == "refined")
     t_render = time.perf_counter() - t0
@@ -410,7 +417,8 @@ class SharedRenders:
         key = np.asarray(vs.c2w).tobytes() + np.asarray(vs.K).tobytes()
         if key != self._key:
             buf = render_buffers(fitted, quiet=self.quiet, anisotropy="anisotropy" in self.cfg.effects,
-                                 light_probe=self.cfg.model_limits)
+                                 light_probe=self.cfg.model_limits,
+                                 parallax_radii=self.cfg.parallax_radii if self.cfg.model_limits else ())
             layers = None
             if any(LIBRARY[e].needs == "pathtraced" for e in self.cfg.effects):
                 from .pathtraced import render_layers
@@ -465,7 +473,8 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     # ---- which / how far
     rows, extensions, scale_ref = run_effects(ctx, cfg, gap_region, floor_abs, deadline, quiet)
     t_limits = time.perf_counter()
-    limits = {"light_resolution": light_resolution(ctx, gap_region) if cfg.model_limits else None}
+    limits = {"light_resolution": light_resolution(ctx, gap_region) if cfg.model_limits else None,
+              "light_parallax": light_parallax(ctx, gap_region) if cfg.model_limits else None}
     t_limits = time.perf_counter() - t_limits
     decision = verdict(rows, cfg)
     pose = extensions.get("pose_error")

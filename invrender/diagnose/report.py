@@ -105,6 +105,20 @@ def _noise_section(noise: dict | None) -> str:
             + "".join(svg))
 
 
+def _parallax_text(lp: dict | None) -> str:
+    """The distant-light limit (:func:`invrender.diagnose.limits.light_parallax`) in words."""
+    if not lp:
+        return ""
+    radii = ", ".join(f"{r['radius']:g}: {_fmt(r['gap_closed'], 3)}" for r in lp["radii"])
+    return ("<p>A light at a finite distance: the whole light refitted from scratch on the same basis, at infinity "
+            f"(closes {_fmt(lp['distant_gap_closed'], 3)} of the held-out gap) and on spheres about the object "
+            f"(radius in bounding radii: gap closed {radii}). The best sphere, radius {lp['best_radius']:g}, closes "
+            f"{_fmt(lp['beyond_distant_gap_closed'], 3)} beyond the distant refit on the same pixels (standard error "
+            f"{_fmt(lp['beyond_distant_se'], 3)}). A clear margin says the object sees a room near enough for "
+            "parallax, which the model's distant light cannot hold; none, that the gap is not the light's "
+            "distance.</p>")
+
+
 def _limits_section(limits: dict | None) -> str:
     """The model's own limits (:mod:`invrender.diagnose.limits`), which are not effects."""
     lr = (limits or {}).get("light_resolution")
@@ -121,7 +135,8 @@ def _limits_section(limits: dict | None) -> str:
             + (f"The fitted BRDF on these pixels: roughness median {lr['roughness_median']:.2f}, metallic median "
                f"{lr['metallic_median']:.2f}; a rough lobe blurs any finer light. " if "roughness_median" in lr else "")
             + "A large share here says the fitted light is too coarse for what the object reflects; none, with a rough "
-            "fitted BRDF, that the material cannot show what a finer light would add.</p>")
+            "fitted BRDF, that the material cannot show what a finer light would add.</p>"
+            + _parallax_text((limits or {}).get("light_parallax")))
 
 
 def _short_git(git: str | None) -> str:

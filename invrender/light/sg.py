@@ -176,6 +176,38 @@ class SGLight:
                        np.array(self.amplitude, np.float64).T)
 
 
+def proxy_sphere_lobes(light: SGLight, x, radius: float):
+    """*light*'s lobes painted on a sphere of *radius* about the origin (a near-field room,
+    each lobe's axis its direction from the centre), as seen from the points *x*
+    ``Array3f [N]`` inside it: per (point, lobe) axis ``Array3f [N * K]`` and sharpness
+    ``Float [N * K]``, point-major (point ``i`` lobe ``k`` at ``i * K + k``, the layout of
+    :func:`invrender.render.sg_shading.shade_sg_lobes`). Seen from ``x`` the lobe lies
+    along ``a' = (R a - x) / d``, ``d = |R a - x|``; its angular width scales by ``R / d``
+    across the line of sight and by a further ``cos(a', a)`` along it (the patch is seen
+    obliquely), so the sharpness becomes ``s (d / R)^2 / cos(a', a)``, the isotropic lobe
+    of the same solid angle. Radiance is constant along a ray, so the amplitudes stay. As
+    *radius* grows this tends to *light*; against ray tracing the sphere, within 8 % of a
+    lobe's peak at ``R = 2`` and 2.5 % at ``R = 4`` for points within 0.9 of the centre
+    (``tests/test_sg.py``)."""
+    import drjit as dr
+
+    from ..variant import jit
+
+    ns = jit()
+    if not radius > 0:
+        raise ValueError(f"proxy sphere radius {radius}: must be positive")
+    k = light.count
+    n = dr.width(x)
+    elem = dr.arange(ns.UInt32, n * k)
+    lobe, pt = elem % k, elem // k
+    to_lobe = radius * dr.gather(ns.Array3f, light.axis, lobe) - dr.gather(ns.Array3f, x, pt)
+    dist = dr.norm(to_lobe)
+    axis = to_lobe / dr.maximum(dist, 1e-8)
+    a = dr.gather(ns.Array3f, light.axis, lobe)
+    sharp = dr.gather(ns.Float, light.sharpness, lobe) * dr.square(dist / radius) / dr.maximum(dr.dot(axis, a), 1e-3)
+    return axis, sharp
+
+
 class TrainableSGLight:
     """SG lobes as raw, unconstrained Dr.Jit parameters (for Adam): interleaved axis
     ``[3K]`` (normalised when used), log sharpness ``[K]``, log amplitude ``[3K]``."""

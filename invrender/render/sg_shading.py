@@ -178,11 +178,14 @@ def shade_sg(light: SGLight, p: BRDFParams, normal, view, specular: float = 0.5,
 
 
 def shade_sg_lobes(light: SGLight, p: BRDFParams, normal, view, specular: float = 0.5, visibility=None,
-                   specular_model: str = "sg_product") -> SGShading:
+                   specular_model: str = "sg_product", lobes_at=None) -> SGShading:
     """:func:`shade_sg` lobe by lobe: ``Array3f [N * K]`` (point-major, point ``i`` lobe ``k``
     at ``i * K + k``), the radiance each lobe of *light* reflects; their sum over the lobes
     is :func:`shade_sg`. The image is linear in the lobes' amplitudes, so this is the
-    response of every pixel to each lobe (what a light refit with the rest fixed solves for)."""
+    response of every pixel to each lobe (what a light refit with the rest fixed solves for).
+    *lobes_at*: ``(axis Array3f [N * K], sharpness Float [N * K])`` per point and lobe in
+    place of *light*'s own (a light that is not distant,
+    :func:`invrender.light.sg.proxy_sphere_lobes`)."""
     import drjit as dr
 
     if specular_model not in SPECULAR_MODELS:
@@ -198,8 +201,11 @@ def shade_sg_lobes(light: SGLight, p: BRDFParams, normal, view, specular: float 
     base = dr.gather(ns.Array3f, p.base_color, pt)
     rough = dr.gather(ns.Float, p.roughness, pt)
     metal = dr.gather(ns.Float, p.metallic, pt)
-    axis = dr.gather(ns.Array3f, light.axis, lobe)
-    sharp = dr.gather(ns.Float, light.sharpness, lobe)
+    if lobes_at is None:
+        axis = dr.gather(ns.Array3f, light.axis, lobe)
+        sharp = dr.gather(ns.Float, light.sharpness, lobe)
+    else:
+        axis, sharp = lobes_at
     amp = dr.gather(ns.Array3f, light.amplitude, lobe)
 
     cos_v = dr.maximum(dr.dot(n, v), 1e-4)

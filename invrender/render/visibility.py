@@ -80,9 +80,11 @@ def trace_visibility(sdf, x, normal, cfg: VisibilityConfig, chunk: int = 1 << 17
     return ns.Float(np.concatenate(out)) if out else dr.zeros(ns.Float, 0)
 
 
-def lobe_visibility(light: SGLight, normal, samples, cfg: VisibilityConfig):
+def lobe_visibility(light: SGLight, normal, samples, cfg: VisibilityConfig, lobes_at=None):
     """Per (point, lobe) visibility ``Float [N * K]`` (point-major, the layout of
-    :func:`shade_sg`) from the samples ``Float [N * M]`` of :func:`trace_visibility`."""
+    :func:`shade_sg`) from the samples ``Float [N * M]`` of :func:`trace_visibility`.
+    *lobes_at*: per (point, lobe) ``(axis, sharpness)`` in place of *light*'s own, as in
+    :func:`invrender.render.sg_shading.shade_sg_lobes`."""
     import drjit as dr
 
     ns = jit()
@@ -95,8 +97,12 @@ def lobe_visibility(light: SGLight, normal, samples, cfg: VisibilityConfig):
     lobe, pt = pk % k, pk // k
     d = dr.gather(ns.Array3f, ns.Array3f(dirs.T.astype(np.float32)), j)
     nn = dr.gather(ns.Array3f, normal, pt)
-    sharp = dr.gather(ns.Float, dr.detach(light.sharpness), lobe)
-    axis = dr.gather(ns.Array3f, dr.detach(light.axis), lobe)
+    if lobes_at is None:
+        sharp = dr.gather(ns.Float, dr.detach(light.sharpness), lobe)
+        axis = dr.gather(ns.Array3f, dr.detach(light.axis), lobe)
+    else:
+        sharp = dr.gather(ns.Float, dr.detach(lobes_at[1]), pk)
+        axis = dr.gather(ns.Array3f, dr.detach(lobes_at[0]), pk)
     w = dr.exp(sharp * (dr.dot(axis, d) - 1.0)) * dr.maximum(dr.dot(dr.detach(nn), d), 0.0)
     v = dr.gather(ns.Float, samples, pt * m + j)
     num = dr.block_sum(w * v, m)

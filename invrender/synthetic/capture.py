@@ -161,16 +161,40 @@ def environment_map(spec: SceneSpec) -> np.ndarray:
 
 
 # ---------------------------------------------------------------- Mitsuba scene assembly
+def environment_emitter(mi, env: np.ndarray, room: tuple | None = None) -> dict:
+    """The Mitsuba emitter of the environment map *env* ``[H, W, 3]``: at infinity
+    (``envmap``) when *room* is None, else painted on the inside of the room sphere *room* =
+    (centre, radius) in world units (``[light] room_radius``): an inward-facing sphere whose
+    area emitter's texture, seen from its centre along ``d``, is the map's radiance along
+    ``d`` in the envmap convention. Mitsuba's sphere has ``u = atan2(y, x) / 2 pi``,
+    ``v = acos(z) / pi`` in its own frame, which the rotation below and the map's mirrored
+    columns turn into ``u = atan2(x, -z) / 2 pi``, ``v = acos(y) / pi`` (``tests/test_synth.py``
+    renders both from the centre)."""
+    if room is None:
+        return {"type": "envmap", "bitmap": mi.Bitmap(env), "scale": 1.0}
+    center, radius = room
+    to_world = np.eye(4)
+    # sphere frame -> world: x_s = -z, y_s = -x, z_s = y (a rotation)
+    to_world[:3, :3] = np.array([[0.0, -1.0, 0.0], [0.0, 0.0, 1.0], [-1.0, 0.0, 0.0]]) * radius
+    to_world[:3, 3] = center
+    texture = np.ascontiguousarray(env[:, ::-1], dtype=np.float32)
+    return {"type": "sphere", "flip_normals": True, "to_world": mi.ScalarTransform4f(to_world),
+            "emitter": {"type": "area", "radiance": {"type": "bitmap", "bitmap": mi.Bitmap(texture), "raw": True,
+                                                     "filter_type": "bilinear"}}}
+
+
 class _Renderer:
     """Builds Mitsuba scenes for one capture and renders views by updating the sensor pose."""
 
     def __init__(self, spec: SceneSpec, mesh_world: ObjectMesh, uv: np.ndarray | None, mesh_obj_pts: np.ndarray,
-                 env: np.ndarray, res: int, spp: int, K: np.ndarray):
+                 env: np.ndarray, res: int, spp: int, K: np.ndarray, room: tuple | None = None):
         from ..variant import set_variant
 
         self.mi = set_variant()
         self.spec, self.res, self.spp, self.K = spec, res, spp, np.asarray(K, np.float64)
         self.mesh_world, self.uv, self.env = mesh_world, uv, env
+        self.room = room
+        """None: the map at infinity; else (centre, radius) of the room sphere, world units."""
         self.albedo, self.roughness, self.metallic = material_at(mesh_obj_pts, spec.material)
         self._scenes: dict[str, object] = {}
         self.integrator: dict[str, str] = {}
@@ -185,6 +209,7 @@ class _Renderer:
 
     def principled(self, anisotropic: float = 0.0) -> dict:
         return principled_attribute_bsdf(float(self.spec.material.specular), anisotropic)
+
 
     def scene(self, key: str, effects: dict[str, float], focus_distance: float, distance: float,
               near_light: dict | None):
@@ -204,7 +229,7 @@ class _Renderer:
         sensor = capture_sensor(mi, self.K, self.res, self.spp, distance)
         integrator: dict = {"type": "path", "max_depth": 2, "hide_emitters": True}
         bsdf, interior, with_uv = self.principled(), None, False
-        emitters: dict = {"env": {"type": "envmap", "bitmap": mi.Bitmap(self.env), "scale": 1.0}}
+        emitters: dict = {"env": environment_emitter(mi, self.env, self.room)}
         if key in ("effect", "neutral", "near_light"):
             on = key in ("effect", "near_light")
             if "interreflection" in effects and on:
@@ -319,6 +344,15 @@ def synth(
     timings["mesh"] = time.perf_counter() - t0
 
     K, c2w_true, distance = camera_rig(spec, n_views, res, center, radius)
+    room = None
+    if spec.light.room_radius < 0:
+        raise InvRenderError(f"[light] room_radius = {spec.light.room_radius}: give 0 (a distant map) or a radius")
+    if spec.light.room_radius > 0:
+        room = (center.tolist(), spec.light.room_radius * radius)
+        if room[1] <= 1.01 * distance:
+            raise InvRenderError(f"[light] room_radius = {spec.light.room_radius} puts the room inside the "
+                                 f"camera orbit ({distance / radius:.2f} bounding radii): give more than "
+                                 f"{1.01 * distance / radius:.2f}, or lower [camera] distance_factor")
     c2w_written, pose_info = c2w_true, None
     if "pose_error" in effects:
         c2w_written, pose_info = perturb_poses(c2w_true, effects["pose_error"], distance, rng)
@@ -344,7 +378,7 @@ def synth(
             (tmp_dir / sub).mkdir(parents=True, exist_ok=True)
 
         t0 = time.perf_counter()
-        renderer = _Renderer(spec, mesh_world, uv, mesh_obj.vertices, env, res, spp, K)
+        renderer = _Renderer(spec, mesh_world, uv, mesh_obj.vertices, env, res, spp, K, room)
         mi = renderer.mi
         scene_effects = [e for e in effects if EFFECTS[e].kind == "scene" and e != "pose_error"]
         base = renderer.scene("base", {}, distance, distance, None)
@@ -433,6 +467,8 @@ def synth(
             "c2w_written": np.asarray(c2w_written).tolist(),
             "camera_convention": "OpenCV: x right, y down, z forward; K pixel centres at integer coordinates",
             "envmap_convention": "Mitsuba envmap, +y up: u = atan2(x, -z) / 2pi, v = acos(y) / pi",
+            "room": None if room is None else {"center": room[0], "radius": room[1],
+                                               "meaning": "gt/envmap.exr painted inside this sphere (world units)"},
             "mask_coverage_mean": coverage_total / n_views,
             "nonfinite_pixel_values_zeroed": renderer.nonfinite,
             "versions": {"mitsuba": mi.__version__, "variant": mi.variant(), "git": git_hash()},

@@ -65,6 +65,12 @@ class LightSpec:
     """Equirect map width (height is width / 2)."""
     intensity: float = 1.0
     """Global multiplier of the map."""
+    room_radius: float = 0.0
+    """0: the map is at infinity (a Mitsuba ``envmap``, the distant light the model assumes).
+    > 0: the map is painted on the inside of a sphere of this radius, in units of the
+    object's bounding-sphere radius, about its centre: a near-field room, seen with
+    parallax from different points of the object (seen from the centre it is the map).
+    It must enclose the cameras (their orbit is ``distance_factor / sin(fov / 2)`` radii)."""
     seed: int = 0
     """Seed of the random lobes (``sg_mixture``)."""
     lobes: int = 6
