@@ -1,7 +1,8 @@
 """The model's own limits, beside the effect library: how much of the held-out gap a part of
-the model would close at a finer resolution, with everything else fixed. These are not
-effects of the capture (a clean synthetic capture lit by a high-resolution map has them
-too), so they take no part in the verdict; the report lists them so that a gap no effect
+the model would close at a finer resolution (the light's lobes) or without one of its
+assumptions (a distant light), with everything else fixed. These are not effects of the
+library (a clean synthetic capture lit by a high-resolution map, or in a room, has them),
+so they take no part in the verdict; the report lists them so that a gap no effect
 explains is not left unexplained.
 
 ``light_resolution``: the fitted light is a few SG lobes (128 by default, 18 degrees
@@ -12,6 +13,12 @@ fixed basis (:class:`invrender.diagnose.buffers.LightProbe`): fitted on the trai
 views' sampled pixels (least absolute deviations with a ridge, its weight chosen by two-fold
 cross-validation over the training views), scored on the held-out views' (their scoring
 checkerboard half), and compared with a plain per-channel gain fitted the same way.
+
+``light_parallax``: the fitted light is distant, the same along a direction from every
+surface point. A room near the object is seen from each point in other directions. The
+whole light is refitted from scratch on the same basis at infinity and on spheres about the
+object (:func:`invrender.light.sg.proxy_sphere_lobes`), and the sphere that predicts the
+held-out views best is compared with the distant refit on the same pixels.
 """
 
 from __future__ import annotations
@@ -145,6 +152,12 @@ def score_probe(ctx: Context, probe, whole: bool = False) -> ProbeScore | None:
                       np.abs(photo - pred_light).mean(-1)[scored], np.abs(photo - pred_gain).mean(-1)[scored], mus)
 
 
+def _floor_l1(ctx: Context, sc: ProbeScore) -> float:
+    """The noise floor's mean absolute error on the scored pixels (as the effects' floor)."""
+    base = ctx.base[sc.v, sc.y, sc.x][sc.scored].astype(np.float64)
+    return float(np.sqrt(2 / np.pi * floor_variance(ctx, base)).mean())
+
+
 def _pixel_se(ctx: Context, sc: ProbeScore, diff: np.ndarray) -> float:
     """Standard error of the mean of *diff* ``[n_scored]`` over the scored pixels, from
     8 x 8 pixel blocks (:func:`invrender.diagnose.core._paired_se`)."""
@@ -172,7 +185,7 @@ def light_resolution(ctx: Context, gap_region: np.ndarray | None = None, probe=N
 def _resolution_figures(ctx: Context, probe, sc: ProbeScore, gap_region: np.ndarray | None) -> dict:
     v, y, x = sc.v, sc.y, sc.x
     e0, e_light, e_gain = sc.e_base, sc.e_light, sc.e_gain
-    floor = float(np.sqrt(2 / np.pi * floor_variance(ctx, ctx.base[v, y, x][sc.scored].astype(np.float64))).mean())
+    floor = _floor_l1(ctx, sc)
     denom = max(float(e0.mean()) - floor, 1e-12)
     out = {
         "lobes": int(probe.response.shape[1]), "lobe_sharpness": float(probe.lobes.sharpness[0]),
@@ -220,8 +233,7 @@ def light_parallax(ctx: Context, gap_region: np.ndarray | None = None) -> dict |
     far = score_probe(ctx, distant, whole=True)
     if far is None:
         return None
-    floor = float(np.sqrt(2 / np.pi * floor_variance(
-        ctx, ctx.base[far.v, far.y, far.x][far.scored].astype(np.float64))).mean())
+    floor = _floor_l1(ctx, far)
     e0 = float(far.e_base.mean())
     denom = max(e0 - floor, 1e-12)
     reg = None
