@@ -272,6 +272,10 @@ def diagnose_cmd(
         return
     g, v = rep["gap"], rep["verdict"]
     print(f"gap: PSNR {g['psnr']:.2f} dB, L1 {g['l1']:.5f} (floor {g['floor_l1']:.5f})")
+    if g.get("floor_status", "measured") != "measured":
+        from .diagnose.where import FLOOR_STATUS
+
+        print(f"  noise floor: {FLOOR_STATUS[g['floor_status']]}")
     top = rep["where"]["regions"][:3]
     print("where: " + ", ".join(f"{r['name']} ({100 * r['residual_share']:.0f}% of the residual on "
                                 f"{100 * r['area_share']:.0f}% of the pixels)" for r in top))

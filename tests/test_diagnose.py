@@ -163,6 +163,33 @@ def test_noise_estimate_ignores_structure_that_is_not_white():
     assert both.variance(np.array([0.4]))[0] == pytest.approx(0.004 * 0.4, rel=0.3)
 
 
+def test_noise_hidden_by_the_residuals_structure_is_reported_as_such():
+    """A residual whose structure grows under 2 x 2 averaging more than white noise shrinks
+    (a polished metal's reflections, blurred by the model) hides weak noise: no bin is
+    measurable, and the floor status says so (gap closed a lower bound) instead of calling the
+    photos noise-free. Strong noise under the same structure is measured."""
+    from scipy import ndimage
+
+    from invrender.diagnose.report import _noise_section
+    from invrender.diagnose.where import FLOOR_STATUS, fit_noise, floor_status
+
+    rng = np.random.default_rng(3)
+    x = np.broadcast_to(np.linspace(0.05, 0.8, 64)[None, None, :, None], (4, 64, 64, 3)).astype(np.float32)
+    ones = np.ones(x.shape[:3], bool)
+    structure = ndimage.gaussian_filter(rng.normal(size=x.shape), (0, 1.5, 1.5, 0))
+    structure *= 0.05 / structure.std()
+    hidden = fit_noise(structure + 0.002 * rng.normal(size=x.shape), x, ones)
+    assert hidden.profile.measured_bins() == 0 and hidden.profile.masked_by_structure()
+    assert floor_status(hidden) == "masked_by_structure" and "lower bound" in FLOOR_STATUS["masked_by_structure"]
+    prof = hidden.profile
+    summary = {"read_variance": hidden.read, "shot_variance_per_unit": hidden.shot, "floor_status": floor_status(hidden),
+               "profile": {"intensity": prof.intensity.tolist(), "white_variance": prof.variance.tolist(),
+                           "floor_variance": [0.0] * len(prof.intensity)}}
+    assert "structure" in _noise_section(summary)
+    seen = fit_noise(structure + 0.02 * rng.normal(size=x.shape), x, ones)
+    assert floor_status(seen) == "measured" and seen.profile.measured_bins() >= 10
+
+
 @pytest.mark.parametrize("effect", IMAGE_EFFECTS)
 def test_injected_effect_is_found(effect, tmp_path):
     """Each image-space effect, applied to the model's own image, is named, closes most of
@@ -1583,10 +1610,16 @@ def test_a_light_finer_than_the_fitted_lobes_is_the_models_own_limit_and_not_a_p
 def test_a_room_near_the_object_is_found_by_the_light_parallax_limit(blob_material_run, blob_capture, tmp_path):
     """The distant-light limit on real renders: the blob photographed in a room (its sky
     painted on a sphere 4 bounding radii across, ``[light] room_radius``), against the fit
-    to its photos under the same sky at infinity. The light refitted on a sphere of radius
-    4 predicts the room's held-out views better than any distant light, the other radii
-    less; on the fit's own capture no sphere beats the distant light. (32 pixels, 16 views:
-    0.057 beyond the distant refit, 7 standard errors; the `knot` at 128 pixels, 0.5.)"""
+    to its photos under the same sky at infinity. A light refitted on a near sphere predicts
+    the room's held-out views better than any distant light, and better than one on the far
+    sphere (radius 8); on the fit's own capture no sphere beats the distant light.
+
+    At 32 pixels and 16 views the limit tells the room is near, not whether it is at 2 or 4:
+    the blob's short fit is not bit-reproducible from run to run, and over four runs radii 2
+    and 4 closed 0.45-0.48 within 0.015 of each other, each the best in two (the far sphere
+    0.435-0.455, the distant refit 0.40-0.42), 0.057-0.063 beyond the distant refit at 3-7
+    standard errors. The `knot` at 128 pixels locates 4 clearly (0.56 against 0.20 at 2 and
+    0.42 at 8, docs/benchmarks.md)."""
     import dataclasses
 
     from conftest import REPO
@@ -1614,9 +1647,10 @@ def test_a_room_near_the_object_is_found_by_the_light_parallax_limit(blob_materi
               f"{lp['beyond_distant_gap_closed']:.3f} beyond it (se {lp['beyond_distant_se']:.3f})")
     room, own = found["room"], found["own"]
     assert [r["radius"] for r in room["radii"]] == [2.0, 4.0, 8.0]
-    assert room["best_radius"] == 4.0
-    assert room["beyond_distant_gap_closed"] > max(0.03, 4 * room["beyond_distant_se"])
+    assert room["best_radius"] in (2.0, 4.0)
+    assert room["beyond_distant_gap_closed"] > max(0.03, 2.5 * room["beyond_distant_se"])
     assert own["beyond_distant_gap_closed"] < 2 * own["beyond_distant_se"] + 0.02
+    assert room["beyond_distant_gap_closed"] > own["beyond_distant_gap_closed"]
 
 
 def test_the_light_probe_under_the_fitted_lobes_is_the_models_own_render(blob_material_run, blob_capture):

@@ -28,7 +28,7 @@ from ..errors import InvRenderError
 from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_variance, fold_context, measured_noise,
                       refit_gain)
 from .limits import light_parallax, light_resolution
-from .where import abs_residual, breakdown, luminance, make_split, per_channel_breakdown, regions
+from .where import abs_residual, breakdown, floor_status, luminance, make_split, per_channel_breakdown, regions
 
 
 @dataclass
@@ -508,6 +508,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         "config": asdict(cfg),
         "gap": {"psnr": _psnr_srgb(buf.photo, ctx.base, dom), "l1": float(err[dom].mean()), "per_view_l1": per_view,
                 "heldout_l1": float(err[em].mean()) if em.any() else None, "floor_l1": floor_abs,
+                "floor_status": floor_status(measured_noise(ctx)),
                 "view_ids": buf.view_ids, "heldout_views": [buf.view_ids[v] for v in split.held],
                 "scoring": ("two-fold cross-fitting over every view (the run was fitted to other photos)"
                             if split.cross_fitted else "the run's held-out views")},
@@ -532,7 +533,8 @@ def noise_summary(ctx: Context) -> dict:
     the binned white-noise variance it was fitted to, beside the floor's variance at the same
     intensities, and the profile's log-log slopes (what the ``tone_curve`` signature reads)."""
     nm = measured_noise(ctx)
-    out = {"read_variance": nm.read, "shot_variance_per_unit": nm.shot, "profile": None, "log_slopes_dark_bright": None}
+    out = {"read_variance": nm.read, "shot_variance_per_unit": nm.shot, "profile": None, "log_slopes_dark_bright": None,
+           "floor_status": floor_status(nm)}
     prof = nm.profile
     if prof is not None:
         ok = (prof.weight > 0) & np.isfinite(prof.intensity) & np.isfinite(prof.variance)

@@ -10,6 +10,8 @@ from pathlib import Path
 
 import numpy as np
 
+from .where import FLOOR_STATUS
+
 _INFERNO = np.array([[0, 0, 4], [40, 11, 84], [101, 21, 110], [159, 42, 99], [212, 72, 66],
                      [245, 125, 21], [250, 193, 39], [252, 255, 164]], np.float32) / 255.0
 """Eight samples of matplotlib's 'inferno' colour map (perceptually uniform), interpolated."""
@@ -74,8 +76,12 @@ def _noise_section(noise: dict | None) -> str:
               ("floor", np.asarray(prof["floor_variance"], float), "#4393c3"),
               ("read + shot x", noise["read_variance"] + noise["shot_variance_per_unit"] * x, "#999999")]
     positive = [s[1][s[1] > 0] for s in series if (s[1] > 0).any()]
-    if not positive or (x <= 0).any():  # noise-free photos (a rendered capture without noise)
-        return "<h2>Noise</h2><p>No noise measurable in the photos: the profile is zero in every bin.</p>"
+    if not positive or (x <= 0).any():
+        why = ("the residual's structure grows at least as much under 2 x 2 averaging as white noise would shrink "
+               "(it hides whatever noise the photos have: a polished metal's reflections do this), or the photos "
+               "are noise-free" if noise.get("floor_status") == "masked_by_structure" else "the profile is zero")
+        return (f"<h2>Noise</h2><p>No white noise measurable in any intensity bin: {html.escape(why)}. "
+                "The floor is 0 (8-bit quantisation only, for LDR photos).</p>")
     ys = np.concatenate(positive)
     w, h, pad = 360, 220, 40
     lx0, lx1 = np.log10(x.min()), np.log10(x.max()) + 1e-9
@@ -182,6 +188,8 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
              f"<p>gap closed on held-out pixels {_fmt(verdict['gap_closed'], 3)}, confidence {_fmt(verdict['confidence'], 3)}."
              f" Gap: PSNR {gap['psnr']:.2f} dB, L1 {gap['l1']:.5f} (noise floor {gap['floor_l1']:.5f}).</p>",
              (f"<p>{html.escape(verdict['reason'])}.</p>" if verdict.get("reason") else ""),
+             (f"<p>Noise floor: {html.escape(FLOOR_STATUS[gap['floor_status']])}.</p>"
+              if gap.get("floor_status", "measured") != "measured" else ""),
              _refined_cameras_note(report),
              (f"<p>The light/material scale refit alone (per-channel gain "
               f"{html.escape(str(report['scale_refit']['rgb_gain']))}) closes {_fmt(report['scale_refit']['gap_closed'], 3)}"

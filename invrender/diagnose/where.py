@@ -218,6 +218,25 @@ class NoiseProfile:
     """``[bins]`` white-noise variance in the bin (``4 (v1 - v2) / 3``, see :func:`fit_noise`)."""
     weight: np.ndarray
     """``[bins]`` pixel-channels in the bin."""
+    pixel_variance: np.ndarray | None = None
+    """``[bins]`` the high-pass variance at the pixel scale (``v1``: white noise and the
+    residual's structure together); None in profiles made before it was recorded."""
+
+    def measured_bins(self) -> int:
+        """Bins whose white-noise variance is positive: where the residual's variance shrinks
+        under 2 x 2 averaging as white noise does."""
+        return int(((self.weight > 0) & np.isfinite(self.variance) & (self.variance > 0)).sum())
+
+    def masked_by_structure(self) -> bool:
+        """No bin's noise is measurable although the pixel-scale residual varies: its
+        structure grows at least as much at the coarser scale as white noise shrinks, and
+        hides whatever noise the photos have. A polished metal does this (the reflections the
+        model blurs; ``scripts/noise_floor_check.py``), with Monte Carlo noise in its photos
+        that a second render measures. Noise-free photos of a smooth residual look the same."""
+        if self.measured_bins() > 0 or self.pixel_variance is None:
+            return False
+        v1 = self.pixel_variance[(self.weight > 0) & np.isfinite(self.pixel_variance)]
+        return bool(v1.size and (v1 > 0).any())
 
     def log_slopes(self) -> tuple[float, float] | None:
         """Slopes of log variance against log intensity over the darker and the brighter half
@@ -256,6 +275,25 @@ class NoiseModel:
     def expected_abs(self, x: np.ndarray) -> np.ndarray:
         """E|n| of a zero-mean Gaussian with that variance."""
         return np.sqrt(2.0 / np.pi * self.variance(x))
+
+
+FLOOR_STATUS = {
+    "measured": "the pixel-scale white noise of the training residual, capped at a nominal capture's",
+    "masked_by_structure": ("no noise measurable: in every intensity bin the residual's structure grows at "
+                            "least as much under 2 x 2 averaging as white noise would shrink (a polished metal "
+                            "whose reflections the model blurs does this), so the floor is taken as 0 and gap "
+                            "closed is a lower bound (its denominator, L_base - L_floor, an upper bound)"),
+    "not_measured": "too few training pixels to measure noise; the floor is 0 (8-bit quantisation only for LDR photos)",
+}
+"""What ``report.json`` ``noise.floor_status`` (and ``gap.floor_status``) can be, and what each means."""
+
+
+def floor_status(nm: NoiseModel) -> str:
+    """Which :data:`FLOOR_STATUS` the measured noise model *nm* is in."""
+    prof = nm.profile
+    if prof is None:
+        return "not_measured"
+    return "masked_by_structure" if prof.masked_by_structure() else "measured"
 
 
 def immerkaer_highpass(residual: np.ndarray) -> np.ndarray:
@@ -318,7 +356,7 @@ def fit_noise(residual: np.ndarray, intensity: np.ndarray, valid: np.ndarray, bi
     _, v2, ws2 = _binned(x2, sq2, edges) if sq2.size >= 100 else (None, np.full(bins, np.nan), np.zeros(bins))
     white = np.where(ws2 > 0, np.maximum(4.0 * (v1 - v2) / 3.0, 0.0), v1)
     keep = (ws > 0) & np.isfinite(white)
-    profile = NoiseProfile(xs, white, np.where(keep, ws, 0.0))
+    profile = NoiseProfile(xs, white, np.where(keep, ws, 0.0), pixel_variance=v1)
     if keep.sum() < 2:
         return NoiseModel(float(np.nanmean(white)) if keep.any() else 0.0, 0.0, int(sq1.size), profile)
     xs, white, ws = xs[keep], white[keep], ws[keep]
