@@ -30,7 +30,7 @@ import numpy as np
 import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender.data import load_dataset
 from invrender.diagnose.core import DiagnoseConfig, prepare
-from invrender.diagnose.effects import _noise_pixels, floor_variance, measured_noise
+from invrender.diagnose.effects import _noise_pixels, floor_l1, floor_variance, measured_noise
 
 CHI2_1_MEDIAN = 0.4549
 """Median of a chi-square variable with one degree of freedom: median(n^2) / 0.4549 is the
@@ -111,7 +111,7 @@ def main() -> None:
         "noise_model": {"read": nm.read, "shot": nm.shot, "pixel_channels": nm.n_pixels},
         "bins": rows,
         "scored_pixels": int(em.sum()),
-        "floor_l1": float(np.sqrt(2 / np.pi * floor_variance(ctx, base_em)).mean()),
+        "floor_l1": floor_l1(ctx, base_em),
         "true_noise_l1": float(np.abs(photo1 - photo2)[em].mean() / np.sqrt(2)),
         # the floor a median-based estimator would give if the residual had no structure: the
         # true noise's median-based variance per bin, interpolated at each scored pixel

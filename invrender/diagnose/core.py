@@ -25,8 +25,8 @@ import numpy as np
 
 from ..config import git_hash
 from ..errors import InvRenderError
-from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_variance, fold_context, measured_noise,
-                      refit_gain)
+from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_l1, floor_variance, fold_context,
+                      measured_noise, refit_gain)
 from .limits import light_parallax, light_resolution
 from .where import abs_residual, breakdown, floor_status, luminance, make_split, per_channel_breakdown, regions
 
@@ -468,7 +468,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     where_rows = breakdown(err, split.domain, region_masks)
     em = split.eval_mask()
     gap_region = gap_region_of(ctx, cfg.top_fraction, err)
-    floor_abs = float(np.sqrt(2 / np.pi * floor_variance(ctx, ctx.base[em])).mean()) if em.any() else 0.0
+    floor_abs = floor_l1(ctx, ctx.base[em]) if em.any() else 0.0
 
     # ---- which / how far
     rows, extensions, scale_ref = run_effects(ctx, cfg, gap_region, floor_abs, deadline, quiet)

@@ -1125,6 +1125,12 @@ def floor_variance(ctx: Context, x: np.ndarray) -> np.ndarray:
     return var
 
 
+def floor_l1(ctx: Context, x: np.ndarray) -> float:
+    """The floor's mean absolute error over pixels of linear radiance *x* (``E|n|`` of
+    Gaussian noise of :func:`floor_variance`): L_floor of gap closed."""
+    return float(np.sqrt(2 / np.pi * floor_variance(ctx, x)).mean())
+
+
 class PoseError(Effect):
     name = "pose_error"
     SHIFT_PX = 0.35

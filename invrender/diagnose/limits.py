@@ -27,7 +27,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .effects import Context, _irls_l1, channel_gain, floor_variance
+from .effects import Context, _irls_l1, channel_gain, floor_l1
 
 RIDGE_GRID = (1e-3, 1e-2, 1e-1, 1.0)
 """Candidate ridge weights, relative to the mean diagonal of the (weighted) normal matrix."""
@@ -154,8 +154,7 @@ def score_probe(ctx: Context, probe, whole: bool = False) -> ProbeScore | None:
 
 def _floor_l1(ctx: Context, sc: ProbeScore) -> float:
     """The noise floor's mean absolute error on the scored pixels (as the effects' floor)."""
-    base = ctx.base[sc.v, sc.y, sc.x][sc.scored].astype(np.float64)
-    return float(np.sqrt(2 / np.pi * floor_variance(ctx, base)).mean())
+    return floor_l1(ctx, ctx.base[sc.v, sc.y, sc.x][sc.scored].astype(np.float64))
 
 
 def _pixel_se(ctx: Context, sc: ProbeScore, diff: np.ndarray) -> float:
