@@ -200,10 +200,10 @@ def proxy_sphere_lobes(light: SGLight, x, radius: float):
     n = dr.width(x)
     elem = dr.arange(ns.UInt32, n * k)
     lobe, pt = elem % k, elem // k
-    to_lobe = radius * dr.gather(ns.Array3f, light.axis, lobe) - dr.gather(ns.Array3f, x, pt)
+    a = dr.gather(ns.Array3f, light.axis, lobe)
+    to_lobe = radius * a - dr.gather(ns.Array3f, x, pt)
     dist = dr.norm(to_lobe)
     axis = to_lobe / dr.maximum(dist, 1e-8)
-    a = dr.gather(ns.Array3f, light.axis, lobe)
     sharp = dr.gather(ns.Float, light.sharpness, lobe) * dr.square(dist / radius) / dr.maximum(dr.dot(axis, a), 1e-3)
     return axis, sharp
 
