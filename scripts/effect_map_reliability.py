@@ -19,6 +19,16 @@ what of the effect the photos let a map see.
   apart pixel by pixel; a map that weighs pixels by where the effect is expected to be
   strong (the `noise` extension's posterior) can still do better than this.
 
+* **The true lens** (``--lens-oracle``, defocus captures only). A clean twin of CASE (the
+  same scene and seed, no effect, at ``--oracle-spp`` samples: `CASE-neutral`, reused when
+  present) blurred by the generator's own thin lens: a disk of radius
+  f_px x (aperture / camera distance) x |1 - z_focus / z| pixels at each pixel's true depth
+  (`gt/depth`; outside the object, the largest radius within 4 px), the lens focused on the
+  object centre (:data:`invrender.synthetic.capture.DEFOCUS_APERTURE`). Printed: its IoU with
+  the reference, with the two references' mean and with `where/`: how well the effect
+  itself, without render noise, scores against the reference, and how close the diagnosis's
+  map is to it.
+
 Scored on the diagnosis's held-out views, as `scripts/validate_diagnosis.py` scores them.
 """
 
@@ -43,6 +53,58 @@ def highpass(img: np.ndarray, sigma: float = 2.0) -> np.ndarray:
     return img - np.stack([ndimage.gaussian_filter(img[..., c], sigma) for c in range(img.shape[-1])], -1)
 
 
+DISK_RADII = (0.0, 0.5, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0, 8.0, 12.0, 16.0)
+"""Radii (pixels) of the disk-blur stack the lens oracle interpolates in."""
+
+
+def disk_kernel(radius: float) -> np.ndarray:
+    """A normalised disk of *radius* pixels, its edge pixels weighted by coverage (4 x 4 sub-samples)."""
+    n = int(np.ceil(radius)) + 1
+    yy, xx = np.mgrid[-n:n + 1, -n:n + 1].astype(np.float64)
+    k = np.zeros(yy.shape)
+    for a in np.linspace(-0.375, 0.375, 4):
+        for b in np.linspace(-0.375, 0.375, 4):
+            k += (yy + a) ** 2 + (xx + b) ** 2 <= max(radius, 0.5) ** 2
+    return k / k.sum()
+
+
+def lens_blur(img: np.ndarray, radius: np.ndarray) -> np.ndarray:
+    """``[H, W, 3]`` *img* blurred by a disk whose radius ``[H, W]`` varies per pixel
+    (linear interpolation between the blurs of :data:`DISK_RADII`)."""
+    from scipy import ndimage
+
+    stack = [img if r == 0 else np.stack([ndimage.convolve(img[..., c], disk_kernel(r), mode="nearest")
+                                          for c in range(3)], -1) for r in DISK_RADII]
+    rad = np.array(DISK_RADII)
+    radius = np.clip(radius, 0.0, rad[-1])
+    i = np.clip(np.searchsorted(rad, radius) - 1, 0, len(rad) - 2)
+    t = (radius - rad[i]) / (rad[i + 1] - rad[i])
+    out = np.zeros_like(img)
+    for k in range(len(rad) - 1):
+        sel = i == k
+        out += np.where(sel, 1 - t, 0)[..., None] * stack[k] + np.where(sel, t, 0)[..., None] * stack[k + 1]
+    return out
+
+
+def lens_oracle(case: Path, scene: dict, neutral: Path, view: int) -> np.ndarray:
+    """``[H, W]`` |the generator's thin lens applied to the clean render - the clean render|, channel mean."""
+    from scipy import ndimage
+
+    from invrender.synthetic.capture import DEFOCUS_APERTURE
+
+    name = f"{view:04d}.exr"
+    img = read_exr(neutral / "image_hdr" / name)[..., :3].astype(np.float64)
+    z = read_exr_channels(case / "gt" / "depth" / name)["Z"].astype(np.float64)
+    c2w = np.array(scene["c2w_true"][view])
+    z_focus = float(np.linalg.norm(c2w[:3, 3] - np.array(scene["bounding_sphere"]["center"])))
+    f_px = float(scene["intrinsics"][0][0])
+    hit = np.isfinite(z) & (z > 0)
+    coc = np.where(hit, np.abs(1.0 - z_focus / np.where(hit, z, 1.0)), 0.0)
+    coc = np.maximum(coc, ndimage.grey_dilation(coc, size=(9, 9)))  # the object's blur spreads over its outline
+    radius = f_px * DEFOCUS_APERTURE * scene["effects"]["defocus"]["strength"] * coc
+    return np.abs(lens_blur(img, radius) - img).mean(-1)
+
+
 def main() -> None:
     from scipy import ndimage
 
@@ -51,6 +113,9 @@ def main() -> None:
     ap.add_argument("diagnosis", type=Path)
     ap.add_argument("--twin", type=Path, default=None)
     ap.add_argument("--sampler-seed", type=int, default=7)
+    ap.add_argument("--lens-oracle", action="store_true", help="defocus: also score the generator's own lens "
+                    "applied to a clean render (module docstring)")
+    ap.add_argument("--oracle-spp", type=int, default=256)
     args = ap.parse_args()
     scene = json.loads((args.case / "gt" / "scene.json").read_text())
     effects = {name: e["strength"] for name, e in scene["effects"].items()}
@@ -60,6 +125,14 @@ def main() -> None:
     if not (twin / "gt" / "scene.json").exists():
         synth(ROOT / "scenes" / f"{scene['scene']['name']}.toml", twin, effects=effects, seed=scene["seed"],
               sampler_seed=args.sampler_seed, quiet=True, overwrite=True)
+    neutral = None
+    if args.lens_oracle:
+        if "defocus" not in effects:
+            raise SystemExit(f"{args.case}: --lens-oracle needs a defocus capture (it has {', '.join(effects)})")
+        neutral = args.case.with_name(args.case.name + "-neutral")
+        if not (neutral / "gt" / "scene.json").exists():
+            synth(ROOT / "scenes" / f"{scene['scene']['name']}.toml", neutral, seed=scene["seed"], spp=args.oracle_spp,
+                  quiet=True, overwrite=True)
     rep = json.loads((args.diagnosis / "report.json").read_text())
     acc: dict[str, list[float]] = {}
     for v in rep["gap"]["heldout_views"]:
@@ -82,6 +155,12 @@ def main() -> None:
             "std of high-pass(e), mask": float(highpass(e)[inner].std()),
         }.items():
             acc.setdefault(key, []).append(val)
+        if neutral is not None:
+            oracle = lens_oracle(args.case, scene, neutral, v)
+            for key, val in {"true lens vs reference": top_iou(oracle, a1),
+                             "true lens vs the references' mean": top_iou(oracle, am),
+                             "where vs true lens": top_iou(where, oracle)}.items():
+                acc.setdefault(key, []).append(val)
     print(f"{args.case.name} (diagnosis {args.diagnosis}, {len(rep['gap']['heldout_views'])} views; twin {twin})")
     for key, vals in acc.items():
         print(f"  {key:40s} {np.mean(vals):.3f}")

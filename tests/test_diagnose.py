@@ -1684,3 +1684,28 @@ def test_the_light_probe_under_the_fitted_lobes_is_the_models_own_render(blob_ma
     change = np.abs(near.response - own.response).sum() / np.abs(own.response).sum()
     print(f"near-field basis at R = 2 changes the responses by {change:.3f} (L1, relative)")
     assert change > 0.05
+
+
+def test_a_uniform_blur_within_the_pixel_footprint_is_not_a_lens():
+    """A uniform blur no wider than the model's own pixel footprint's uncertainty (the clean
+    `bunny`'s own fit closed 3 % of its gap with 0.25 px) does not support `defocus`; the
+    same photos blurred by a lens as wide as a 0.5x capture's does."""
+    from scipy import ndimage
+
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers()
+    obj = buf.coverage[..., None] * buf.radiance
+    found = {}
+    for sigma in (0.4, 1.5):
+        o = ndimage.gaussian_filter(obj, (0, sigma, sigma, 0))
+        cv = ndimage.gaussian_filter(buf.coverage, (0, sigma, sigma))
+        img = o + (1 - cv[..., None]) * buf.background
+        photos = with_photo(buf, img + rng.normal(size=img.shape) * 0.002 * np.sqrt(np.maximum(img, 0)))
+        sig = LIBRARY["defocus"].signature(Context(photos, make_split(photos), 0.005, 0.0))
+        found[sigma] = sig
+        assert sig.score > 0.15, (sigma, sig.stats)  # the blur is in the residual either way
+    assert found[0.4].stats["uniform_blur_within_footprint"] and not found[0.4].supported, found[0.4].stats
+    assert found[0.4].stats["sigma0_px"] <= LIBRARY["defocus"].FOOTPRINT_SLACK_PX
+    assert not found[1.5].stats["uniform_blur_within_footprint"] and found[1.5].supported, found[1.5].stats

@@ -223,3 +223,52 @@ def test_model_rays_are_the_capture_sensors_rays(knot_capture):
         gap = np.array(ray.o).T - vs.to_world(np.array(o).T)  # [H W, 3] world units
         off_ray = np.linalg.norm(gap - (gap * d_model).sum(-1, keepdims=True) * d_model, axis=-1)
         assert off_ray.max() < 1e-5 * distance, off_ray.max()
+
+
+def test_a_mesh_file_is_an_object_centred_and_scaled_into_the_unit_sphere(tmp_path):
+    """``[object] type = "mesh"``: a triangle mesh read from a file (relative to the scene
+    file), its hole filled, subdivided, centred and scaled to the object frame, rendered with
+    its silhouette where its vertices project."""
+    from invrender import load_dataset, synth
+    from invrender.errors import SceneSpecError
+    from invrender.synthetic.objects import MESH_RADIUS, build_object_mesh
+    from invrender.synthetic.spec import load_scene_spec
+
+    box = trimesh.creation.box(extents=[2.0, 1.0, 0.5])
+    box.apply_translation([5.0, -3.0, 1.0])  # off-centre, not unit-sized
+    open_box = trimesh.Trimesh(box.vertices, box.faces[2:], process=False)  # one square face removed
+    assert not open_box.is_watertight
+    (tmp_path / "meshes").mkdir()
+    open_box.export(tmp_path / "meshes" / "box.obj")
+    (tmp_path / "s.toml").write_text('[object]\ntype = "mesh"\npath = "meshes/box.obj"\nparams = { subdivisions = 1 }\n'
+                                     '[camera]\nviews = 2\nresolution = 24\n[render]\nspp = 8\n')
+    spec = load_scene_spec(tmp_path / "s.toml")
+    assert spec.object.path == str((tmp_path / "meshes" / "box.obj").resolve())
+    m = build_object_mesh(spec.object.type, spec.object.params, spec.object.mesh_resolution, spec.object.path)
+    r = np.linalg.norm(m.vertices, axis=-1)
+    assert np.isclose(r.max(), MESH_RADIUS) and np.allclose((m.vertices.min(0) + m.vertices.max(0)) / 2, 0, atol=1e-9)
+    ext = m.vertices.max(0) - m.vertices.min(0)
+    assert np.allclose(ext / ext[0], [1.0, 0.5, 0.25], atol=1e-6)  # the shape is kept, scaled uniformly
+    closed = trimesh.Trimesh(m.vertices, m.faces, process=False)
+    assert closed.is_watertight and len(m.faces) == 4 * 12  # the hole filled (2 triangles), then one Loop step
+    assert np.mean(np.sum(m.normals * m.vertices, -1) > 0) == 1.0  # outward normals
+    assert np.allclose(np.linalg.norm(m.normals, axis=-1), 1.0)
+
+    d = tmp_path / "cap"
+    synth(spec, d, quiet=True)
+    vs = load_dataset(d)
+    mesh = trimesh.load(d / "gt" / "mesh.ply", process=False)
+    p = vs.to_normalized(np.asarray(mesh.vertices))
+    for v in range(vs.n_views):
+        uv, _ = vs.project(p, v)
+        col, row = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        assert binary_dilation(vs.masks[v])[row, col].mean() > 0.99
+        assert 0.02 < vs.masks[v].mean() < 0.9
+
+    spec.object.path = str(tmp_path / "missing.obj")
+    with pytest.raises(SceneSpecError, match="missing.obj.*not found"):
+        build_object_mesh("mesh", {}, 96, spec.object.path)
+    with pytest.raises(SceneSpecError, match="needs path"):
+        build_object_mesh("mesh", {}, 96, "")
+    with pytest.raises(SceneSpecError, match="subdivisions"):
+        build_object_mesh("mesh", {"subdivisions": 7}, 96, str(tmp_path / "meshes" / "box.obj"))

@@ -88,6 +88,12 @@ class DiagnoseConfig:
     (:func:`invrender.diagnose.limits.light_parallax`); each costs a light probe's render
     and a refit (15-45 s each for 32 views). Empty: not measured."""
 
+    @property
+    def probe_radii(self) -> tuple[float, ...]:
+        """The :attr:`parallax_radii` whose light probes are rendered: none unless
+        :attr:`model_limits` is on."""
+        return self.parallax_radii if self.model_limits else ()
+
 
 def _psnr_srgb(photo: np.ndarray, pred: np.ndarray, mask: np.ndarray) -> float:
     from ..data.image_io import linear_to_srgb
@@ -377,7 +383,7 @@ def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, qu
     fitted = load_fitted_run(run, dataset)
     buf = buffers if buffers is not None else render_buffers(fitted, quiet=quiet, anisotropy="anisotropy" in cfg.effects,
                                                                 light_probe=cfg.model_limits,
-                                                                parallax_radii=cfg.parallax_radii if cfg.model_limits else ())
+                                                                parallax_radii=cfg.probe_radii)
     buf = dataclasses.replace(buf, independent=not fitted.own_capture,
                               poses_fitted=fitted.own_capture and fitted.training_poses == "refined")
     t_render = time.perf_counter() - t0
@@ -418,7 +424,7 @@ class SharedRenders:
         if key != self._key:
             buf = render_buffers(fitted, quiet=self.quiet, anisotropy="anisotropy" in self.cfg.effects,
                                  light_probe=self.cfg.model_limits,
-                                 parallax_radii=self.cfg.parallax_radii if self.cfg.model_limits else ())
+                                 parallax_radii=self.cfg.probe_radii)
             layers = None
             if any(LIBRARY[e].needs == "pathtraced" for e in self.cfg.effects):
                 from .pathtraced import render_layers

@@ -1624,6 +1624,14 @@ class Defocus(Effect):
         ctx.cache["defocus"] = best
         return best
 
+    FOOTPRINT_SLACK_PX = 0.5
+    """A uniform blur (no depth dependence) no wider than this is no evidence of a lens: the
+    model's own pixel footprint (``DiagnoseConfig.pixel_filter_sigma``, 0.5 px, Mitsuba's
+    default film filter) is that uncertain. The clean ``knot``'s own fit matches its photos
+    best with a 0.7-px footprint, an extra uniform blur of sqrt(0.7^2 - 0.5^2) = 0.49 px
+    (docs/benchmarks.md, "Pixel footprint"); the clean ``bunny``'s own fit closed 3 % of its
+    held-out gap with a uniform 0.25-px blur, and its other clean capture 1.8 %."""
+
     def signature(self, ctx):
         # the residual against what a 1-px blur changes, in the silhouette band and within 4 px of it
         from .where import silhouette_distance
@@ -1632,7 +1640,11 @@ class Defocus(Effect):
         change = luminance(ctx.image(ob, cb) - ctx.base)
         band = ctx.split.train_mask() & (silhouette_distance(ctx.buf.mask) <= 3.0)
         c = corr(luminance(ctx.residual)[band], change[band]) if band.any() else 0.0
-        return Signature(c, c > CORRELATION_SUPPORT, {"silhouette_correlation_with_blur": c})
+        _, s0, s1, *_ = self._fit(ctx)
+        within = bool(s1 == 0 and s0 <= self.FOOTPRINT_SLACK_PX)
+        return Signature(c, c > CORRELATION_SUPPORT and not within,
+                         {"silhouette_correlation_with_blur": c, "uniform_blur_within_footprint": within,
+                          "sigma0_px": s0, "sigma_coc_px": s1})
 
     def extend(self, ctx):
         e, s0, s1, rule, zf, obj, cov = self._fit(ctx)

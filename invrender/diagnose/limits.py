@@ -87,22 +87,25 @@ def predict_light_change(R: np.ndarray, a: np.ndarray) -> np.ndarray:
 
 def refit_whole_light(ctx: Context, probe) -> dict:
     """The whole light refitted from scratch on *probe*'s basis (not added to the fitted
-    one) by :func:`fit_finer_light` on the training views' sampled pixels: the L1 of the
-    refit and of the base model on the held-out views' scored pixels and on the training
+    one; :func:`score_probe` with ``whole``) on the training views' sampled pixels: the L1 of
+    the refit and of the base model on the held-out views' scored pixels and on the training
     pixels. *probe* may be rendered with another material or a near-field basis than the
     buffers' (:func:`invrender.diagnose.buffers.render_light_probe`), asking whether that
     model, with its best light, would explain the photos. Held-out scoring: the run's own
-    capture only (its held-out views)."""
-    split = ctx.split
+    capture only (its held-out views); another capture is cross-fitted and has no single
+    training set, so it raises ``ValueError``."""
+    if ctx.split.cross_fitted:
+        raise ValueError("refit_whole_light scores the run's own capture on its held-out views; "
+                         "this capture is cross-fitted (another capture than the run's)")
+    sc = score_probe(ctx, probe, whole=True)
+    if sc is None:
+        raise ValueError("refit_whole_light: none of the probe's sampled pixels is held out")
     v, y, x, R, photo, base = probe_samples(ctx, probe)
-    train = np.isin(v, split.train)
-    held = np.isin(v, split.held) & ~split.fit_block[y, x]
-    a, mu = fit_finer_light(R[train], photo[train], v[train])
-    return {"heldout_l1_base": float(np.abs(photo[held] - base[held]).mean()),
-            "heldout_l1_refit": float(np.abs(photo[held] - predict_light_change(R[held], a)).mean()),
+    train = np.isin(v, ctx.split.train)
+    return {"heldout_l1_base": float(sc.e_base.mean()), "heldout_l1_refit": float(sc.e_light.mean()),
             "train_l1_base": float(np.abs(photo[train] - base[train]).mean()),
-            "train_l1_refit": float(np.abs(photo[train] - predict_light_change(R[train], a)).mean()), "ridge": mu,
-            "radius": probe.radius}
+            "train_l1_refit": float(np.abs(photo[train] - predict_light_change(R[train], sc.amplitudes[0])).mean()),
+            "ridge": sc.ridge[0], "radius": probe.radius}
 
 
 @dataclass
@@ -122,6 +125,9 @@ class ProbeScore:
     finer light added, with a per-channel gain instead."""
     ridge: list
     """The ridge weight chosen in each fold."""
+    amplitudes: list
+    """``[J, 3]`` the fitted lobe amplitudes of each fold: the change added to the fitted
+    light, or with ``whole`` the whole light."""
 
 
 def score_probe(ctx: Context, probe, whole: bool = False) -> ProbeScore | None:
@@ -134,7 +140,7 @@ def score_probe(ctx: Context, probe, whole: bool = False) -> ProbeScore | None:
     folds = split.folds() if split.cross_fitted else [split]
     pred_light = np.full_like(base, np.nan)
     pred_gain = np.full_like(base, np.nan)
-    mus = []
+    mus, amps = [], []
     for f in folds:
         train = np.isin(v, f.train)
         scored = np.isin(v, f.held) & ~split.fit_block[y, x]
@@ -143,13 +149,15 @@ def score_probe(ctx: Context, probe, whole: bool = False) -> ProbeScore | None:
         kept = 0.0 if whole else base
         a, mu = fit_finer_light(R[train], (photo - kept)[train], v[train])
         mus.append(mu)
+        amps.append(a)
         pred_light[scored] = (kept + predict_light_change(R, a))[scored]
         pred_gain[scored] = base[scored] * channel_gain(base[train], photo[train])
     scored = np.isfinite(pred_light).all(-1)
     if not scored.any():
         return None
     return ProbeScore(v, y, x, scored, np.abs(photo - base).mean(-1)[scored],
-                      np.abs(photo - pred_light).mean(-1)[scored], np.abs(photo - pred_gain).mean(-1)[scored], mus)
+                      np.abs(photo - pred_light).mean(-1)[scored], np.abs(photo - pred_gain).mean(-1)[scored], mus,
+                      amps)
 
 
 def _floor_l1(ctx: Context, sc: ProbeScore) -> float:

@@ -47,6 +47,11 @@ BOUNDING_MARGIN = 1.1
 """scale_mat radius = margin x the object's bounding radius (keeps the surface off the sphere)."""
 
 
+DEFOCUS_APERTURE = 0.05
+"""The ``defocus`` effect's thin-lens aperture radius per unit strength, as a fraction of the
+camera's distance to the object centre (where the lens is focused)."""
+
+
 @dataclass
 class SynthResult:
     """What :func:`synth` wrote."""
@@ -240,7 +245,7 @@ class _Renderer:
                     if abs(sensor.pop(key_pp)) > 1e-9:
                         raise ValueError("defocus needs the principal point at the image centre")
                 sensor["type"] = "thinlens"
-                sensor["aperture_radius"] = (0.05 * effects["defocus"] if on else 1e-7) * distance
+                sensor["aperture_radius"] = (DEFOCUS_APERTURE * effects["defocus"] if on else 1e-7) * distance
                 sensor["focus_distance"] = focus_distance
             if "anisotropy" in effects:
                 bsdf, with_uv = self.principled(min(1.0, effects["anisotropy"]) if on else 0.0), True
@@ -327,7 +332,8 @@ def synth(
 
     # object, world placement, bounding sphere
     t0 = time.perf_counter()
-    mesh_obj = build_object_mesh(spec.object.type, spec.object.params, spec.object.mesh_resolution)
+    mesh_obj = build_object_mesh(spec.object.type, spec.object.params, spec.object.mesh_resolution,
+                                 spec.object.path)
     uv = None
     if "anisotropy" in effects:
         mesh_obj, uv = spherical_uv_mesh(mesh_obj)

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
+from pathlib import Path
 from typing import Callable
 
 import numpy as np
@@ -125,7 +126,8 @@ OBJECTS: dict[str, Callable[..., SDF]] = {
 
 def make_sdf(kind: str, params: dict) -> SDF:
     if kind not in OBJECTS:
-        raise SceneSpecError(f"unknown object type {kind!r}; choose one of {', '.join(OBJECTS)}")
+        raise SceneSpecError(f"unknown object type {kind!r}; choose one of {', '.join(OBJECTS)}, or mesh "
+                             f"(with path = a mesh file)")
     try:
         return OBJECTS[kind](**params)
     except TypeError as e:
@@ -166,15 +168,60 @@ def mesh_sdf(sdf: SDF, resolution: int, bound: float = 1.05) -> ObjectMesh:
     return ObjectMesh(verts.astype(np.float64), faces, n)
 
 
+MESH_RADIUS = 0.95
+"""A mesh object's largest vertex distance from its bounding box's centre, in the object
+frame (the built-in objects reach 0.88-0.99 of the unit sphere)."""
+
+
+def mesh_from_file(path: str | Path, subdivisions: int = 1) -> ObjectMesh:
+    """A triangle mesh read from *path* (trimesh) as an object: its holes filled where
+    trimesh can, Loop-subdivided *subdivisions* times (a scanned mesh's facets would show in
+    the silhouette and the shading), centred on its bounding box and scaled so that its
+    farthest vertex lies at :data:`MESH_RADIUS`; smooth outward vertex normals."""
+    import trimesh
+
+    path = Path(path)
+    if not path.is_file():
+        raise SceneSpecError(f"[object] path = {str(path)!r}: mesh file not found (relative paths are read from "
+                             f"the scene file's directory)")
+    try:
+        mesh = trimesh.load(path, force="mesh", process=True)
+    except Exception as e:  # trimesh raises many types for unreadable files
+        raise SceneSpecError(f"[object] path = {str(path)!r}: cannot read the mesh ({e})") from None
+    if not isinstance(mesh, trimesh.Trimesh) or len(mesh.faces) == 0:
+        raise SceneSpecError(f"[object] path = {str(path)!r}: no triangles in the file")
+    if not isinstance(subdivisions, int) or not 0 <= subdivisions <= 3:
+        raise SceneSpecError(f"[object] params.subdivisions = {subdivisions!r}: give an integer from 0 to 3")
+    trimesh.repair.fill_holes(mesh)
+    trimesh.repair.fix_normals(mesh)
+    if subdivisions:
+        mesh = mesh.subdivide_loop(iterations=subdivisions)
+    v = np.asarray(mesh.vertices, np.float64)
+    v = v - (v.min(0) + v.max(0)) / 2
+    v *= MESH_RADIUS / max(float(np.linalg.norm(v, axis=-1).max()), 1e-12)
+    mesh = trimesh.Trimesh(v, np.asarray(mesh.faces), process=False)
+    n = np.asarray(mesh.vertex_normals, np.float64)
+    return ObjectMesh(v, np.asarray(mesh.faces, np.int64), n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12))
+
+
 @lru_cache(maxsize=8)
-def _cached_mesh(kind: str, params_key: tuple, resolution: int) -> ObjectMesh:
+def _cached_mesh(kind: str, params_key: tuple, resolution: int, path: str = "", mtime: float = 0.0) -> ObjectMesh:
+    if kind == "mesh":
+        try:
+            return mesh_from_file(path, **dict(params_key))
+        except TypeError as e:
+            raise SceneSpecError(f"bad parameters for object 'mesh': {e}") from None
     return mesh_sdf(make_sdf(kind, dict(params_key)), resolution)
 
 
-def build_object_mesh(kind: str, params: dict, resolution: int) -> ObjectMesh:
-    """Mesh of a built-in object (cached per process: tests synthesise the same object often)."""
+def build_object_mesh(kind: str, params: dict, resolution: int, path: str = "") -> ObjectMesh:
+    """Mesh of a built-in object, or of ``kind = "mesh"`` the mesh file *path* (cached per
+    process: tests synthesise the same object often)."""
+    if kind == "mesh" and not path:
+        raise SceneSpecError("[object] type = 'mesh' needs path = the mesh file (OBJ, PLY, ...)")
     key = tuple(sorted((k, tuple(v) if isinstance(v, list) else v) for k, v in params.items()))
-    return _cached_mesh(kind, key, resolution)
+    mtime = Path(path).stat().st_mtime if kind == "mesh" and Path(path).is_file() else 0.0
+    return _cached_mesh(kind, key, resolution, path if kind == "mesh" else "", mtime)
 
 
 def spherical_uv_mesh(mesh: ObjectMesh) -> tuple[ObjectMesh, np.ndarray]:

@@ -20,9 +20,15 @@ from ..errors import SceneSpecError
 @dataclass
 class ObjectSpec:
     type: str = "torus_knot"
-    """Built-in object: ``torus_knot``, ``bowl_sphere``, ``csg_statue`` or ``blob``."""
+    """Built-in object: ``torus_knot``, ``bowl_sphere``, ``csg_statue`` or ``blob``; or
+    ``mesh``, a triangle mesh read from :attr:`path`."""
     params: dict = field(default_factory=dict)
-    """Keyword arguments of the object's SDF constructor (see ``invrender/synthetic/objects.py``)."""
+    """Keyword arguments of the object's SDF constructor (see ``invrender/synthetic/objects.py``);
+    for ``mesh``, of :func:`invrender.synthetic.objects.mesh_from_file` (``subdivisions``)."""
+    path: str = ""
+    """The mesh file of ``type = "mesh"`` (any format trimesh reads: OBJ, PLY, STL, ...;
+    relative paths: from the scene file's directory, or the working directory). It is
+    centred and scaled into the object frame's unit sphere; ``+y`` is up."""
     mesh_resolution: int = 160
     """Marching-cubes grid size over the object frame's [-1.05, 1.05]^3 box."""
     scale: float = 1.7
@@ -164,6 +170,7 @@ def load_scene_spec(path: str | Path) -> SceneSpec:
     except tomllib.TOMLDecodeError as e:
         raise SceneSpecError(f"{path}: invalid TOML ({e})") from None
     spec = scene_spec_from_dict(data, name=path.stem, where=str(path))
-    if spec.light.path and not Path(spec.light.path).is_absolute() and (path.parent / spec.light.path).exists():
-        spec.light.path = str((path.parent / spec.light.path).resolve())
+    for part in (spec.light, spec.object):
+        if part.path and not Path(part.path).is_absolute() and (path.parent / part.path).exists():
+            part.path = str((path.parent / part.path).resolve())
     return spec
