@@ -21,18 +21,18 @@ from pathlib import Path
 import numpy as np
 
 import invrender  # noqa: F401  (libLLVM before drjit)
-import invrender.diagnose.effects as effects
+import invrender.diagnose.effects.camera as camera
 from invrender.data.image_io import read_exr
 from invrender.diagnose.core import DiagnoseConfig, make_context, prepare
 
 
 def beta(buf, radius: float) -> tuple[float, float]:
-    saved = effects.CONTRAST_RADIUS
+    saved = camera.CONTRAST_RADIUS
     try:
-        effects.CONTRAST_RADIUS = radius
-        b = effects.ToneCurve.baked_contrast(make_context(buf))
+        camera.CONTRAST_RADIUS = radius
+        b = camera.ToneCurve.baked_contrast(make_context(buf))
     finally:
-        effects.CONTRAST_RADIUS = saved
+        camera.CONTRAST_RADIUS = saved
     return b["beta"], b["beta_se"]
 
 
@@ -47,7 +47,7 @@ def with_true_albedo(buf, case: Path):
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("pairs", nargs="+", help="RUN CASE pairs")
-    ap.add_argument("--radius", type=float, nargs="+", default=[effects.CONTRAST_RADIUS, 1e3])
+    ap.add_argument("--radius", type=float, nargs="+", default=[camera.CONTRAST_RADIUS, 1e3])
     ap.add_argument("--truth", action="store_true")
     args = ap.parse_args()
     if len(args.pairs) % 2:

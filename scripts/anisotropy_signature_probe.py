@@ -24,7 +24,8 @@ from invrender.appearance.brdf import BRDFParams
 from invrender.data import load_dataset
 from invrender.diagnose.buffers import load_fitted_run, render_buffers, with_photos
 from invrender.diagnose.core import make_context
-from invrender.diagnose.effects import _interior, corr
+from invrender.diagnose.effects import corr
+from invrender.diagnose.effects.base import _interior
 from invrender.diagnose.where import luminance
 from invrender.render.anisotropic import specular_quadrature
 from invrender.nn import array3f

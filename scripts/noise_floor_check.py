@@ -30,7 +30,8 @@ import numpy as np
 import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender.data import load_dataset
 from invrender.diagnose.core import DiagnoseConfig, prepare
-from invrender.diagnose.effects import _noise_pixels, floor_l1, floor_variance, measured_noise
+from invrender.diagnose.effects import floor_l1, floor_variance, measured_noise
+from invrender.diagnose.effects.noise import _noise_pixels
 
 CHI2_1_MEDIAN = 0.4549
 """Median of a chi-square variable with one degree of freedom: median(n^2) / 0.4549 is the

@@ -23,7 +23,9 @@ import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender.data.image_io import read_exr
 from invrender.diagnose import pathtraced
 from invrender.diagnose.core import DiagnoseConfig, make_context, prepare
-from invrender.diagnose.effects import _interior, corr, luminance
+from invrender.diagnose.effects import corr
+from invrender.diagnose.effects.base import _interior
+from invrender.diagnose.where import luminance
 
 
 def main() -> None:

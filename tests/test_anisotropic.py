@@ -102,7 +102,8 @@ def test_rendered_anisotropic_change_matches_mitsuba_path_tracing(blob_material_
 
     from invrender.data.image_io import read_exr
     from invrender.diagnose.buffers import PROBE_ANISOTROPIC, load_fitted_run, render_buffers
-    from invrender.diagnose.effects import corr, luminance
+    from invrender.diagnose.effects import corr
+    from invrender.diagnose.where import luminance
     from invrender.export.asset import bake_asset
     from invrender.render.scene import attributed_mesh, perspective_sensor, principled_attribute_bsdf, world_c2w
     from invrender.variant import set_variant

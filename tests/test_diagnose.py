@@ -918,7 +918,8 @@ def test_view_direction_r2_holds_looks_that_differ_between_above_and_the_side():
     random gains stay unpredicted with its 9 coefficients."""
     from types import SimpleNamespace
 
-    from invrender.diagnose.effects import _direction_basis, _loo_r2, view_direction_r2
+    from invrender.diagnose.effects import view_direction_r2
+    from invrender.diagnose.effects.base import _direction_basis, _loo_r2
 
     rng = np.random.default_rng(5)
     n = 32
@@ -1455,12 +1456,13 @@ def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_wit
     shares is left out by taking every cell about its neighbourhood (``CONTRAST_RADIUS``):
     about its material's mean over the whole object it reads as a strong curve (a clean
     own-fit `statue`'s soft checker reads -0.29 that way, docs/benchmarks.md)."""
-    import invrender.diagnose.effects as effects
+    import invrender.diagnose.effects.baked as baked_mod
+    import invrender.diagnose.effects.camera as camera
     from invrender.diagnose.core import make_context
     from invrender.diagnose.effects import ToneCurve
 
     def supported(baked):  # the absorbed evidence's rule (ToneCurve.signature)
-        return -baked["beta"] > effects.TONE_CONTRAST_BAR + effects.BAKED_SIGNIFICANCE * baked["beta_se"]
+        return -baked["beta"] > camera.TONE_CONTRAST_BAR + baked_mod.BAKED_SIGNIFICANCE * baked["beta_se"]
 
     def cavity(n, p, e):
         """1 - AO: mostly where the light does not reach, partly the shape's own (were it a
@@ -1496,12 +1498,12 @@ def test_a_response_curve_the_fit_baked_into_its_albedo_changes_its_contrast_wit
     buffers = _baked_albedo_buffers(along_the_light)
     baked = ToneCurve.baked_contrast(make_context(buffers))
     assert not supported(baked) and abs(baked["beta"]) < 0.05, baked
-    radius = effects.CONTRAST_RADIUS
+    radius = camera.CONTRAST_RADIUS
     try:
-        effects.CONTRAST_RADIUS = 1e3  # every cell about its material's mean
+        camera.CONTRAST_RADIUS = 1e3  # every cell about its material's mean
         whole = ToneCurve.baked_contrast(make_context(buffers))
     finally:
-        effects.CONTRAST_RADIUS = radius
+        camera.CONTRAST_RADIUS = radius
     assert supported(whole) and whole["beta"] < -0.2, whole
 
 
@@ -1512,7 +1514,7 @@ def test_a_response_curve_the_fit_baked_into_its_albedo_is_the_verdict_where_not
     same buffers with the true albedo answer ``none``."""
     from invrender.data.image_io import read_exr
     from invrender.diagnose.core import analyse
-    from invrender.diagnose.effects import luminance
+    from invrender.diagnose.where import luminance
 
     def compressive(rho, n, p, e):
         return _response(rho * e[..., None], 0.75) / e[..., None]

@@ -27,7 +27,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from .effects import Context, _irls_l1, channel_gain, floor_l1
+from .effects import Context, channel_gain, floor_l1
+from .effects.base import _irls_l1
 
 RIDGE_GRID = (1e-3, 1e-2, 1e-1, 1.0)
 """Candidate ridge weights, relative to the mean diagonal of the (weighted) normal matrix."""
