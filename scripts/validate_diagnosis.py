@@ -211,18 +211,27 @@ def main() -> None:
                "confidence": rep["verdict"]["confidence"],
                "gap_closed_true": true_row["gap_closed"] if true_row else None,
                "gap_closed_verdict": rep["verdict"]["gap_closed"], "localisation_iou": loc,
-               "gap_share_true_effect": share,
+               "gap_share_true_effect": share, "gap_share_own_capture": _own_share(rep),
                "gap_psnr": rep["gap"]["psnr"], "seconds_fit": t_fit, "seconds_diagnose": t_diag,
                **absorbed_stats(rep)}
         results.append(res)
         print(f"{name:34s} -> {predicted:16s} (gap closed true {res['gap_closed_true'] if res['gap_closed_true'] is not None else float('nan'):.2f}, "
-              f"IoU {loc if loc is not None else float('nan'):.2f}, {t_diag:.0f} s)", flush=True)
+              f"IoU {loc if loc is not None else float('nan'):.2f}, share of the gap: true effect "
+              f"{share if share is not None else float('nan'):.2f}, against the own capture "
+              f"{res['gap_share_own_capture'] if res['gap_share_own_capture'] is not None else float('nan'):.2f}; "
+              f"{t_diag:.0f} s)", flush=True)
         (out / "results.json").write_text(json.dumps({"mode": args.mode, "results": results}, indent=1))
     summary = summarise(results, args.mode, time.perf_counter() - t_all, args, n_earlier=len(earlier))
     (out / "summary.md").write_text(summary)
     print(summary)
     if args.benchmarks:
         write_benchmarks(Path(args.benchmarks), args.mode, summary)
+
+
+def _own_share(rep: dict) -> float | None:
+    """The report's estimate of the captures' share of the gap against the run's own captures
+    (``gap.own_capture.share``; None for the run's own captures and older reports)."""
+    return (rep["gap"].get("own_capture") or {}).get("share")
 
 
 def write_benchmarks(path: Path, mode: str, summary: str) -> None:
@@ -280,14 +289,14 @@ def rescore(res: dict, out: Path, mode: str) -> dict:
     effect = res["effect"]
     if mode == "shared" and effect != "none":
         res = {**res, "gap_share_true_effect": true_effect_share(diag, case, rep)}
-    v = verdict(rep["effects"], DiagnoseConfig())
+    v = verdict(rep["effects"], DiagnoseConfig(), rep.get("scale_refit"), rep["gap"].get("own_capture"))
     ranked = [r["name"] for r in rep["effects"] if r.get("supported") and r["gap_closed"] > 0]
     true_row = next((r for r in rep["effects"] if r["name"] == effect), None)
     return {**res, "predicted": v["effect"], "top2": ranked[:2] if v["effect"] != "none" else ["none"],
             "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"],
             "gap_closed_true": true_row["gap_closed"] if true_row else None,
             "localisation_iou": localisation(diag, case, rep["gap"]["heldout_views"]) if effect != "none" else None,
-            "gap_psnr": rep["gap"]["psnr"], **absorbed_stats(rep)}
+            "gap_psnr": rep["gap"]["psnr"], "gap_share_own_capture": _own_share(rep), **absorbed_stats(rep)}
 
 
 def summarise(results: list[dict], mode: str, seconds: float | None, args, rescored: str | None = None,

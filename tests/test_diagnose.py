@@ -811,6 +811,11 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert rep["gap"]["heldout_views"] == list(range(16)) and "cross-fitting" in rep["gap"]["scoring"]
     row = next(r for r in rep["effects"] if r["name"] == "exposure")
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
+    # against the run's own photos on its held-out views, the exposure is most of what this
+    # copy adds to the model's error, and the exposure extension closes about that share
+    own = rep["gap"]["own_capture"]
+    assert own["dataset"] == str(blob_capture) and own["heldout_views"] == [0, 8]
+    assert own["l1"] > own["l1_own"] and own["share"] > 0.3
     # the model's own light-resolution limit is measured beside the effects, and a light
     # shared by the views explains less of a per-view exposure than the exposure does
     lr = rep["model_limits"]["light_resolution"]
@@ -868,6 +873,18 @@ def test_shared_renders_render_once_per_camera_set_and_diagnose_as_a_fresh_rende
     cams["world_mat_0"][0, 3] += 2.0  # view 0's camera shifted: its image moves
     np.savez(moved / "cameras.npz", **cams)
     assert shared.inputs(moved)["buffers"].radiance is not other["buffers"].radiance
+    # against the run's own photos: renders for other cameras cannot be compared with them (a
+    # copy of the run's photos with other cameras is still its own capture: the exposed copy)
+    from invrender.diagnose.core import own_capture_gap, prepare
+
+    assert prepare(run, moved, cfg, **shared.inputs(moved)).own is None
+    moved_other = tmp_path / "moved_other"
+    shutil.copytree(data, moved_other)
+    np.savez(moved_other / "cameras.npz", **cams)
+    prep = prepare(run, moved_other, cfg, **shared.inputs(moved_other))
+    assert prep.own.buffers is None and "cameras" in prep.own.reason
+    assert own_capture_gap(prep.context(cfg), prep.own)["share"] is None
+    assert prepare(run, blob_capture, cfg, **own).own is None  # the run's own captures: nothing to compare
 
 
 def test_pixel_footprint_filters_radiance_and_keeps_the_area_sampled_coverage():
@@ -1277,6 +1294,57 @@ def test_none_confidence_counts_supported_candidates_only():
     assert insignificant["effect"] == "none" and insignificant["confidence"] == 0.0
     found = verdict([row("defocus", 0.3, True), row("noise", 0.4, False)], cfg)
     assert found["effect"] == "defocus"
+
+
+def test_none_verdict_names_a_global_gain():
+    """A ``none`` verdict whose scale refit alone closes the verdict's bar of the gap says so
+    (``global_gain``: the gain, in stops, and what it closes), leaving the effect and its
+    confidence as they were; an effect's verdict and a gain under the bar are left alone."""
+    from invrender.diagnose.core import DiagnoseConfig, verdict
+
+    cfg = DiagnoseConfig()
+
+    def row(name, gap, supported):
+        return {"name": name, "gap_closed": gap, "supported": supported, "shrink": 1.0, "shrink_se": 0.1,
+                "beyond_scale_gap_closed": gap, "beyond_scale_shrink": 1.0, "beyond_scale_se": 0.1}
+
+    rows = [row("tone_curve", 0.48, False), row("exposure", 0.5, False)]
+    plain = verdict(rows, cfg)
+    brighter = verdict(rows, cfg, {"gap_closed": 0.48, "rgb_gain": [2.26, 2.35, 2.5]})
+    assert plain["effect"] == brighter["effect"] == "none" and "global_gain" not in plain
+    assert brighter["confidence"] == plain["confidence"]
+    g = brighter["global_gain"]
+    assert g["gap_closed"] == 0.48 and g["stops"] == pytest.approx(np.log2([2.26, 2.35, 2.5]).mean())
+    assert g["channel_spread_stops"] == pytest.approx(np.log2(2.5) - g["stops"])
+    assert "brighter overall" in brighter["reason"] and "0.48" in brighter["reason"]
+    darker = verdict(rows, cfg, {"gap_closed": 0.3, "rgb_gain": [0.5, 0.5, 0.5]})
+    assert "darker overall" in darker["reason"] and darker["global_gain"]["stops"] == pytest.approx(-1.0)
+    assert "global_gain" not in verdict(rows, cfg, {"gap_closed": 0.01, "rgb_gain": [1.02, 1.0, 1.0]})
+    found = verdict([row("defocus", 0.3, True)], cfg, {"gap_closed": 0.1, "rgb_gain": [1.2, 1.2, 1.2]})
+    assert found["effect"] == "defocus" and "global_gain" not in found
+
+
+def test_none_verdict_is_weighed_by_what_the_captures_add_to_the_models_error():
+    """A ``none`` verdict's confidence is multiplied by 1 - the share of the gap the captures
+    add to the model's error on the run's own photos (``gap.own_capture``): captures that
+    add nothing keep it, captures that add most of their gap with no effect explaining it
+    lose it. An effect's verdict and reports without the comparison are left alone."""
+    from invrender.diagnose.core import DiagnoseConfig, verdict
+
+    cfg = DiagnoseConfig()
+    rows = [{"name": "noise", "gap_closed": 0.17, "supported": False, "shrink": 1.0, "shrink_se": 0.1,
+             "beyond_scale_gap_closed": None, "beyond_scale_shrink": None, "beyond_scale_se": None}]
+    plain = verdict(rows, cfg)
+    assert plain["confidence"] == pytest.approx(1.0) and "own_capture_share" not in plain
+    same = verdict(rows, cfg, own={"share": -0.014})
+    assert same["confidence"] == pytest.approx(1.0) and "model's own error" in same["reason"]
+    differs = verdict(rows, cfg, own={"share": 0.72})
+    assert differs["effect"] == "none" and differs["confidence"] == pytest.approx(0.28)
+    assert differs["own_capture_share"] == 0.72 and "add 0.72 of the gap" in differs["reason"]
+    assert verdict(rows, cfg, own={"share": None, "reason": "gone"})["confidence"] == pytest.approx(1.0)
+    found = {**rows[0], "name": "exposure", "supported": True, "gap_closed": 0.5, "beyond_scale_gap_closed": 0.3,
+             "beyond_scale_shrink": 1.0, "beyond_scale_se": 0.1}
+    assert verdict([found], cfg, own={"share": 0.6}) == verdict([found], cfg)
 
 
 def _baked_interreflection_buffers(baked: float, indirect: bool = True, seed: int = 3):

@@ -218,9 +218,66 @@ def _absorbed_or(rows: list[dict], none: dict) -> dict:
             "absorbed": True, "reason": a["reason"], "heldout_reason": none["reason"]}
 
 
-def verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
-    """The report's ``verdict`` from its ``effects`` rows (a pure function of them: stored
-    reports can be re-scored, ``scripts/validate_diagnosis.py --rescore``)."""
+def verdict(rows: list[dict], cfg: DiagnoseConfig, scale_ref: dict | None = None, own: dict | None = None) -> dict:
+    """The report's ``verdict`` from its ``effects`` rows, its ``scale_refit`` *scale_ref* and
+    its ``gap.own_capture`` *own* (a pure function of them: stored reports can be re-scored,
+    ``scripts/validate_diagnosis.py --rescore``). A ``none`` verdict says, in ``global_gain``
+    and its reason, when the scale refit alone closes the verdict's bar of the gap
+    (:func:`_with_global_gain`), and weighs its confidence by how much of the gap the
+    captures add to the model's own error (:func:`_with_own_share`)."""
+    return _with_own_share(_with_global_gain(_verdict(rows, cfg), scale_ref, cfg), own)
+
+
+def _with_own_share(decision: dict, own: dict | None) -> dict:
+    """A ``none`` *decision* read against the run's own captures (:func:`own_capture_gap`):
+    ``none`` says that no effect explains the gap, which is the model's own error only where
+    the captures add nothing to what the model leaves its own photos. The share s of the gap
+    they add is the part an unmodelled effect of theirs would hold, so the confidence is
+    multiplied by 1 - s (clipped to [0, 1]) and the reason says which it is."""
+    share = (own or {}).get("share")
+    if decision["effect"] != "none" or decision.get("absorbed") or share is None:
+        return decision
+    s = float(np.clip(share, 0.0, 1.0))
+    if s < 0.1:
+        note = (f"these captures add nothing the model does not leave its own photos ({share:.2f} of the gap, "
+                f"on the run's held-out views): the gap is the model's own error")
+    else:
+        note = (f"but these captures add {share:.2f} of the gap to what the model leaves its own photos (on the "
+                f"run's held-out views): they differ from the run's captures in a way no effect of the library "
+                f"explains, so `none` is weighted by {1.0 - s:.2f}")
+    return {**decision, "confidence": float(decision["confidence"] * (1.0 - s)), "own_capture_share": float(share),
+            "reason": f"{decision['reason']}; {note}"}
+
+
+def _with_global_gain(decision: dict, scale_ref: dict | None, cfg: DiagnoseConfig) -> dict:
+    """*decision* with the overall gain between the photos and the model named, where the
+    verdict is ``none`` and the light/material scale refit alone (a per-channel gain of the
+    object, :func:`run_effects`) closes at least ``cfg.min_gap_closed`` of the held-out gap.
+    No effect of the library is shown then, but the gap is not the model's error either: the
+    capture is brighter or darker overall than the run's model of it, as a different exposure,
+    white balance, light intensity or a response curve that is nearly a gain at the capture's
+    levels make it (a fit to its own photos absorbs any such gain into the light, so this
+    arises when the run was fitted to other captures). The verdict's effect and confidence
+    are unchanged: a gain alone is no effect the library can tell apart."""
+    if decision["effect"] != "none" or decision.get("absorbed") or not scale_ref:
+        return decision
+    closed = float(scale_ref.get("gap_closed") or 0.0)
+    gain = np.asarray(scale_ref.get("rgb_gain") or [1.0, 1.0, 1.0], float)
+    if closed < cfg.min_gap_closed or not np.all(gain > 0):
+        return decision
+    stops = float(np.log2(gain).mean())
+    chroma = float(np.abs(np.log2(gain) - stops).max())
+    what = ("brighter" if stops > 0 else "darker") + f" overall than the model ({abs(stops):.2f} stops"
+    what += f", the channels within {chroma:.2f} stops of it)" if chroma < 0.05 else f", the channels up to {chroma:.2f} stops apart)"
+    return {**decision, "global_gain": {"gap_closed": closed, "rgb_gain": gain.round(4).tolist(), "stops": stops,
+                                        "channel_spread_stops": chroma},
+            "reason": f"{decision['reason']}; but a per-channel gain of the model alone ({', '.join(f'{g:.3g}' for g in gain)}) "
+                      f"closes {closed:.2f} of the held-out gap: the photos are {what}, as a different exposure, "
+                      f"white balance or light intensity than the run's own captures would make them, or a camera "
+                      f"response that is nearly a gain at these levels; no effect explains more than that gain"}
+
+
+def _verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
     # an unsupported extension is no candidate, whatever it closes (the clean captures'
     # noise extension closes 0.13-0.18 with a signature under its bar)
     candidates = [r for r in rows if r.get("supported") and not r.get("skipped")]
@@ -338,6 +395,69 @@ def make_context(buf, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=
 
 
 @dataclass
+class OwnCapture:
+    """The run's own captures beside other captures of the object taken with the same cameras:
+    what the model's error alone leaves, against which the diagnosed captures' gap is read
+    (``report["gap"]["own_capture"]``, :func:`own_capture_gap`)."""
+
+    dataset: str
+    """The directory the run was fitted to (its ``config.json``)."""
+    buffers: object | None
+    """The model's renders with the own captures' photos (None: *reason*)."""
+    views: list[int]
+    """Positions of the run's held-out views: the own photos there are what the fit never saw,
+    so they carry the model's error without the fit's own overfitting."""
+    reason: str | None = None
+    """Why there is nothing to compare against (the captures are gone, or have other cameras)."""
+
+
+def own_capture(fitted, buf) -> OwnCapture:
+    """The run's own captures rendered as *buf* (the model's renders against other captures),
+    where they are still where the run recorded them and have the same cameras."""
+    import json
+
+    from ..data import load_dataset
+    from ..data.resample import resample_viewset
+    from .buffers import with_photos
+
+    dataset = json.loads((fitted.run / "config.json").read_text()).get("dataset")
+    held = list(fitted.held)
+    if dataset is None or not Path(dataset).is_dir():
+        return OwnCapture(str(dataset), None, held, f"the run's captures ({dataset}) are not on this machine")
+    try:
+        vs = load_dataset(dataset, images=fitted.cfg.data.images)
+        vs = resample_viewset(vs, fitted.cfg.data.downscale if fitted.cfg.data.downscale > 1 else None,
+                              fitted.cfg.data.res or None)
+        own = with_photos(buf, vs)
+    except InvRenderError as e:  # other cameras: the renders do not apply to them
+        return OwnCapture(str(dataset), None, held, f"the run's captures cannot be compared pixel for pixel: {e}")
+    return OwnCapture(str(dataset), own, held)
+
+
+def own_capture_gap(ctx: Context, own: OwnCapture | None) -> dict | None:
+    """How much of the diagnosed captures' gap the model's error alone leaves, on the run's
+    held-out views: the same renders against the run's own photos there (which the fit never
+    saw) give L_own, the diagnosed photos L, and ``share`` = (L - L_own) / (L - L_floor) is the
+    part of the gap that these captures add to the model's own error, the most any effect of
+    theirs can close (an extension's gain refit may also correct part of the model's error,
+    so it can close a little more). None where the diagnosed captures are the run's own."""
+    if own is None:
+        return None
+    out = {"dataset": own.dataset, "heldout_views": [ctx.buf.view_ids[v] for v in own.views]}
+    if own.buffers is None:
+        return {**out, "share": None, "reason": own.reason}
+    m = ctx.split.eval_mask() & np.isin(np.arange(ctx.buf.n_views), own.views)[:, None, None]
+    if not m.any():
+        return {**out, "share": None, "reason": "no scored pixels in the run's held-out views"}
+    base_own = ctx.obj + (1.0 - ctx.cov) * own.buffers.background
+    l_own = float(abs_residual(own.buffers.photo, base_own)[m].mean())
+    l_here = float(abs_residual(ctx.buf.photo, ctx.base)[m].mean())
+    floor = floor_l1(ctx, ctx.base[m])
+    share = (l_here - l_own) / (l_here - floor) if l_here - floor > 1e-9 else 0.0
+    return {**out, "l1_own": l_own, "l1": l_here, "floor_l1": floor, "share": float(share), "pixels": int(m.sum())}
+
+
+@dataclass
 class Prepared:
     """A fitted run rendered against a capture: what :func:`diagnose` analyses."""
 
@@ -351,6 +471,9 @@ class Prepared:
     or None when no effect of the config needs them."""
     timings: dict
     """Seconds spent: ``render_model``, ``pathtrace``."""
+    own: OwnCapture | None = None
+    """The same renders against the run's own captures (:func:`own_capture`), where the
+    diagnosed captures are other ones; None for the run's own captures."""
 
     def context_args(self) -> dict:
         """What the analysis takes from the run besides the buffers: the path-traced layers,
@@ -394,7 +517,8 @@ def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, qu
         t1 = time.perf_counter()
         layers = render_layers(fitted, list(range(buf.n_views)), cfg.pathtrace_spp, cfg.bounces, quiet=quiet)
         t_pt = time.perf_counter() - t1
-    return Prepared(fitted, buf, layers, {"render_model": t_render, "pathtrace": t_pt})
+    own = None if fitted.own_capture else own_capture(fitted, buf)
+    return Prepared(fitted, buf, layers, {"render_model": t_render, "pathtrace": t_pt}, own)
 
 
 class SharedRenders:
@@ -449,12 +573,12 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     return analyse(prep.buffers, out, cfg, **prep.context_args(), quiet=quiet, deadline=deadline,
                    info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
                          "training_poses": prep.fitted.training_poses},
-                   timings=prep.timings)
+                   timings=prep.timings, own=prep.own)
 
 
 def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
             shadows_modelled: bool = True, quiet: bool = False, deadline: float | None = None,
-            info: dict | None = None, timings: dict | None = None) -> dict:
+            info: dict | None = None, timings: dict | None = None, own: OwnCapture | None = None) -> dict:
     """The diagnosis of rendered :class:`ModelBuffers` *buf* (no run or Mitsuba needed for
     the effects that use neither the path-traced *layers* nor *shadow_fn*): writes the maps,
     ``report.json`` and ``report.html`` into *out* and returns the report."""
@@ -482,7 +606,8 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     limits = {"light_resolution": light_resolution(ctx, gap_region) if cfg.model_limits else None,
               "light_parallax": light_parallax(ctx, gap_region) if cfg.model_limits else None}
     t_limits = time.perf_counter() - t_limits
-    decision = verdict(rows, cfg)
+    own_gap = own_capture_gap(ctx, own)
+    decision = verdict(rows, cfg, scale_ref, own_gap)
     pose = extensions.get("pose_error")
     if pose is not None and "cameras" in pose.params:
         write_refined_cameras(out / REFINED_CAMERAS, buf, pose.params["cameras"])
@@ -517,7 +642,8 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
                 "floor_status": floor_status(measured_noise(ctx)),
                 "view_ids": buf.view_ids, "heldout_views": [buf.view_ids[v] for v in split.held],
                 "scoring": ("two-fold cross-fitting over every view (the run was fitted to other photos)"
-                            if split.cross_fitted else "the run's held-out views")},
+                            if split.cross_fitted else "the run's held-out views"),
+                "own_capture": own_gap},
         "where": {"regions": where_rows, "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
                   "map_source": where_source, "residual_maps": "residual/"},
         "noise": noise_summary(ctx),

@@ -170,6 +170,18 @@ def _refined_cameras_note(report: dict) -> str:
             "<code>cameras.npz</code> and fit again, or fit with <code>--train-cameras</code>.</p>")
 
 
+def _own_capture_note(own: dict | None) -> str:
+    """The part of the gap these captures add to the model's own error (``gap.own_capture``)."""
+    if not own:
+        return ""
+    if own.get("share") is None:
+        return f"<p>Against the run's own captures: not measured ({html.escape(str(own.get('reason')))}).</p>"
+    return (f"<p>On the run's held-out views the model leaves its own captures "
+            f"(<code>{html.escape(own['dataset'])}</code>) an L1 of {own['l1_own']:.5f} and these captures "
+            f"{own['l1']:.5f} (floor {own['floor_l1']:.5f}): {own['share']:.2f} of their gap is what they add to "
+            f"the model's own error, the most any effect of theirs can close.</p>")
+
+
 def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
     from ..data.image_io import linear_to_srgb
 
@@ -188,6 +200,7 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
              f"<p>gap closed on held-out pixels {_fmt(verdict['gap_closed'], 3)}, confidence {_fmt(verdict['confidence'], 3)}."
              f" Gap: PSNR {gap['psnr']:.2f} dB, L1 {gap['l1']:.5f} (noise floor {gap['floor_l1']:.5f}).</p>",
              (f"<p>{html.escape(verdict['reason'])}.</p>" if verdict.get("reason") else ""),
+             _own_capture_note(gap.get("own_capture")),
              (f"<p>Noise floor: {html.escape(FLOOR_STATUS[gap['floor_status']])}.</p>"
               if gap.get("floor_status", "measured") != "measured" else ""),
              _refined_cameras_note(report),
