@@ -242,7 +242,7 @@ def _with_own_share(decision: dict, own: dict | None) -> dict:
         note = (f"these captures add nothing the model does not leave its own photos ({share:.2f} of the gap, "
                 f"on the run's held-out views): the gap is the model's own error")
     else:
-        note = (f"but these captures add {share:.2f} of the gap to what the model leaves its own photos (on the "
+        note = (f"these captures add {share:.2f} of the gap to what the model leaves its own photos (on the "
                 f"run's held-out views): they differ from the run's captures in a way no effect of the library "
                 f"explains, so `none` is weighted by {1.0 - s:.2f}")
     return {**decision, "confidence": float(decision["confidence"] * (1.0 - s)), "own_capture_share": float(share),
