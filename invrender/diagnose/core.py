@@ -416,8 +416,7 @@ def own_capture(fitted, buf) -> OwnCapture:
     where they are still where the run recorded them and have the same cameras."""
     import json
 
-    from ..data import load_dataset
-    from ..data.resample import resample_viewset
+    from ..optim.material import run_viewset
     from .buffers import with_photos
 
     dataset = json.loads((fitted.run / "config.json").read_text()).get("dataset")
@@ -425,10 +424,7 @@ def own_capture(fitted, buf) -> OwnCapture:
     if dataset is None or not Path(dataset).is_dir():
         return OwnCapture(str(dataset), None, held, f"the run's captures ({dataset}) are not on this machine")
     try:
-        vs = load_dataset(dataset, images=fitted.cfg.data.images)
-        vs = resample_viewset(vs, fitted.cfg.data.downscale if fitted.cfg.data.downscale > 1 else None,
-                              fitted.cfg.data.res or None)
-        own = with_photos(buf, vs)
+        own = with_photos(buf, run_viewset(fitted.cfg, dataset))
     except InvRenderError as e:  # other cameras: the renders do not apply to them
         return OwnCapture(str(dataset), None, held, f"the run's captures cannot be compared pixel for pixel: {e}")
     return OwnCapture(str(dataset), own, held)

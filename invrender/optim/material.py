@@ -86,18 +86,25 @@ def _material_model(run: Path, vs, train):
     return cfg, model_from_checkpoint(cfg, vs.K[train], vs.c2w[train], ckpts[-1])
 
 
-def run_views_and_geometry(run: Path, dataset=None):
-    """(run config, views resampled as fitted, train and held-out positions, geometry model)."""
+def run_viewset(cfg, dataset):
+    """*dataset* (a capture's path, or a loaded ``ViewSet``) resampled as the run of config
+    *cfg* was fitted (its ``[data]`` images, downscale and resolution)."""
     from ..data import load_dataset
     from ..data.resample import resample_viewset
+
+    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    return resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+
+
+def run_views_and_geometry(run: Path, dataset=None):
+    """(run config, views resampled as fitted, train and held-out positions, geometry model)."""
     from .evaluate import read_run_config
     from .trainer import holdout_split
 
     cfg = read_run_config(run)
     if dataset is None:
         dataset = json.loads((run / "config.json").read_text())["dataset"]
-    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
-    vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    vs = run_viewset(cfg, dataset)
     train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
     cfg, model = _material_model(run, vs, train)
     return cfg, vs, train, held, model
