@@ -811,8 +811,8 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert rep["gap"]["heldout_views"] == list(range(16)) and "cross-fitting" in rep["gap"]["scoring"]
     row = next(r for r in rep["effects"] if r["name"] == "exposure")
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
-    # against the run's own photos on its held-out views, the exposure is most of what this
-    # copy adds to the model's error, and the exposure extension closes about that share
+    # against the run's own photos on its held-out views, the exposure is what this copy adds
+    # to the model's error: a share of the gap well above 0
     own = rep["gap"]["own_capture"]
     assert own["dataset"] == str(blob_capture) and own["heldout_views"] == [0, 8]
     assert own["l1"] > own["l1_own"] and own["share"] > 0.3
