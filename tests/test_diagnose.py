@@ -1219,6 +1219,50 @@ def test_l1_lstsq_keeps_every_nonneg_column_at_or_above_zero():
     assert x[0] == pytest.approx(l1_lstsq(a[:, None], y)[0], rel=1e-6)
 
 
+def test_l1_fits_reach_the_lp_optimum_and_never_lose_to_their_start():
+    """Against the exact least-absolute-deviations solution (a linear programme): a near
+    light's three-column fit (gain, diffuse, specular, the
+    last two non-negative) on residuals with a few very large values, as a polished metal's
+    highlights leave them, reaches the optimum with the near light's final reweightings and
+    started from the plain gain is never worse than it, even after few reweightings (from
+    the least-squares start 4 reweightings end above the plain gain's L1: the bug this
+    guards against)."""
+    from scipy.optimize import linprog
+
+    from invrender.diagnose.effects import l1_lstsq
+    from invrender.diagnose.effects.transport import FINAL_IRLS_ITERS, SEARCH_IRLS_ITERS
+
+    rng = np.random.default_rng(0)
+    n = 3000
+    obj, diffuse = rng.uniform(0.05, 1.0, n), rng.uniform(0.0, 0.3, n)
+    specular = np.where(rng.uniform(size=n) < 0.01, rng.exponential(50.0, n), 0.0)
+    y = (0.9 * obj + rng.standard_t(1.5, n) * 0.05 * obj
+         + np.where(rng.uniform(size=n) < 0.01, rng.exponential(5.0, n), 0.0))
+    A = np.stack([obj, diffuse, specular], -1)
+
+    def lad(A, lower):  # min sum(u + v) s.t. A x + u - v = y
+        m = A.shape[1]
+        lp = linprog(np.r_[np.zeros(m), np.ones(2 * n)], A_eq=np.hstack([A, np.eye(n), -np.eye(n)]), b_eq=y,
+                     bounds=[(lo, None) for lo in lower] + [(0, None)] * (2 * n), method="highs")
+        assert lp.status == 0, lp.message
+        return lp.x[:m], lp.fun / n
+
+    def err(x, A=A):
+        return float(np.abs(A @ x - y).mean())
+
+    g = l1_lstsq(obj[:, None], y)  # the plain gain, as `channel_gain` fits it
+    e_gain = err(g, obj[:, None])
+    assert e_gain == pytest.approx(lad(obj[:, None], [None])[1], rel=0.03)
+    _, e_opt = lad(A, [None, 0.0, 0.0])
+    x0 = np.array([g[0], 0.0, 0.0])
+    assert err(l1_lstsq(A, y, iters=SEARCH_IRLS_ITERS, nonneg=(1, 2))) > e_gain  # the unwarmed fit loses
+    for iters in (1, SEARCH_IRLS_ITERS):
+        assert err(l1_lstsq(A, y, iters=iters, nonneg=(1, 2), x0=x0)) <= e_gain
+    x = l1_lstsq(A, y, iters=FINAL_IRLS_ITERS, nonneg=(1, 2), x0=x0)
+    assert x[1] >= 0 and x[2] >= 0
+    assert err(x) <= e_opt * (1 + 1e-4), (err(x) / e_opt - 1)
+
+
 def _highlight_buffers(seed: int = 7):
     """:func:`fake_buffers` with a highlight per view (an isotropic blob in the specular
     layer) and the change an anisotropic lobe would make to it about three axes: the blob

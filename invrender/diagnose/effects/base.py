@@ -120,27 +120,46 @@ class Extension:
     extension's change of the image does not show it."""
 
 
-def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable) -> np.ndarray:
+def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable,
+             x0: np.ndarray | None = None) -> np.ndarray:
     """``argmin sum |A x - y|`` by iteratively reweighted least squares: *weighted_solve*
-    ``(A, y, w) -> x`` minimises ``sum w (A x - y)^2`` under the caller's constraints."""
+    ``(A, y, w) -> x`` minimises ``sum w (A x - y)^2`` under the caller's constraints.
+
+    Started from least squares (no *x0*) it returns the last iterate. Given *x0* (a feasible
+    start, whose residual sets the first weights) it returns the iterate of lowest L1
+    objective, *x0* among them: never worse than *x0*, however few the reweightings. From a start far from the answer (the least-squares
+    solution, pulled by a column with a few very large values) IRLS converges slowly, and
+    its last iterate can be worse than a simpler model nested in it."""
     A = np.asarray(A, np.float64)
     y = np.asarray(y, np.float64)
     if len(y) == 0:
         return np.zeros(A.shape[1])
     eps = 1e-4 * max(float(np.abs(y).mean()), 1e-8)
-    w = np.ones(len(y))
-    x = np.zeros(A.shape[1])
+    if x0 is None:  # from least squares: the last iterate
+        w, x = np.ones(len(y)), np.zeros(A.shape[1])
+        for _ in range(iters):
+            x = weighted_solve(A, y, w)
+            w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
+        return x
+    best = np.asarray(x0, np.float64)
+    r = np.abs(A @ best - y)
+    w, best_err = 1.0 / np.maximum(r, eps), float(r.sum())
     for _ in range(iters):
         x = weighted_solve(A, y, w)
-        w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
-    return x
+        r = np.abs(A @ x - y)
+        w = 1.0 / np.maximum(r, eps)
+        if float(r.sum()) < best_err:
+            best, best_err = x, float(r.sum())
+    return best
 
 
-def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = ()) -> np.ndarray:
+def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = (),
+             x0: np.ndarray | None = None) -> np.ndarray:
     """Least absolute deviations ``argmin_x sum |A x - y|`` by iteratively reweighted least
     squares: the fits minimise the residual the diagnosis scores (L1), so a few badly
     modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0: the most
-    negative of them is set to 0 and the rest refitted, until none is negative."""
+    negative of them is set to 0 and the rest refitted, until none is negative. With *x0*
+    (feasible) the result is never worse than it (:func:`_irls_l1`)."""
 
     def solve(A, y, w):
         sw = np.sqrt(w)[:, None]
@@ -154,7 +173,7 @@ def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ..
                 return x
             free.remove(min(negative, key=lambda j: x[j]))
 
-    return _irls_l1(A, y, iters, solve)
+    return _irls_l1(A, y, iters, solve, x0)
 
 
 def l1_nnls(A: np.ndarray, y: np.ndarray, iters: int = 8) -> np.ndarray:

@@ -353,6 +353,19 @@ units away), clean `bowl` -0.61 (the albedo falls with it); over 16 positions 1.
 radii from the centre, clean `knot` -0.17 to +0.21 and clean `bowl` -0.35 to +0.25."""
 
 
+SEARCH_IRLS_ITERS = 4
+"""Reweightings of the near light's intensity fit at each trial position of its search, from
+least squares (a ranking of positions; a warm start from the gain here moves the positions
+found, measured in docs/benchmarks.md, twenty-third session, and is not applied)."""
+FINAL_IRLS_ITERS = 32
+"""Reweightings at the position found, whose L1 is the signature. On residuals with a few
+very large values (a polished metal's highlights) the fit from the least-squares start is
+6 % above its optimum after 4 reweightings, worse than the plain gain; from the gain it is
+within 1e-6 after 4 and 1e-8 after 16 (a synthetic problem against the exact optimum:
+``test_l1_fits_reach_the_lp_optimum_and_never_lose_to_their_start``); 32 leave margin for
+real residuals at the cost of milliseconds."""
+
+
 class NearLight(Effect):
     """A point light near the object: the fitted BRDF lit from a position found by search,
     with inverse-square falloff and shadow rays against the SDF.
@@ -472,13 +485,19 @@ class NearLight(Effect):
         obj, t = ctx.obj[ms], ctx.target_obj[ms]
         cov = b.coverage[ms][:, None]
 
-        def solve(pos, shadows=False):
+        g = channel_gain(obj, t)  # the plain gain: what the light must do better than
+        e_gain = sum(float(np.abs(g[c] * obj[:, c] - t[:, c]).mean()) for c in range(3))
+
+        def solve(pos, shadows=False, final=False):
             s_diffuse, s_specular = (cov * s for s in self._shading(ctx, pos, ms, shadows))
             coef = np.zeros((3, 3))  # per channel: gain, diffuse weight, specular weight
             err = 0.0
             for c in range(3):
                 A = np.stack([obj[:, c], s_diffuse[:, c], s_specular[:, c]], -1)
-                coef[c] = l1_lstsq(A, t[:, c], iters=4, nonneg=(1, 2))
+                if final:  # from the plain gain, converged: never worse than it
+                    coef[c] = l1_lstsq(A, t[:, c], iters=FINAL_IRLS_ITERS, nonneg=(1, 2), x0=np.array([g[c], 0.0, 0.0]))
+                else:
+                    coef[c] = l1_lstsq(A, t[:, c], iters=SEARCH_IRLS_ITERS, nonneg=(1, 2))
                 err += float(np.abs(A @ coef[c] - t[:, c]).mean())
             return err, coef
 
@@ -492,9 +511,7 @@ class NearLight(Effect):
             if best is None or res.fun < best[0]:
                 best = (res.fun, res.x)
         pos = best[1]
-        e_light, coef = solve(pos, shadows=True)
-        g = channel_gain(obj, t)
-        e_gain = sum(float(np.abs(g[c] * obj[:, c] - t[:, c]).mean()) for c in range(3))
+        e_light, coef = solve(pos, shadows=True, final=True)
         ctx.cache["near"] = (pos, coef, 1.0 - e_light / max(e_gain, 1e-12))
         return ctx.cache["near"]
 
