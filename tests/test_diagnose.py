@@ -1220,8 +1220,9 @@ def test_l1_lstsq_keeps_every_nonneg_column_at_or_above_zero():
 
 
 def test_l1_fits_reach_the_lp_optimum_and_never_lose_to_their_start():
-    """Against the exact least-absolute-deviations solution (a linear programme): a near
-    light's three-column fit (gain, diffuse, specular, the
+    """Against the exact least-absolute-deviations solution (a linear programme): the
+    one-column gain of `l1_gain` (the near light's baseline) is exact; a near light's
+    three-column fit (gain, diffuse, specular, the
     last two non-negative) on residuals with a few very large values, as a polished metal's
     highlights leave them, reaches the optimum with the near light's final reweightings and
     started from the plain gain is never worse than it, even after few reweightings (from
@@ -1230,6 +1231,7 @@ def test_l1_fits_reach_the_lp_optimum_and_never_lose_to_their_start():
     from scipy.optimize import linprog
 
     from invrender.diagnose.effects import l1_lstsq
+    from invrender.diagnose.effects.base import l1_gain
     from invrender.diagnose.effects.transport import FINAL_IRLS_ITERS, SEARCH_IRLS_ITERS
 
     rng = np.random.default_rng(0)
@@ -1250,9 +1252,9 @@ def test_l1_fits_reach_the_lp_optimum_and_never_lose_to_their_start():
     def err(x, A=A):
         return float(np.abs(A @ x - y).mean())
 
-    g = l1_lstsq(obj[:, None], y)  # the plain gain, as `channel_gain` fits it
+    g = np.array([l1_gain(obj, y)])  # the plain gain, exact, as the near light's baseline
     e_gain = err(g, obj[:, None])
-    assert e_gain == pytest.approx(lad(obj[:, None], [None])[1], rel=0.03)
+    assert e_gain == pytest.approx(lad(obj[:, None], [None])[1], rel=1e-9)
     _, e_opt = lad(A, [None, 0.0, 0.0])
     x0 = np.array([g[0], 0.0, 0.0])
     assert err(l1_lstsq(A, y, iters=SEARCH_IRLS_ITERS, nonneg=(1, 2))) > e_gain  # the unwarmed fit loses

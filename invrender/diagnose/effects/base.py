@@ -127,9 +127,10 @@ def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable,
 
     Started from least squares (no *x0*) it returns the last iterate. Given *x0* (a feasible
     start, whose residual sets the first weights) it returns the iterate of lowest L1
-    objective, *x0* among them: never worse than *x0*, however few the reweightings. From a start far from the answer (the least-squares
-    solution, pulled by a column with a few very large values) IRLS converges slowly, and
-    its last iterate can be worse than a simpler model nested in it."""
+    objective, *x0* among them: never worse than *x0*, however few the reweightings. From a
+    start far from the answer (the least-squares solution, pulled by a column with a few
+    very large values) IRLS converges slowly, and its last iterate can be worse than a
+    simpler model nested in it."""
     A = np.asarray(A, np.float64)
     y = np.asarray(y, np.float64)
     if len(y) == 0:
@@ -151,6 +152,22 @@ def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable,
         if float(r.sum()) < best_err:
             best, best_err = x, float(r.sum())
     return best
+
+
+def l1_gain(x: np.ndarray, y: np.ndarray) -> float:
+    """The exact ``argmin_g sum |g x - y|`` over ``[N]`` samples: ``sum |x_i| |g - y_i / x_i|``
+    is minimised by the median of the ratios ``y_i / x_i`` weighted by ``|x_i|`` (samples
+    with x_i = 0 add a constant). 0 where every x_i is 0. (:func:`channel_gain` still
+    reweights 8 times, which can leave its L1 a per cent above this one's.)"""
+    x = np.asarray(x, np.float64).reshape(-1)
+    y = np.asarray(y, np.float64).reshape(-1)
+    at = x != 0
+    if not at.any():
+        return 0.0
+    ratio, w = y[at] / x[at], np.abs(x[at])
+    order = np.argsort(ratio)
+    cum = np.cumsum(w[order])
+    return float(ratio[order][np.searchsorted(cum, 0.5 * cum[-1])])
 
 
 def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = (),

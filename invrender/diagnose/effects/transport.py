@@ -10,7 +10,7 @@ from ...nn import array3f
 from ..where import luminance
 from .base import (
     CORRELATION_SUPPORT, Context, Effect, Extension, Signature, _direction_basis, _interior,
-    change_beyond_gain, channel_gain, corr, l1_lstsq, l1_nnls, light_outside_silhouette, refit_gain,
+    change_beyond_gain, corr, l1_gain, l1_lstsq, l1_nnls, light_outside_silhouette, refit_gain,
 )
 from .baked import BAKED_SIGNIFICANCE, BAKED_SLOPE, baked_gain_slope
 from .camera import Exposure, follows_viewpoint
@@ -485,7 +485,9 @@ class NearLight(Effect):
         obj, t = ctx.obj[ms], ctx.target_obj[ms]
         cov = b.coverage[ms][:, None]
 
-        g = channel_gain(obj, t)  # the plain gain: what the light must do better than
+        # the plain gain, exact: what the light must do better than. A gain left short of its
+        # optimum would count as light what the light's own gain column converges further
+        g = np.array([l1_gain(obj[:, c], t[:, c]) for c in range(3)])
         e_gain = sum(float(np.abs(g[c] * obj[:, c] - t[:, c]).mean()) for c in range(3))
 
         def solve(pos, shadows=False, final=False):
