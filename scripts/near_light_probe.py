@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import pickle
 import subprocess
 import time
 from pathlib import Path
@@ -26,8 +25,10 @@ from pathlib import Path
 import numpy as np
 
 import invrender  # noqa: F401  (libLLVM before drjit)
-from invrender.diagnose.core import DiagnoseConfig, SharedRenders, prepare
+from invrender.diagnose.core import SharedRenders
 from invrender.diagnose.effects import LIBRARY
+
+from glossy_limits_probe import load  # noqa: E402  (scripts/ is first on the path of a script)
 
 
 def package_version() -> str:
@@ -51,15 +52,7 @@ def main() -> None:
     effect = LIBRARY["near_light"]
     rows = []
     for capture in map(Path, args.captures):
-        cache = keep / f"{capture.name}.pkl" if keep else None
-        if cache is not None and cache.exists():
-            kw = pickle.loads(cache.read_bytes())
-        else:
-            kw = shared.inputs(str(capture))
-            if cache is not None:
-                keep.mkdir(parents=True, exist_ok=True)
-                cache.write_bytes(pickle.dumps(kw, protocol=4))
-        ctx = prepare(args.run, str(capture), DiagnoseConfig(), buffers=kw["buffers"], layers=kw["layers"]).context()
+        _, ctx = load(args.run, capture, shared, keep)  # the renders kept / reused as the glossy probe does
         t0 = time.perf_counter()
         pos, coef, explained = effect._fit(ctx)
         seconds = time.perf_counter() - t0
