@@ -842,8 +842,12 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     tau = np.array([c["tau_world"] for c in pose["params"]["cameras"]])
     np.testing.assert_allclose(moved, np.linalg.norm(tau, axis=1), atol=1e-6)
     # an exposure moves no camera's image by a pixel (the view's gain is profiled out of the
-    # refinement; without that the cameras moved by up to 0.78 units, a quarter of their distance)
-    assert max(c["median_motion_px"] for c in pose["params"]["cameras"]) < 1.0 and moved.max() < 0.2
+    # refinement; without that the cameras moved by up to 0.78 units, a quarter of their distance).
+    # What they still move is the tiny model's own error, which varies with the fit (its
+    # gradients add in a varying order on 2 threads): the largest move was 0.11, 0.13 and
+    # 0.23 units on three fits of this fixture, at median motions of 0.44 px and less
+    motion = [c["median_motion_px"] for c in pose["params"]["cameras"]]
+    assert max(motion) < 1.0 and moved.max() < 0.35, (moved.round(3), motion)
 
 
 def test_shared_renders_render_once_per_camera_set_and_diagnose_as_a_fresh_render(blob_material_run, blob_capture,
@@ -1203,7 +1207,8 @@ def test_near_light_found_from_its_highlights_when_the_albedo_absorbed_its_diffu
 def test_l1_lstsq_keeps_every_nonneg_column_at_or_above_zero():
     """Two columns held non-negative whose unconstrained fits are both negative: both end at
     0 (clipping one and refitting must not leave the other negative), and the free column
-    takes the least-absolute-deviations fit of what is left."""
+    takes the least-absolute-deviations fit of what is left (within IRLS's convergence of
+    the exact one-column solution)."""
     from invrender.diagnose.effects import l1_lstsq
 
     rng = np.random.default_rng(3)
@@ -1216,7 +1221,9 @@ def test_l1_lstsq_keeps_every_nonneg_column_at_or_above_zero():
     x = l1_lstsq(A, y, nonneg=(1, 2))
     assert x[1] >= 0 and x[2] >= 0
     assert x[1] == 0 and x[2] == 0
-    assert x[0] == pytest.approx(l1_lstsq(a[:, None], y)[0], rel=1e-6)
+    g = l1_lstsq(a[:, None], y)[0]  # exact (a weighted median); the clipped fit is IRLS
+    assert x[0] == pytest.approx(g, rel=1e-2)
+    assert np.abs(x[0] * a - y).mean() <= np.abs(g * a - y).mean() * (1 + 1e-3)
 
 
 def test_l1_fits_reach_the_lp_optimum_and_never_lose_to_their_start():

@@ -170,6 +170,13 @@ def l1_gain(x: np.ndarray, y: np.ndarray) -> float:
     return float(ratio[order][np.searchsorted(cum, 0.5 * cum[-1])])
 
 
+GRAM_RCOND = 1e-13
+"""Relative cut of the normal equations' singular values in :func:`l1_lstsq`'s reweighted
+solves: 1e-13 of the largest squared singular value of the weighted columns, i.e. their
+singular values below about 3e-7 of the largest, a column the others reproduce to that
+precision (float64 Gram matrices hold about 1e-16 of it)."""
+
+
 def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = (),
              x0: np.ndarray | None = None) -> np.ndarray:
     """Least absolute deviations ``argmin_x sum |A x - y|`` by iteratively reweighted least
@@ -177,14 +184,22 @@ def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ..
     modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0: the most
     negative of them is set to 0 and the rest refitted, until none is negative. With *x0*
     (feasible) the result is never worse than it (:func:`_irls_l1`)."""
+    A = np.asarray(A)
+    if A.ndim == 2 and A.shape[1] == 1 and not nonneg and len(y):
+        return np.array([l1_gain(A[:, 0], y)])
 
     def solve(A, y, w):
-        sw = np.sqrt(w)[:, None]
+        # the weighted problem through its (columns x columns) normal equations: the same
+        # minimiser as the tall weighted problem, at a fraction of its cost (the near light
+        # solves thousands of these); a cut of the Gram matrix's small singular values
+        # (the squares of the tall matrix's) leaves degenerate columns at the least norm
+        Aw = A * w[:, None]
+        gram, rhs = Aw.T @ A, Aw.T @ y
         free = list(range(A.shape[1]))
         while True:
             x = np.zeros(A.shape[1])
             if free:
-                x[free], *_ = np.linalg.lstsq(A[:, free] * sw, y * sw[:, 0], rcond=None)
+                x[free] = np.linalg.lstsq(gram[np.ix_(free, free)], rhs[free], rcond=GRAM_RCOND)[0]
             negative = [j for j in nonneg if j in free and x[j] < 0]
             if not negative:
                 return x

@@ -354,9 +354,13 @@ radii from the centre, clean `knot` -0.17 to +0.21 and clean `bowl` -0.35 to +0.
 
 
 SEARCH_IRLS_ITERS = 4
-"""Reweightings of the near light's intensity fit at each trial position of its search, from
-least squares (a ranking of positions; a warm start from the gain here moves the positions
-found, measured in docs/benchmarks.md, twenty-third session, and is not applied)."""
+"""Reweightings of the near light's intensity fit at each trial position of its search (a
+ranking of positions), from each of two starts, the better kept: least squares, which a
+few very large highlight values pull far off (alone, it placed the polished-metal
+capture's near light 2.8 from the truth, where the fit was no better than the plain gain),
+and the plain gain, which converges slowly where the light is strong (its
+weights start at 0: on the absorbed-near-light test's photos its L1 at the true position
+was 7 % above the least-squares start's). docs/benchmarks.md, twenty-fourth session."""
 FINAL_IRLS_ITERS = 32
 """Reweightings at the position found, whose L1 is the signature. On residuals with a few
 very large values (a polished metal's highlights) the fit from the least-squares start is
@@ -496,10 +500,18 @@ class NearLight(Effect):
             err = 0.0
             for c in range(3):
                 A = np.stack([obj[:, c], s_diffuse[:, c], s_specular[:, c]], -1)
-                if final:  # from the plain gain, converged: never worse than it
-                    coef[c] = l1_lstsq(A, t[:, c], iters=FINAL_IRLS_ITERS, nonneg=(1, 2), x0=np.array([g[c], 0.0, 0.0]))
-                else:
-                    coef[c] = l1_lstsq(A, t[:, c], iters=SEARCH_IRLS_ITERS, nonneg=(1, 2))
+
+                def l1_of(x):
+                    return float(np.abs(A @ x - t[:, c]).sum())
+
+                # two starts, the better kept: from least squares (slow where a few very
+                # large highlight values pull it) and from the plain gain (slow where the
+                # light is strong: its weights start at 0)
+                x = min((l1_lstsq(A, t[:, c], iters=SEARCH_IRLS_ITERS, nonneg=(1, 2), x0=x0)
+                         for x0 in (None, np.array([g[c], 0.0, 0.0]))), key=l1_of)
+                if final:  # converged from there: never worse than it, so than the gain
+                    x = l1_lstsq(A, t[:, c], iters=FINAL_IRLS_ITERS, nonneg=(1, 2), x0=x)
+                coef[c] = x
                 err += float(np.abs(A @ coef[c] - t[:, c]).mean())
             return err, coef
 
