@@ -157,11 +157,12 @@ def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable,
 def l1_gain(x: np.ndarray, y: np.ndarray) -> float:
     """The exact ``argmin_g sum |g x - y|`` over ``[N]`` samples: ``sum |x_i| |g - y_i / x_i|``
     is minimised by the median of the ratios ``y_i / x_i`` weighted by ``|x_i|`` (samples
-    with x_i = 0 add a constant). 0 where every x_i is 0. (:func:`channel_gain` still
-    reweights 8 times, which can leave its L1 a per cent above this one's.)"""
+    with x_i = 0 add a constant). Samples where x or y is not finite are left out. 0 where
+    every x_i is 0. (:func:`l1_lstsq` uses it for a single column: 8 reweightings left
+    the L1 up to 1.5 % above this one's.)"""
     x = np.asarray(x, np.float64).reshape(-1)
     y = np.asarray(y, np.float64).reshape(-1)
-    at = x != 0
+    at = (x != 0) & np.isfinite(x) & np.isfinite(y)
     if not at.any():
         return 0.0
     ratio, w = y[at] / x[at], np.abs(x[at])
@@ -171,10 +172,11 @@ def l1_gain(x: np.ndarray, y: np.ndarray) -> float:
 
 
 GRAM_RCOND = 1e-13
-"""Relative cut of the normal equations' singular values in :func:`l1_lstsq`'s reweighted
-solves: 1e-13 of the largest squared singular value of the weighted columns, i.e. their
-singular values below about 3e-7 of the largest, a column the others reproduce to that
-precision (float64 Gram matrices hold about 1e-16 of it)."""
+"""Relative cut of the singular values of the normal equations in :func:`l1_lstsq`'s
+reweighted solves, after each weighted column is scaled to unit norm (so a column's size
+does not matter, only its independence): 1e-13 of the largest squared singular value, i.e.
+the scaled columns' singular values below about 3e-7 of the largest, a column the others
+reproduce to that precision (a float64 Gram matrix holds about 1e-16 of it)."""
 
 
 def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ...] = (),
@@ -183,23 +185,30 @@ def l1_lstsq(A: np.ndarray, y: np.ndarray, iters: int = 8, nonneg: tuple[int, ..
     squares: the fits minimise the residual the diagnosis scores (L1), so a few badly
     modelled highlights do not drag a gain. Columns in *nonneg* are clipped at 0: the most
     negative of them is set to 0 and the rest refitted, until none is negative. With *x0*
-    (feasible) the result is never worse than it (:func:`_irls_l1`)."""
+    (feasible) the result is never worse than it (:func:`_irls_l1`). A single column is
+    solved exactly (:func:`l1_gain`, clipped at 0 when it is in *nonneg*), without
+    reweighting."""
     A = np.asarray(A)
-    if A.ndim == 2 and A.shape[1] == 1 and not nonneg and len(y):
-        return np.array([l1_gain(A[:, 0], y)])
+    if A.ndim == 2 and A.shape[1] == 1 and len(y):  # convex in one variable: clipped at 0 if held there
+        g = l1_gain(A[:, 0], y)
+        return np.array([max(g, 0.0) if 0 in nonneg else g])
 
     def solve(A, y, w):
         # the weighted problem through its (columns x columns) normal equations: the same
         # minimiser as the tall weighted problem, at a fraction of its cost (the near light
         # solves thousands of these); a cut of the Gram matrix's small singular values
         # (the squares of the tall matrix's) leaves degenerate columns at the least norm
+        # (of the unit-norm columns' weights)
         Aw = A * w[:, None]
         gram, rhs = Aw.T @ A, Aw.T @ y
+        d = np.sqrt(np.diag(gram))  # each weighted column's norm: solved in unit-norm columns
+        d[d == 0] = 1.0
+        gram, rhs = gram / np.outer(d, d), rhs / d
         free = list(range(A.shape[1]))
         while True:
             x = np.zeros(A.shape[1])
             if free:
-                x[free] = np.linalg.lstsq(gram[np.ix_(free, free)], rhs[free], rcond=GRAM_RCOND)[0]
+                x[free] = np.linalg.lstsq(gram[np.ix_(free, free)], rhs[free], rcond=GRAM_RCOND)[0] / d[free]
             negative = [j for j in nonneg if j in free and x[j] < 0]
             if not negative:
                 return x
@@ -229,7 +238,7 @@ def l1_nnls(A: np.ndarray, y: np.ndarray, iters: int = 8) -> np.ndarray:
 
 
 def channel_gain(x: np.ndarray, y: np.ndarray) -> np.ndarray:
-    """Per-channel L1 gain of y ~ g x over ``[N, 3]`` samples."""
+    """Per-channel L1 gain of y ~ g x over ``[N, 3]`` samples (exact: :func:`l1_gain`)."""
     return np.array([l1_lstsq(x[:, c:c + 1], y[:, c])[0] for c in range(x.shape[1])])
 
 
