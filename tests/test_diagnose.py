@@ -845,7 +845,8 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     # refinement; without that the cameras moved by up to 0.78 units, a quarter of their distance).
     # What they still move is the tiny model's own error, which varies with the fit (its
     # gradients add in a varying order on 2 threads): the largest move was 0.11, 0.13 and
-    # 0.23 units on three fits of this fixture, at median motions of 0.44 px and less
+    # 0.23 units on three fits of this fixture, at median motions under 1 px (at most 0.44 px
+    # on the first two)
     motion = [c["median_motion_px"] for c in pose["params"]["cameras"]]
     assert max(motion) < 1.0 and moved.max() < 0.35, (moved.round(3), motion)
 
