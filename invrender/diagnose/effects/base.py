@@ -136,22 +136,20 @@ def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable,
     if len(y) == 0:
         return np.zeros(A.shape[1])
     eps = 1e-4 * max(float(np.abs(y).mean()), 1e-8)
+    best = None  # (x, its L1), tracked from a given start only
     if x0 is None:  # from least squares: the last iterate
-        w, x = np.ones(len(y)), np.zeros(A.shape[1])
-        for _ in range(iters):
-            x = weighted_solve(A, y, w)
-            w = 1.0 / np.maximum(np.abs(A @ x - y), eps)
-        return x
-    best = np.asarray(x0, np.float64)
-    r = np.abs(A @ best - y)
-    w, best_err = 1.0 / np.maximum(r, eps), float(r.sum())
+        x, w = np.zeros(A.shape[1]), np.ones(len(y))
+    else:
+        x = np.asarray(x0, np.float64)
+        r = np.abs(A @ x - y)
+        w, best = 1.0 / np.maximum(r, eps), (x, float(r.sum()))
     for _ in range(iters):
         x = weighted_solve(A, y, w)
         r = np.abs(A @ x - y)
         w = 1.0 / np.maximum(r, eps)
-        if float(r.sum()) < best_err:
-            best, best_err = x, float(r.sum())
-    return best
+        if best is not None and float(r.sum()) < best[1]:
+            best = (x, float(r.sum()))
+    return x if best is None else best[0]
 
 
 def l1_gain(x: np.ndarray, y: np.ndarray) -> float:

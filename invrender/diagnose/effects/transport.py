@@ -10,7 +10,7 @@ from ...nn import array3f
 from ..where import luminance
 from .base import (
     CORRELATION_SUPPORT, Context, Effect, Extension, Signature, _direction_basis, _interior,
-    change_beyond_gain, corr, l1_gain, l1_lstsq, l1_nnls, light_outside_silhouette, refit_gain,
+    change_beyond_gain, channel_gain, corr, l1_lstsq, l1_nnls, light_outside_silhouette, refit_gain,
 )
 from .baked import BAKED_SIGNIFICANCE, BAKED_SLOPE, baked_gain_slope
 from .camera import Exposure, follows_viewpoint
@@ -491,7 +491,7 @@ class NearLight(Effect):
 
         # the plain gain, exact: what the light must do better than. A gain left short of its
         # optimum would count as light what the light's own gain column converges further
-        g = np.array([l1_gain(obj[:, c], t[:, c]) for c in range(3)])
+        g = channel_gain(obj, t)
         e_gain = sum(float(np.abs(g[c] * obj[:, c] - t[:, c]).mean()) for c in range(3))
 
         def solve(pos, shadows=False, final=False):
@@ -512,7 +512,7 @@ class NearLight(Effect):
                 if final:  # converged from there: never worse than it, so than the gain
                     x = l1_lstsq(A, t[:, c], iters=FINAL_IRLS_ITERS, nonneg=(1, 2), x0=x)
                 coef[c] = x
-                err += float(np.abs(A @ coef[c] - t[:, c]).mean())
+                err += l1_of(x) / len(t)
             return err, coef
 
         cands = [r * d for r in (1.3, 1.8, 2.6, 4.0) for d in fibonacci_sphere(48)]
