@@ -811,11 +811,19 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     assert rep["gap"]["heldout_views"] == list(range(16)) and "cross-fitting" in rep["gap"]["scoring"]
     row = next(r for r in rep["effects"] if r["name"] == "exposure")
     assert row["gap_closed"] > 0.3 and row["heldout_psnr_after"] > row["heldout_psnr_before"] + 1.0
-    # against the run's own photos on its held-out views, the exposure is what this copy adds
-    # to the model's error: a share of the gap well above 0
+    # against the run's own photos, the exposure is what this copy adds to the model's error: a
+    # share of the gap well above 0, read on the pixels the gap is scored on (every view's eval
+    # blocks, as written in the residual maps) and on the run's held-out views alone
     own = rep["gap"]["own_capture"]
     assert own["dataset"] == str(blob_capture) and own["heldout_views"] == [0, 8]
-    assert own["l1"] > own["l1_own"] and own["share"] > 0.3
+    assert own["l1"] > own["l1_own"] and own["share"] > 0.3 and own["share_heldout"] > 0.3
+    from invrender.data.image_io import read_exr_channels
+
+    scored = [read_exr_channels(out / "residual" / f"{v:04d}.exr")["scored"] > 0.5 for v in range(16)]
+    assert own["pixels"] == sum(int(m.sum()) for m in scored)
+    assert own["heldout"]["pixels"] == int(scored[0].sum() + scored[8].sum())
+    assert own["l1"] == pytest.approx(rep["gap"]["heldout_l1"], rel=1e-6)
+    assert own["floor_l1"] == pytest.approx(rep["gap"]["floor_l1"], rel=1e-6)
     # the model's own light-resolution limit is measured beside the effects, and a light
     # shared by the views explains less of a per-view exposure than the exposure does
     lr = rep["model_limits"]["light_resolution"]

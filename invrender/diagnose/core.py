@@ -239,12 +239,12 @@ def _with_own_share(decision: dict, own: dict | None) -> dict:
         return decision
     s = float(np.clip(share, 0.0, 1.0))
     if s < 0.1:
-        note = (f"these captures add nothing the model does not leave its own photos ({share:.2f} of the gap, "
-                f"on the run's held-out views): the gap is the model's own error")
+        note = (f"these captures add nothing the model does not leave its own photos ({share:.2f} of the gap): "
+                f"the gap is the model's own error")
     else:
-        note = (f"these captures add {share:.2f} of the gap to what the model leaves its own photos (on the "
-                f"run's held-out views): they differ from the run's captures in a way no effect of the library "
-                f"explains, so `none` is weighted by {1.0 - s:.2f}")
+        note = (f"these captures add {share:.2f} of the gap to what the model leaves its own photos: they "
+                f"differ from the run's captures in a way no effect of the library explains, so `none` is weighted "
+                f"by {1.0 - s:.2f}")
     return {**decision, "confidence": float(decision["confidence"] * (1.0 - s)), "own_capture_share": float(share),
             "reason": f"{decision['reason']}; {note}"}
 
@@ -406,7 +406,7 @@ class OwnCapture:
     """The model's renders with the own captures' photos (None: *reason*)."""
     views: list[int]
     """Positions of the run's held-out views: the own photos there are what the fit never saw,
-    so they carry the model's error without the fit's own overfitting."""
+    so they carry the model's error without the fit's own overfitting (``share_heldout``)."""
     reason: str | None = None
     """Why there is nothing to compare against (the captures are gone, or have other cameras)."""
 
@@ -431,26 +431,44 @@ def own_capture(fitted, buf) -> OwnCapture:
 
 
 def own_capture_gap(ctx: Context, own: OwnCapture | None) -> dict | None:
-    """How much of the diagnosed captures' gap the model's error alone leaves, on the run's
-    held-out views: the same renders against the run's own photos there (which the fit never
-    saw) give L_own, the diagnosed photos L, and ``share`` = (L - L_own) / (L - L_floor) is the
-    part of the gap that these captures add to the model's own error, the most any effect of
-    theirs can close (an extension's gain refit may also correct part of the model's error,
-    so it can close a little more). None where the diagnosed captures are the run's own."""
+    """How much of the diagnosed captures' gap the model's error alone leaves: the same renders
+    against the run's own photos give L_own, the diagnosed photos L, and ``share`` =
+    (L - L_own) / (L - L_floor) is the part of the gap that these captures add to the model's
+    own error, the most any effect of theirs can close (an extension's gain refit may also
+    correct part of the model's error, so it can close a little more). None where the
+    diagnosed captures are the run's own.
+
+    ``share`` is read on the pixels the gap is scored on (every view's eval blocks, the
+    diagnosed captures being other photos), so it speaks of the same gap as ``gap.l1``.
+    ``share_heldout`` is read on the run's held-out views alone, whose own photos the fit
+    never saw: it holds no trace of the fit's overfitting to its own photos, but it speaks
+    only of those views, which can see another gap (4 views out of 32, all on one side of
+    the synthetic orbit). The overfitting lowers L_own on the training views, which raises
+    ``share`` by that amount over L - L_floor: measured 0.0004 of an L_own of 0.026 on the
+    synthetic ``knot``, under 0.0001 of 0.013 on its polished metal (docs/benchmarks.md,
+    twenty-fifth session), so 0.02 of the share of a gap 0.02 above the floor."""
     if own is None:
         return None
     out = {"dataset": own.dataset, "heldout_views": [ctx.buf.view_ids[v] for v in own.views]}
     if own.buffers is None:
-        return {**out, "share": None, "reason": own.reason}
-    m = ctx.split.eval_mask() & np.isin(np.arange(ctx.buf.n_views), own.views)[:, None, None]
-    if not m.any():
-        return {**out, "share": None, "reason": "no scored pixels in the run's held-out views"}
+        return {**out, "share": None, "share_heldout": None, "reason": own.reason}
+    scored = ctx.split.eval_mask()
+    held = scored & np.isin(np.arange(ctx.buf.n_views), own.views)[:, None, None]
+    if not scored.any():
+        return {**out, "share": None, "share_heldout": None, "reason": "no scored pixels"}
     base_own = ctx.obj + (1.0 - ctx.cov) * own.buffers.background
-    l_own = float(abs_residual(own.buffers.photo, base_own)[m].mean())
-    l_here = float(abs_residual(ctx.buf.photo, ctx.base)[m].mean())
-    floor = floor_l1(ctx, ctx.base[m])
-    share = (l_here - l_own) / (l_here - floor) if l_here - floor > 1e-9 else 0.0
-    return {**out, "l1_own": l_own, "l1": l_here, "floor_l1": floor, "share": float(share), "pixels": int(m.sum())}
+    err_own = abs_residual(own.buffers.photo, base_own)
+    err = abs_residual(ctx.buf.photo, ctx.base)
+
+    def on(m: np.ndarray) -> dict:
+        l_own, l_here = float(err_own[m].mean()), float(err[m].mean())
+        floor = floor_l1(ctx, ctx.base[m])
+        share = (l_here - l_own) / (l_here - floor) if l_here - floor > 1e-9 else 0.0
+        return {"l1_own": l_own, "l1": l_here, "floor_l1": floor, "share": float(share), "pixels": int(m.sum())}
+
+    every, heldout = on(scored), (on(held) if held.any() else None)
+    return {**out, **every, "views": "every scored view",
+            "share_heldout": None if heldout is None else heldout["share"], "heldout": heldout}
 
 
 @dataclass

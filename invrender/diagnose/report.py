@@ -176,10 +176,13 @@ def _own_capture_note(own: dict | None) -> str:
         return ""
     if own.get("share") is None:
         return f"<p>Against the run's own captures: not measured ({html.escape(str(own.get('reason')))}).</p>"
-    return (f"<p>On the run's held-out views the model leaves its own captures "
+    held = own.get("share_heldout")
+    held_note = "" if held is None else (
+        f" On the run's held-out views alone (whose own photos the fit never saw) the share is {held:.2f}.")
+    return (f"<p>On the scored pixels the model leaves its own captures "
             f"(<code>{html.escape(own['dataset'])}</code>) an L1 of {own['l1_own']:.5f} and these captures "
             f"{own['l1']:.5f} (floor {own['floor_l1']:.5f}): {own['share']:.2f} of their gap is what they add to "
-            f"the model's own error, the most any effect of theirs can close.</p>")
+            f"the model's own error, the most any effect of theirs can close.{held_note}</p>")
 
 
 def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
