@@ -141,15 +141,31 @@ def main() -> None:
     ap.add_argument("--rescore", action="store_true",
                     help="recompute the verdicts of the reports already in --out/diagnoses with the current "
                          "verdict rule (no synthesis, fitting or analysis) and summarise them")
+    ap.add_argument("--merge", default="",
+                    help="with --rescore: more --out directories (comma-separated, same mode) whose stored "
+                         "reports are re-scored too and summarised with --out's in one table")
     args = ap.parse_args()
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    if args.merge and not args.rescore:
+        raise SystemExit("--merge summarises stored reports: pass it with --rescore")
     if args.rescore:
         stored = json.loads((out / "results.json").read_text())
         results = [rescore(res, out, stored["mode"]) for res in stored["results"]]
         (out / "results.json").write_text(json.dumps({"mode": stored["mode"], "results": results}, indent=1))
+        for other in [Path(d) for d in args.merge.split(",") if d]:
+            more = json.loads((other / "results.json").read_text())
+            if more["mode"] != stored["mode"]:
+                raise SystemExit(f"--merge {other}: its cases were run in mode {more['mode']!r}, --out {out}'s in "
+                                 f"{stored['mode']!r}; a table holds one mode")
+            clash = {r["case"] for r in results} & {r["case"] for r in more["results"]}
+            if clash:
+                raise SystemExit(f"--merge {other}: cases {sorted(clash)} are also in an earlier directory; "
+                                 f"a case may be counted once (leave one of the directories out)")
+            results += [rescore(res, other, more["mode"]) for res in more["results"]]
         note = (f"verdicts re-scored from the stored reports with the current rule "
-                f"(`python scripts/validate_diagnosis.py --out {args.out} --rescore`)")
+                f"(`python scripts/validate_diagnosis.py --out {args.out} --rescore"
+                + (f" --merge {args.merge}" if args.merge else "") + "`)")
         summary = summarise(results, stored["mode"], None, args, rescored=note)
         (out / "summary.md").write_text(summary)
         print(summary)
@@ -230,8 +246,11 @@ def main() -> None:
 
 def _own_share(rep: dict) -> float | None:
     """The report's estimate of the captures' share of the gap against the run's own captures
-    (``gap.own_capture.share``; None for the run's own captures and older reports)."""
-    return (rep["gap"].get("own_capture") or {}).get("share")
+    (``gap.own_capture.share``), read on every scored view. None for the run's own captures and
+    for reports before the twenty-fifth session, whose ``share`` was read on the run's held-out
+    views alone (they have no ``share_heldout``) and so speaks of another gap."""
+    own = rep["gap"].get("own_capture") or {}
+    return own.get("share") if "share_heldout" in own else None
 
 
 def write_benchmarks(path: Path, mode: str, summary: str) -> None:
@@ -334,9 +353,11 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
         lines.append(f"| {t} | " + " | ".join(str(sum(r["predicted"] == p for r in rows)) for p in names) + " |")
     lines.append("")
     with_share = any(r.get("gap_share_true_effect") is not None for r in results)
+    with_own = any(r.get("gap_share_own_capture") is not None for r in results)
     lines.append("| effect | cases | top-1 | localisation IoU | gap closed (true effect, held-out) |"
-                 + (" true effect's share of the gap |" if with_share else ""))
-    lines.append("|---|---|---|---|---|" + ("---|" if with_share else ""))
+                 + (" true effect's share of the gap |" if with_share else "")
+                 + (" the captures' share against the run's own (no ground truth) |" if with_own else ""))
+    lines.append("|---|---|---|---|---|" + ("---|" if with_share else "") + ("---|" if with_own else ""))
     for t in names:
         rows = [r for r in results if r["effect"] == t]
         if not rows:
@@ -344,9 +365,11 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
         loc = [r["localisation_iou"] for r in rows if r["localisation_iou"] is not None]
         gc = [r["gap_closed_true"] for r in rows if r["gap_closed_true"] is not None]
         share = [r["gap_share_true_effect"] for r in rows if r.get("gap_share_true_effect") is not None]
+        own = [r["gap_share_own_capture"] for r in rows if r.get("gap_share_own_capture") is not None]
         lines.append(f"| {t} | {len(rows)} | {np.mean([r['predicted'] == t for r in rows]):.2f} | "
                      f"{np.mean(loc) if loc else float('nan'):.2f} | {np.mean(gc) if gc else float('nan'):.2f} |"
-                     + (f" {np.mean(share) if share else float('nan'):.2f} |" if with_share else ""))
+                     + (f" {np.mean(share) if share else float('nan'):.2f} |" if with_share else "")
+                     + (f" {np.mean(own) if own else float('nan'):.2f} |" if with_own else ""))
     absorbed = [r for r in results if r["effect"] in ("none", "interreflection", "tone_curve", "near_light")
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
     if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics
