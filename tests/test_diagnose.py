@@ -478,6 +478,51 @@ def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
     assert not stats["object"].supported
 
 
+def test_vignetting_against_own_captures_reads_the_slope_the_captures_add(tmp_path):
+    """Other captures of the object, read against the run's own (``Context.own``). The model
+    misses a brightening that its own photos show where a point is imaged further out (a model
+    error whose within-point radial slope is positive, as the clean synthetic `bowl` fits'
+    are), and the diagnosed photos add a lens falloff to it. Against the model the slope is
+    the sum of the two and the gate turns it down; against the own photos the model's error
+    cancels and the falloff is read alone, the same across the points as within them. A
+    second capture with no falloff reads none."""
+    from invrender.diagnose.core import OwnCapture, analyse
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    buf, rng = fake_buffers(offsets=RIG_OFFSETS)
+    size = buf.hit.shape[1]
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    r2_image = (((xx - size / 2) ** 2 + (yy - size / 2) ** 2) / (2 * (size / 2) ** 2))[None, ..., None]
+    error = 1.0 + 0.8 * r2_image  # what the model misses, in every capture of the object
+
+    def capture(gain):
+        img = buf.composite(buf.radiance * error * gain)
+        return with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0)))
+
+    own = capture(1.0)
+    vignetted, clean = capture(1.0 - 0.5 * r2_image), capture(1.0)
+    vig = LIBRARY["vignetting"]
+    alone = vig.signature(Context(vignetted, make_split(vignetted), 0.07, 0.003))
+    paired = vig.signature(Context(vignetted, make_split(vignetted), 0.07, 0.003, own=own))
+    other = vig.signature(Context(clean, make_split(clean), 0.07, 0.003, own=own))
+    # the model's error outweighs the falloff against the model, not against the own photos
+    assert alone.stats["relative_slope_t"] > 2 and not alone.supported, alone.stats
+    assert paired.stats["gate"] == "paired" and paired.stats["paired_slope_t"] < -10 and paired.supported, paired.stats
+    assert paired.stats["paired_slope_r2"] == pytest.approx(-0.5, abs=0.1)
+    # a lens darkens every point alike: the slope across the points is the slope within them
+    assert paired.stats["paired_pooled_slope_r2"] == pytest.approx(paired.stats["paired_slope_r2"], rel=0.1)
+    assert paired.stats["paired_falloff_at_object_edge"] > vig.FALLOFF
+    # the agreement rule, at the scene measurements' ratios (docs/benchmarks.md, twenty-sixth
+    # session): vignetting 0.99, surface effects 0.26 and 8.5; a brightening is no falloff
+    assert vig._agrees(-1.100, -1.107) and not vig._agrees(-0.135, -0.513) and not vig._agrees(-1.041, -0.122)
+    assert not vig._agrees(0.5, 0.5)
+    assert abs(other.stats["paired_slope_t"]) < 2 and not other.supported, other.stats
+    assert alone.stats["gate"] == "relative" and "paired_slope_t" not in alone.stats
+    rep = analyse(vignetted, tmp_path, _cfg(), quiet=True, own=OwnCapture("own", own, [0, 4]))
+    assert rep["verdict"]["effect"] == "vignetting", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
+
+
 def test_clean_capture_answers_none_and_report_schema(tmp_path):
     from invrender.data.image_io import read_exr
     from invrender.diagnose.core import analyse

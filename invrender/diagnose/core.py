@@ -381,17 +381,18 @@ def gap_region_of(ctx: Context, top_fraction: float, err: np.ndarray | None = No
 
 
 def make_context(buf, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
-                 shadows_modelled: bool = True) -> Context:
+                 shadows_modelled: bool = True, own: OwnCapture | None = None) -> Context:
     """The analysis :class:`~invrender.diagnose.effects.Context` of rendered
     :class:`ModelBuffers` *buf*, as :func:`analyse` builds it: the model's renders filtered
     by the pixel footprint (``cfg.pixel_filter_sigma``) and the pixels split into training
-    and held-out ones (cross-fitted when ``buf.independent``)."""
+    and held-out ones (cross-fitted when ``buf.independent``). *own*: the run's own captures
+    beside other ones (:func:`own_capture`), whose photos become ``Context.own``."""
     from .buffers import pixel_filtered
 
     cfg = cfg or DiagnoseConfig()
     buf = pixel_filtered(buf, cfg.pixel_filter_sigma)
     return Context(buf, make_split(buf), cfg.nominal_noise, cfg.nominal_shot, layers=layers, shadow_fn=shadow_fn,
-                   shadows_modelled=shadows_modelled)
+                   shadows_modelled=shadows_modelled, own=None if own is None else own.buffers)
 
 
 @dataclass
@@ -497,7 +498,7 @@ class Prepared:
 
     def context(self, cfg: DiagnoseConfig | None = None) -> Context:
         """The analysis context, as :func:`analyse` builds it for :func:`diagnose`."""
-        return make_context(self.buffers, cfg, **self.context_args())
+        return make_context(self.buffers, cfg, **self.context_args(), own=self.own)
 
 
 def prepare(run: str | Path, dataset=None, cfg: DiagnoseConfig | None = None, quiet: bool = True,
@@ -603,7 +604,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     deadline = deadline if deadline is not None else t0 + cfg.budget_minutes * 60.0
-    ctx = make_context(buf, cfg, layers=layers, shadow_fn=shadow_fn, shadows_modelled=shadows_modelled)
+    ctx = make_context(buf, cfg, layers=layers, shadow_fn=shadow_fn, shadows_modelled=shadows_modelled, own=own)
     buf, split = ctx.buf, ctx.split
 
     # ---- where

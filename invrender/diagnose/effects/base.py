@@ -37,6 +37,11 @@ class Context:
     shadow_fn: Callable | None = None
     """``(p_norm [N, 3], dir [N, 3], dist [N]) -> bool [N]`` occluded; None: no shadow rays."""
     shadows_modelled: bool = True
+    own: ModelBuffers | None = None
+    """The same model renders against the run's own captures (its photos, masks and background
+    plate), when the diagnosed captures are other ones taken with the same cameras; None for the
+    run's own captures. Statistics that the model's own error biases read the diagnosed photos
+    against these (:meth:`Vignetting.relative_falloff`)."""
     cache: dict = field(default_factory=dict)
 
     @property
@@ -71,6 +76,13 @@ class Context:
     def target_obj(self) -> np.ndarray:
         """What the object layer should be: photo - (1 - coverage) x background."""
         return self.buf.photo - (1.0 - self.cov) * self.buf.background
+
+    @property
+    def own_target_obj(self) -> np.ndarray | None:
+        """:attr:`target_obj` of the run's own captures (:attr:`own`), or None."""
+        if self.own is None:
+            return None
+        return self.own.photo - (1.0 - self.cov) * self.own.background
 
 
 SPLIT_FREE_CACHE = ("obj", "base", "residual", "interior", "blur_stack", "view_directions", "pose_grid", "pose_rays")

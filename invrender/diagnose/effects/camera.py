@@ -373,12 +373,26 @@ class Vignetting(Effect):
     """The fitted radial gain must fall by more than 3 % across the object's radial range."""
     RELATIVE_T = 2.0
     """... and, where the rig images the same surface points at different radii, those points
-    must darken where they are imaged further out (:meth:`relative_falloff`), at a t below
+    must darken where they are imaged further out (:meth:`relative_falloff`; against other
+    captures, relative to the run's own photos, :meth:`paired_falloff`), at a t below
     -2. Measured (docs/benchmarks.md): own-fit `knot` vignetting 0.5x t = -30 and -37.6 (two
     fits), shared `statue` 1x -28, shared `bowl` 1x -2.3 and -4.0 (two clean fits), shared
     `bowl` 0.5x -0.31, which the gate loses (the clean `bowl` fits' bias, t = +4.4 to +5.8,
     takes it towards 0); clean captures +5.6 to +6.2 (`knot`), -0.6 (own-fit `statue`, whose
     image-space fall-off, 11.7 %, is its silhouette's error: the gate's reason)."""
+
+    PAIRED_AGREEMENT = 2.0
+    """Against the run's own photos (:meth:`paired_falloff`), the falloff the captures add
+    within the surface points must also exceed :attr:`FALLOFF` at the object's edge, and the
+    slope across all the points (the views' means alone taken out) must lie within this factor
+    of it, with its sign: a lens darkens every point alike. Measured (docs/benchmarks.md,
+    twenty-sixth session), pooled / within: vignetting 1x 0.99 (`bowl`) and 1.01 (`knot`);
+    interreflection 0.44 and 7.1, defocus 0.26 (`bowl`), tone curve 3.1 and 7.4, near light
+    8.4 and subsurface 8.5 (`knot`)."""
+
+    @classmethod
+    def _agrees(cls, pooled: float, within: float) -> bool:
+        return within < 0 and within * cls.PAIRED_AGREEMENT <= pooled <= within / cls.PAIRED_AGREEMENT
 
     def _fit(self, ctx):
         if "vig" in ctx.cache:
@@ -413,18 +427,36 @@ class Vignetting(Effect):
         cluster-robust over 8 x 8 pixel tiles of each view. A clean capture's radial trend
         comes from where its model errors sit on the object, and has no such slope."""
         if "vig_rel" not in ctx.cache:
-            ctx.cache["vig_rel"] = self._relative_slope(ctx)
+            ctx.cache["vig_rel"] = self._relative_slope(ctx, ctx.obj, ctx.target_obj)
         return ctx.cache["vig_rel"]
 
+    def paired_falloff(self, ctx) -> dict | None:
+        """:meth:`relative_falloff` of the diagnosed photos against the run's own photos
+        (``ctx.own``, same cameras) in place of the model: the log-ratio photo / own photo of
+        each pixel. The model's error, which both captures share, cancels from it, and with it
+        the bias it gives the unpaired slope: clean captures read t = +4.4 to +7.1 against the
+        synthetic `bowl`'s fits, which took a vignetted capture's t to -1.32 there; against the
+        own photos the same capture reads -106 (docs/benchmarks.md, twenty-sixth session). What
+        remains is what these captures add: a lens falloff the own captures lack (or, with the
+        sign turned, one they have and these lack). None for the run's own captures."""
+        own = ctx.own_target_obj
+        if own is None:
+            return None
+        if "vig_paired" not in ctx.cache:
+            ctx.cache["vig_paired"] = self._relative_slope(ctx, own, ctx.target_obj)
+        return ctx.cache["vig_paired"]
+
     @staticmethod
-    def _relative_slope(ctx) -> dict:
+    def _relative_slope(ctx, ref: np.ndarray, photo: np.ndarray) -> dict:
+        """The surface-relative slope of log(*photo* / *ref*) on r^2 (:meth:`relative_falloff`);
+        *ref* and *photo*: ``[V, H, W, 3]`` object layers."""
         buf = ctx.buf
         v, h, w = buf.hit.shape
         m = ctx.split.train_mask() & _interior(ctx)
-        x = luminance(ctx.obj)[m]
-        y = luminance(ctx.target_obj)[m]
+        x = luminance(ref)[m]
+        y = luminance(photo)[m]
         ok = (x > 1e-3) & (y > 1e-3)
-        none = {"slope_r2": 0.0, "t": 0.0, "pixels": 0}
+        none = {"slope_r2": 0.0, "t": 0.0, "pixels": 0, "pooled_slope_r2": 0.0}
         if ok.sum() < 1000:
             return none
 
@@ -471,15 +503,25 @@ class Vignetting(Effect):
         across_views = cv_r2 - (np.bincount(cv_cell, cv_r2) / np.bincount(cv_cell))[cv_cell]
         if float(np.sqrt(np.mean(across_views**2))) < RELATIVE_R2_SPREAD:
             return none
-        yy = cs[0]
-        X = np.stack([c for c, sd in zip(cs[1:], spread) if sd >= 1e-4], -1)
-        inv = np.linalg.inv(X.T @ X)
-        beta = inv @ (X.T @ yy)
-        u = yy - X @ beta
         _, tile_k = np.unique(tile[keep], return_inverse=True)
-        score = np.stack([np.bincount(tile_k, X[:, j] * u) for j in range(X.shape[1])], -1)
-        se = float(np.sqrt(max((inv @ (score.T @ score) @ inv)[0, 0], 1e-30)))
-        return {"slope_r2": float(beta[0]), "t": float(beta[0] / se), "pixels": int(keep.sum())}
+
+        def slope(cols):  # the r^2 slope with the controls that vary, and its t
+            X = np.stack([c for c, sd in zip(cols[1:], spread) if sd >= 1e-4], -1)
+            inv = np.linalg.inv(X.T @ X)
+            beta = inv @ (X.T @ cols[0])
+            u = cols[0] - X @ beta
+            score = np.stack([np.bincount(tile_k, X[:, j] * u) for j in range(X.shape[1])], -1)
+            se = float(np.sqrt(max((inv @ (score.T @ score) @ inv)[0, 0], 1e-30)))
+            return float(beta[0]), float(beta[0] / se)
+
+        within, t = slope(cs)
+        # the same slope with the views' means alone taken out, across all the points: a lens
+        # gives every point the same falloff, so this equals the slope within the points;
+        # an effect of the surface (where the cavities, edges or bright parts are) does not
+        n_view = np.bincount(view_k).astype(np.float64)
+        pooled, _ = slope([c[keep] - (np.bincount(view_k, c[keep]) / n_view)[view_k]
+                           for c in (lr, r2, ndv, ndv * ndv)])
+        return {"slope_r2": within, "t": t, "pixels": int(keep.sum()), "pooled_slope_r2": pooled}
 
     def signature(self, ctx):
         g, a, b, r2, rmax = self._fit(ctx)
@@ -488,15 +530,31 @@ class Vignetting(Effect):
         # further out? A gate at t < -2 only (not measurable, as on a rig that images the
         # object at one place, it gates nothing): the clean captures' slopes are biased
         # upwards, +0.08 on `knot`, +0.81 on `bowl`, which took the shared `bowl` vignetting
-        # 1x case's slope to t = -2.3 (docs/benchmarks.md, round of 2026-12-16)
+        # 1x case's slope to t = -2.3 (docs/benchmarks.md, round of 2026-12-16), and a clean
+        # fit's t to +4.4 to +7 there. Against other captures, the same slope of the photos
+        # relative to the run's own photos (paired_falloff) decides instead: the model's error
+        # cancels from it
         rel = self.relative_falloff(ctx)
-        rel_fall = float(-rel["slope_r2"] * rmax**2)
-        on_surface = rel["pixels"] == 0 or rel["t"] < -self.RELATIVE_T
-        return Signature(fall, fall > self.FALLOFF and on_surface,
-                         {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall,
-                                           "relative_slope_r2": rel["slope_r2"], "relative_slope_t": rel["t"],
-                                           "relative_falloff_at_object_edge": rel_fall,
-                                           "relative_pixels": rel["pixels"]})
+        paired = self.paired_falloff(ctx)
+        gate = paired if paired is not None and paired["pixels"] > 0 else rel
+        on_surface = gate["pixels"] == 0 or gate["t"] < -self.RELATIVE_T
+        if gate is paired:
+            # the paired slope has none of the model's error in its noise, so effects of the
+            # surface reach t < -2 too (scene effects on the synthetic `knot` and `bowl`: -3 to
+            # -13); they fall short of a lens's falloff, or give it another slope across the points
+            on_surface = (on_surface and -paired["slope_r2"] * rmax**2 > self.FALLOFF
+                          and self._agrees(paired["pooled_slope_r2"], paired["slope_r2"]))
+        stats = {"a_r2": float(a), "b_r4": float(b), "falloff_at_object_edge": fall,
+                 "relative_slope_r2": rel["slope_r2"], "relative_slope_t": rel["t"],
+                 "relative_falloff_at_object_edge": float(-rel["slope_r2"] * rmax**2),
+                 "relative_pixels": rel["pixels"],
+                 "gate": "paired" if gate is paired else "relative"}
+        if paired is not None:
+            stats.update({"paired_slope_r2": paired["slope_r2"], "paired_slope_t": paired["t"],
+                          "paired_pooled_slope_r2": paired["pooled_slope_r2"],
+                          "paired_falloff_at_object_edge": float(-paired["slope_r2"] * rmax**2),
+                          "paired_pixels": paired["pixels"]})
+        return Signature(fall, fall > self.FALLOFF and on_surface, stats)
 
     def extend(self, ctx):
         g, a, b, r2, _ = self._fit(ctx)
