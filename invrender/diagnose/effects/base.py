@@ -41,7 +41,7 @@ class Context:
     """The same model renders against the run's own captures (its photos, masks and background
     plate), when the diagnosed captures are other ones taken with the same cameras; None for the
     run's own captures. Statistics that the model's own error biases read the diagnosed photos
-    against these (:meth:`Vignetting.relative_falloff`)."""
+    against these (:meth:`Vignetting.paired_falloff`)."""
     cache: dict = field(default_factory=dict)
 
     @property
