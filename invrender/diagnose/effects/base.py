@@ -72,17 +72,19 @@ class Context:
             self.cache["residual"] = self.buf.photo - self.base
         return self.cache["residual"]
 
+    def _object_layer(self, buf: ModelBuffers) -> np.ndarray:
+        """*buf*'s photos less the background the model's coverage leaves uncovered."""
+        return buf.photo - (1.0 - self.cov) * buf.background
+
     @property
     def target_obj(self) -> np.ndarray:
         """What the object layer should be: photo - (1 - coverage) x background."""
-        return self.buf.photo - (1.0 - self.cov) * self.buf.background
+        return self._object_layer(self.buf)
 
     @property
     def own_target_obj(self) -> np.ndarray | None:
         """:attr:`target_obj` of the run's own captures (:attr:`own`), or None."""
-        if self.own is None:
-            return None
-        return self.own.photo - (1.0 - self.cov) * self.own.background
+        return None if self.own is None else self._object_layer(self.own)
 
 
 SPLIT_FREE_CACHE = ("obj", "base", "residual", "interior", "blur_stack", "view_directions", "pose_grid", "pose_rays")

@@ -427,7 +427,7 @@ class Vignetting(Effect):
         cluster-robust over 8 x 8 pixel tiles of each view. A clean capture's radial trend
         comes from where its model errors sit on the object, and has no such slope."""
         if "vig_rel" not in ctx.cache:
-            ctx.cache["vig_rel"] = self._relative_slope(ctx, ctx.obj, ctx.target_obj)
+            ctx.cache["vig_rel"] = self._relative_slope(ctx, ctx.obj, ctx.target_obj, pooled=False)
         return ctx.cache["vig_rel"]
 
     def paired_falloff(self, ctx) -> dict | None:
@@ -447,9 +447,10 @@ class Vignetting(Effect):
         return ctx.cache["vig_paired"]
 
     @staticmethod
-    def _relative_slope(ctx, ref: np.ndarray, photo: np.ndarray) -> dict:
+    def _relative_slope(ctx, ref: np.ndarray, photo: np.ndarray, pooled: bool = True) -> dict:
         """The surface-relative slope of log(*photo* / *ref*) on r^2 (:meth:`relative_falloff`);
-        *ref* and *photo*: ``[V, H, W, 3]`` object layers."""
+        *ref* and *photo*: ``[V, H, W, 3]`` object layers. *pooled*: also the slope across the
+        points (``pooled_slope_r2``, which only the paired gate reads; 0.0 when not computed)."""
         buf = ctx.buf
         v, h, w = buf.hit.shape
         m = ctx.split.train_mask() & _interior(ctx)
@@ -515,13 +516,16 @@ class Vignetting(Effect):
             return float(beta[0]), float(beta[0] / se)
 
         within, t = slope(cs)
+        out = {"slope_r2": within, "t": t, "pixels": int(keep.sum()), "pooled_slope_r2": 0.0}
+        if not pooled:
+            return out
         # the same slope with the views' means alone taken out, across all the points: a lens
         # gives every point the same falloff, so this equals the slope within the points;
         # an effect of the surface (where the cavities, edges or bright parts are) does not
         n_view = np.bincount(view_k).astype(np.float64)
-        pooled, _ = slope([c[keep] - (np.bincount(view_k, c[keep]) / n_view)[view_k]
-                           for c in (lr, r2, ndv, ndv * ndv)])
-        return {"slope_r2": within, "t": t, "pixels": int(keep.sum()), "pooled_slope_r2": pooled}
+        out["pooled_slope_r2"], _ = slope([c[keep] - (np.bincount(view_k, c[keep]) / n_view)[view_k]
+                                           for c in (lr, r2, ndv, ndv * ndv)])
+        return out
 
     def signature(self, ctx):
         g, a, b, r2, rmax = self._fit(ctx)
