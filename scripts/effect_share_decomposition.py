@@ -31,32 +31,27 @@ from pathlib import Path
 
 import numpy as np
 
-import invrender  # noqa: F401  (before drjit, see DRJIT_NOTES)
-from invrender.data.image_io import read_exr, read_exr_channels
+from validate_diagnosis import scored_residual_and_effect  # scripts/, beside this one
 
 
 def decompose(diag: Path, case: Path) -> dict | None:
-    """The table row of one case; None for cases without ``gt/effect`` or a ``scored`` channel."""
+    """The table row of one case; None for cases without ``gt/effect`` or a ``scored`` channel
+    (``validate_diagnosis.true_effect_share``'s pixels)."""
     rep = json.loads((diag / "report.json").read_text())
+    views = scored_residual_and_effect(diag, case, rep)
+    if views is None:
+        return None
     sums = dict(l1_r=0.0, l1_c=0.0, l1_e=0.0, ee=0.0, ec=0.0, cc=0.0, n=0.0)
-    for vid in rep["gap"]["heldout_views"]:
-        gt = case / "gt" / "effect" / f"{vid:04d}.exr"
-        if not gt.exists():
-            return None
-        ch = read_exr_channels(diag / "residual" / f"{vid:04d}.exr")
-        if "scored" not in ch:
-            return None
-        m = ch["scored"] > 0.5
-        r = np.stack([ch["R"], ch["G"], ch["B"]], -1)[m].astype(np.float64)  # [n, 3] photo - model
-        e = read_exr(gt)[..., :3][m].astype(np.float64)                      # [n, 3] the effect
-        c = r - e                                                             # photo without it - model
+    for r, e in views:  # [n, 3] photo - model, [n, 3] the effect
+        r, e = r.astype(np.float64), e.astype(np.float64)
+        c = r - e  # the photo without its effect - model
         sums["l1_r"] += np.abs(r).mean(-1).sum()
         sums["l1_c"] += np.abs(c).mean(-1).sum()
         sums["l1_e"] += np.abs(e).mean(-1).sum()
         sums["ee"] += float((e * e).sum())
         sums["ec"] += float((e * c).sum())
         sums["cc"] += float((c * c).sum())
-        sums["n"] += float(m.sum())
+        sums["n"] += float(len(r))
     n = sums["n"]
     if n == 0:
         return None

@@ -70,6 +70,23 @@ def localisation(diag_dir: Path, case_dir: Path, view_ids) -> float | None:
     return float(np.mean(ious)) if ious else None
 
 
+def scored_residual_and_effect(diag_dir: Path, case_dir: Path, rep: dict) -> list | None:
+    """Per view of the report's ``gap.heldout_views``: ``(r, e)``, the report's residual photo -
+    model (``residual/``) and the capture's ``gt/effect``, each ``[n, 3]`` at the pixels the
+    report scores (the ``scored`` channel). None where a view lacks either."""
+    views = []
+    for vid in rep["gap"]["heldout_views"]:
+        gt = case_dir / "gt" / "effect" / f"{vid:04d}.exr"
+        if not gt.exists():
+            return None
+        ch = read_exr_channels(diag_dir / "residual" / f"{vid:04d}.exr")
+        if "scored" not in ch:
+            return None
+        m = ch["scored"] > 0.5
+        views.append((np.stack([ch["R"], ch["G"], ch["B"]], -1)[m], read_exr(gt)[..., :3][m]))
+    return views
+
+
 def true_effect_share(diag_dir: Path, case_dir: Path, rep: dict) -> float | None:
     """The true effect's share of the gap: the gap closed if the capture's effect
     (``gt/effect``) were taken out of the photos, (L_base - L_without) / (L_base - L_floor) on
@@ -77,22 +94,16 @@ def true_effect_share(diag_dir: Path, case_dir: Path, rep: dict) -> float | None
     is the model's own error. An extension can close more than this share, since its gain
     refit also corrects part of that error. Only meaningful in shared mode, where the fit never
     saw the effect (a fit to the effect's photos has absorbed part of it). None for clean
-    cases and reports without the channel."""
+    cases and reports without the channel (``scripts/effect_share_decomposition.py`` splits it
+    into the effect's size and its alignment with the model's error)."""
+    views = scored_residual_and_effect(diag_dir, case_dir, rep)
+    if views is None:
+        return None
     tot0 = tot1 = n = 0.0
-    for vid in rep["gap"]["heldout_views"]:
-        gt = case_dir / "gt" / "effect" / f"{vid:04d}.exr"
-        res_path = diag_dir / "residual" / f"{vid:04d}.exr"
-        if not gt.exists():
-            return None
-        ch = read_exr_channels(res_path)
-        if "scored" not in ch:
-            return None
-        m = ch["scored"] > 0.5
-        r = np.stack([ch["R"], ch["G"], ch["B"]], -1)
-        e = read_exr(gt)[..., :3]
-        tot0 += float(np.abs(r).mean(-1)[m].sum())
-        tot1 += float(np.abs(r - e).mean(-1)[m].sum())
-        n += float(m.sum())
+    for r, e in views:
+        tot0 += float(np.abs(r).mean(-1).sum())
+        tot1 += float(np.abs(r - e).mean(-1).sum())
+        n += float(len(r))
     if n == 0:
         return None
     l0, l1 = tot0 / n, tot1 / n
