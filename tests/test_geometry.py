@@ -337,3 +337,82 @@ def test_mask_loss_pulls_rays_that_enter_the_surface_as_hard_as_rays_that_miss_i
         assert grads[mode, 0] > 0 and grads[mode, 1] < 0  # descent shrinks, resp. grows, the sphere
     assert grads["deepest", 0] == pytest.approx(-grads["deepest", 1], rel=0.02)
     assert grads["surface", 0] == pytest.approx(-0.5 * grads["surface", 1], rel=0.02)
+
+
+def test_volume_rendering_of_a_sharp_sphere_is_its_surface():
+    """NeuS compositing (the fit's ``volume_warmup``) of an analytic sphere at a high sharpness:
+    rays inside the silhouette are opaque at the analytic hit, with its normal's colour and
+    d depth / d radius of the exact intersection; rays clear of it pass."""
+    import drjit as dr
+
+    from invrender.render.volume import render_rays_volume
+
+    ns = _ns()
+    c0, r0 = np.array([0.1, -0.05, 0.02]), 0.5
+    o, d = _rays(600, spread=0.8)
+    oc = o - c0
+    b = (oc * d).sum(1)
+    disc = b * b - ((oc * oc).sum(1) - r0 * r0)
+    inner, clear = disc > 0.05, disc < -0.05  # well inside the silhouette / well outside it
+    assert inner.sum() > 100 and clear.sum() > 100
+    t_hit = np.where(inner, -b - np.sqrt(np.maximum(disc, 0.0)), 0.0)
+    n_hit = (o + t_hit[:, None] * d - c0) / r0
+
+    def normal_colour(x, n, v, z):
+        return ns.Array3f(0.5 + 0.5 * n[0], 0.5 + 0.5 * n[1], 0.5 + 0.5 * n[2])
+
+    sph = SphereSDF(tuple(c0), r0)
+    dr.enable_grad(sph.radius)
+    O, D = ns.Array3f(o.T.astype(np.float32)), ns.Array3f(d.T.astype(np.float32))
+    samples = 96
+    vb = render_rays_volume(sph, normal_colour, O, D, 1000.0, samples, 1.0, np.random.default_rng(0))
+    keep = ns.Float(inner.astype(np.float32))
+    dr.backward(dr.sum(vb.depth * keep))
+    g_r = float(np.array(dr.grad(sph.radius)).ravel()[0])
+    opacity, depth = np.array(vb.opacity), np.array(vb.depth)
+    rgb = np.array(vb.rgb).T
+    spacing = 2.0 / samples  # the bounding sphere's diameter over the samples, at most
+    assert opacity[inner].min() > 0.99
+    assert opacity[clear].max() < 0.01
+    assert np.abs(depth[inner] / opacity[inner] - t_hit[inner]).max() < 1.5 * spacing
+    assert np.abs(rgb[inner] - (0.5 + 0.5 * n_hit[inner])).mean() < 0.02
+    # d t / d r of the exact hit: -1 / cos(ray, normal), summed over the inner rays
+    dt_dr = (1.0 / ((-(d * n_hit).sum(1)))[inner]).sum() * -1.0
+    assert g_r == pytest.approx(dt_dr, rel=0.1)
+
+
+def test_volume_rendering_passes_light_through_a_thin_surface_while_soft():
+    """What the warm-up is for: a thin shell in front of a sphere lets the sphere's colour
+    through at a low sharpness and hides it at a high one."""
+    from invrender.render.volume import render_rays_volume
+
+    ns = _ns()
+
+    class ShellAndBall:
+        """A shell of half-thickness 0.01 at radius 0.8 around a ball of radius 0.3."""
+
+        def __call__(self, x, with_gradient=True, with_feature=False):
+            import drjit as dr
+
+            from invrender.geometry.sdf import SDFSample
+
+            r = dr.norm(x)
+            shell, ball = dr.abs(r - 0.8) - 0.01, r - 0.3
+            radial = x / dr.maximum(r, 1e-9)
+            g = dr.select(shell < ball, dr.select(r > 0.8, radial, -radial), radial)
+            return SDFSample(dr.minimum(shell, ball), g, None)
+
+    def inside_red(x, n, v, z):
+        import drjit as dr
+
+        red = dr.select(dr.norm(x) < 0.5, 1.0, 0.0)
+        return ns.Array3f(red, 0.0 * red, 0.0 * red)
+
+    o = np.tile([0.0, 0.0, 3.0], (64, 1))
+    d = np.tile([0.0, 0.0, -1.0], (64, 1)) + np.random.default_rng(1).normal(0, 0.02, (64, 3))
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
+    O, D = ns.Array3f(o.T.astype(np.float32)), ns.Array3f(d.T.astype(np.float32))
+    red = {s: np.array(render_rays_volume(ShellAndBall(), inside_red, O, D, s, 96, 1.0).rgb[0]).mean()
+           for s in (20.0, 2000.0)}
+    assert red[20.0] > 0.3  # the ball shows through the shell
+    assert red[2000.0] < 0.05  # the shell is opaque
