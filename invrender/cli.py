@@ -117,9 +117,6 @@ def fit(
     downscale: Optional[int] = typer.Option(None, "--downscale", help="integer downscale of images, masks, intrinsics"),
     res: Optional[int] = typer.Option(None, "--res", help="resample images to this width instead"),
     train_cameras: bool = typer.Option(False, "--train-cameras", help="refine per-view poses (IDR's --train_cameras)"),
-    volume_warmup: Optional[int] = typer.Option(None, "--volume-warmup",
-                                                help="render the first K geometry steps by volume rendering (NeuS), "
-                                                     "so that concavities can open; 0: sphere tracing throughout"),
     seed: Optional[int] = typer.Option(None, "--seed", help="batch seed"),
     deterministic: bool = typer.Option(False, "--deterministic",
                                        help="one Dr.Jit thread: bit-for-bit reproducible runs and resumes (slower)"),
@@ -158,7 +155,7 @@ def fit(
         return
     cfg = None if resume else apply_overrides(get_preset(preset), iters=iters, minutes=minutes, downscale=downscale,
                                                res=res, train_cameras=train_cameras, seed=seed,
-                                               deterministic=deterministic, volume_warmup=volume_warmup)
+                                               deterministic=deterministic)
     if not resume and dataset is None:
         raise InvRenderError("give the DATASET to fit (only --resume can omit it)")
     m = run_fit(dataset, out, cfg, resume=resume, quiet=quiet,

@@ -29,15 +29,6 @@ def mask_loss(sdf_values, target_mask, alpha, n_rays: int):
     return dr.sum(bce) / (alpha * n_rays)
 
 
-def volume_mask_loss(opacity, target_mask, n_rays: int):
-    """NeuS's mask loss: BCE(opacity, mask) of volume-rendered rays, divided by the batch size."""
-    import drjit as dr
-
-    a = dr.clip(opacity, 1e-3, 1.0 - 1e-3)
-    bce = -dr.select(target_mask, dr.log(a), dr.log(1.0 - a))
-    return dr.sum(bce) / n_rays
-
-
 def mean(x):
     """``dr.mean(x)`` with the count as an opaque value: ``dr.mean`` puts 1 / N into the
     kernel as a literal, and N (hits, sample points) changes every step."""

@@ -36,10 +36,9 @@ from ..errors import InvRenderError
 from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig, min_sdf_along, ray_sphere
 from ..render.idr import render_rays, scatter_hits
-from ..render.volume import render_rays_volume
 from ..variant import jit
 from ..nn import Adam, array3f, concat_flat
-from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar, volume_mask_loss
+from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar
 
 
 @dataclass
@@ -106,27 +105,6 @@ class FitConfig:
     config.json predates the field read ``"surface"``, which reproduces them."""
     eikonal_weight: float = 0.1
     """Weight of the eikonal loss."""
-    volume_warmup: int = 0
-    """The first k steps render by volume rendering of the SDF (NeuS) instead of sphere
-    tracing (0: off, IDR throughout). A sphere-traced fit renders only the first surface a
-    ray meets, which gets no gradient towards a surface behind it, so a concavity closed
-    early stays closed (the ``bowl``'s lid, docs/benchmarks.md); composited along the ray,
-    what lies under a closing surface pulls on it. These steps count within ``iters`` (the
-    learning-rate and coarse-to-fine schedules are the same) and use ``volume_batch_rays``."""
-    volume_batch_rays: int = 512
-    """Rays per volume-rendering step (each of ``volume_samples`` network evaluations)."""
-    volume_samples: int = 48
-    """Stratified samples per ray inside the bounding sphere, in volume-rendering steps."""
-    volume_sharpness: tuple[float, float] = (20.0, 200.0)
-    """NeuS's inverse width s of the logistic density, from the first to the last
-    volume-rendering step (geometric): a low s lets light through a thin wrong surface, a high
-    one makes the density a surface before sphere tracing takes over."""
-    volume_view_inputs: bool = True
-    """Whether the neural renderer sees the view direction in volume-rendering steps (False:
-    a constant one, so colour depends on position, normal and feature only, and a wrong
-    surface cannot show what lies behind it by changing its colour with the view)."""
-    volume_mask_weight: float = 0.1
-    """Weight of the binary cross-entropy of each ray's opacity against the mask (NeuS: 0.1)."""
     eikonal_points: int = 2048
     """Eikonal samples per step: half uniform in [-1, 1]^3, half near the current surface hits."""
     coarse_to_fine: tuple[float, ...] = (0.1, 0.3)
@@ -182,14 +160,9 @@ _LEGACY_DEFAULTS = (("renderer", "reflection_frequencies", 0), ("fit", "mask_hit
 
 
 def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None, res=None,
-                    train_cameras: bool = False, seed=None, deterministic: bool = False,
-                    volume_warmup=None) -> RunConfig:
+                    train_cameras: bool = False, seed=None, deterministic: bool = False) -> RunConfig:
     """A copy of *cfg* with the command-line overrides applied."""
     fit_kw = {}
-    if volume_warmup is not None:
-        if volume_warmup < 0:
-            raise InvRenderError(f"--volume-warmup {volume_warmup}: give a number of steps >= 0")
-        fit_kw["volume_warmup"] = int(volume_warmup)
     if iters is not None:
         fit_kw["iters"] = int(iters)
     if minutes is not None:
@@ -460,7 +433,6 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     gauge_removed = [0.0, 0.0, 0.0]  # log scale, degrees, translation, summed between log records
     last_psnr = float("nan")
     compile_s = None
-    volume_compile_s = None
     try:
         while it < fc.iters:
             if interrupted["flag"] or (stop_at_iter is not None and it >= stop_at_iter):
@@ -472,10 +444,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             li = sum(1 for b in fc.coarse_to_fine if frac >= b)
             lv = levels[li]
             rng = np.random.default_rng([fc.seed, it])
-            volume = it < fc.volume_warmup
-            n = fc.volume_batch_rays if volume else fc.batch_rays
-            pix = rng.integers(0, lv.count, n)
-            jitter = rng.random((2, n))
+            pix = rng.integers(0, lv.count, fc.batch_rays)
+            jitter = rng.random((2, fc.batch_rays))
             v = pix // (lv.h * lv.w)
             rem = pix % (lv.h * lv.w)
             col = ((rem % lv.w) + jitter[0]) * lv.factor - 0.5
@@ -486,30 +456,18 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             colour_mask = dr.gather(ns.Bool, lv.colour_mask, pix_d)
             o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float(col.astype(np.float32)),
                                   ns.Float(row.astype(np.float32)))
+            res = render_rays(model.sdf, model.renderer, o, d, cfg.trace, with_min_sdf=True)  # mask loss
+            n = fc.batch_rays
+            # colour: hits inside the mask
+            m_hit = dr.gather(ns.Bool, colour_mask, res.hit_index)
+            t_hit = dr.gather(ns.Array3f, target, res.hit_index)
+            w_hit = dr.select(m_hit, 1.0, 0.0)
+            l_rgb = rgb_l1(res.rgb_hit, t_hit, w_hit, n)
             alpha = fc.mask_alpha * 2.0 ** min(fc.mask_alpha_doublings,
                                                math.floor(frac / 0.8 * (fc.mask_alpha_doublings + 1)))
-            if volume:
-                s0, s1 = fc.volume_sharpness
-                sharp = s0 * (s1 / s0) ** (it / max(1, fc.volume_warmup - 1))
-                vb = render_rays_volume(model.sdf, model.renderer, o, d, opaque(sharp), fc.volume_samples,
-                                        cfg.trace.bound_radius, rng, view_inputs=fc.volume_view_inputs)
-                w_hit = dr.select(colour_mask, 1.0, 0.0)
-                t_hit, rgb_fit = target, vb.rgb
-                l_rgb = rgb_l1(vb.rgb, target, w_hit, n)
-                l_mask = volume_mask_loss(vb.opacity, gt_mask, n)
-                l_eik = eikonal_loss(vb.gradient)
-                loss = fc.rgb_weight * l_rgb + fc.volume_mask_weight * l_mask + fc.eikonal_weight * l_eik
-            else:
-                res = render_rays(model.sdf, model.renderer, o, d, cfg.trace, with_min_sdf=True)  # mask loss
-                # colour: hits inside the mask
-                m_hit = dr.gather(ns.Bool, colour_mask, res.hit_index)
-                t_hit = dr.gather(ns.Array3f, target, res.hit_index)
-                w_hit = dr.select(m_hit, 1.0, 0.0)
-                rgb_fit = res.rgb_hit
-                l_rgb = rgb_l1(res.rgb_hit, t_hit, w_hit, n)
-                l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, n, fc.eikonal_points, rng, o, d,
-                                                fc.mask_hit_point, cfg.trace)
-                loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
+            l_mask, l_eik = geometry_losses(model.sdf, res, gt_mask, alpha, n, fc.eikonal_points, rng, o, d,
+                                            fc.mask_hit_point, cfg.trace)
+            loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
             dr.backward(loss)
             warm = min(1.0, (it + 1) / max(1, fc.warmup))
             lr = fc.lr * warm * fc.lr_final_factor ** (it / max(1, fc.iters - 1))
@@ -520,22 +478,17 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
                                  gauge_removed[2] + g["translation"]]
             model.load_params(opt.params)
             it += 1
-            if compile_s is None or (volume_compile_s is None and volume):  # compilation + one step
+            if compile_s is None:  # compilation (or kernel-cache loads) + one step
                 dr.eval(*opt.params.values())
                 dr.sync_thread()
-                if volume:
-                    volume_compile_s = time.perf_counter() - t_it
-                else:
-                    compile_s = time.perf_counter() - t_it
+                compile_s = time.perf_counter() - t_it
             if it % fc.log_every == 0 or it == fc.iters:
                 w_sum = scalar(dr.sum(w_hit))
-                mse = scalar(dr.sum(dr.squared_norm(dr.detach(rgb_fit) - t_hit) * w_hit)) / max(1.0, 3 * w_sum)
+                mse = scalar(dr.sum(dr.squared_norm(dr.detach(res.rgb_hit) - t_hit) * w_hit)) / max(1.0, 3 * w_sum)
                 last_psnr = 10 * math.log10(1.0 / max(mse, 1e-12))
                 rec = {"iter": it, "loss": scalar(loss), "rgb": scalar(l_rgb), "mask": scalar(l_mask),
                        "eikonal": scalar(l_eik), "psnr_batch": last_psnr, "alpha": alpha, "lr": lr,
                        "level": lv.factor, "elapsed_s": time.perf_counter() - t_start}
-                if volume:
-                    rec["volume_sharpness"] = sharp
                 if fc.train_cameras:  # the whole-rig motion the gauge fix took out since the last record
                     rec["camera_gauge_removed"] = {"log_scale": gauge_removed[0], "rotation_deg": gauge_removed[1],
                                                    "translation": gauge_removed[2]}
@@ -561,7 +514,6 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if held:
         _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
     metrics = {"iterations": it, "fit_seconds": fit_seconds, "init_seconds": init_s, "first_step_seconds": compile_s,
-               "first_volume_step_seconds": volume_compile_s,
                "interrupted": interrupted["flag"], "mesh": str(mesh_path), "history": history}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     if interrupted["flag"]:
