@@ -67,15 +67,15 @@ def main() -> None:
     y_true = first_heights(args.truth, origins)
     print("| fit | lines over the opening | median height above the truth there | share > 0.1 above | median elsewhere |")
     print("|---|---|---|---|---|")
-    tmp = Path(tempfile.mkdtemp())
-    for k, path in enumerate(args.fits):
-        mesh = checkpoint_mesh(Path(path), tmp / f"{k}.ply") if path.endswith(".npz") else path
-        y_fit = first_heights(str(mesh), origins)
-        both = ~np.isnan(y_true) & ~np.isnan(y_fit)
-        opening = both & (y_true < hi[1] - args.depth)
-        dy = y_fit - y_true
-        print(f"| {path} | {opening.sum()} | {np.median(dy[opening]):+.3f} | {(dy[opening] > 0.1).mean():.2f} | "
-              f"{np.median(dy[both & ~opening]):+.3f} |")
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, path in enumerate(args.fits):
+            mesh = checkpoint_mesh(Path(path), Path(tmp) / f"{k}.ply") if path.endswith(".npz") else path
+            y_fit = first_heights(str(mesh), origins)
+            both = ~np.isnan(y_true) & ~np.isnan(y_fit)
+            opening = both & (y_true < hi[1] - args.depth)
+            dy = y_fit - y_true
+            print(f"| {path} | {opening.sum()} | {np.median(dy[opening]):+.3f} | {(dy[opening] > 0.1).mean():.2f} | "
+                  f"{np.median(dy[both & ~opening]):+.3f} |")
 
 
 if __name__ == "__main__":

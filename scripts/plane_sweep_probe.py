@@ -59,11 +59,11 @@ for ref in tops:
     best_cost = np.full(len(pix), np.inf); best_z = np.zeros(len(pix))
     for k in range(Z):
         z = zn + (zf - zn) * (k + 0.5) / Z
-        p = o + (dcam @ c2w[:3, :3].T) * z[:, None]  # camera depth z along each pixel's ray
+        p = o + d * z[:, None]  # camera depth z along each pixel's ray (d has unit z in the camera)
         sc = []
         for j in nbrs:
-            w2c = np.linalg.inv(vs.c2w[j]); pc = p @ w2c[:3, :3].T + w2c[:3, 3]
-            uv = pc @ vs.K[j].T; u, v = uv[:, 0] / uv[:, 2], uv[:, 1] / uv[:, 2]
+            uv, _ = vs.project(p, j)
+            u, v = uv[:, 0], uv[:, 1]
             patch = np.stack([bilinear(gray[j], u + ox, v + oy) for ox, oy in offs], -1)
             s = ncc(ref_patch, patch)
             s[~vs.masks[j][np.clip(v.round().astype(int), 0, H - 1), np.clip(u.round().astype(int), 0, W - 1)]] = -1
