@@ -143,3 +143,66 @@ def test_material_config_names_its_specular_shading(blob_material_run, tmp_path)
     path.write_text(json.dumps({**raw, "specular_model": "phong"}))
     with pytest.raises(InvRenderError, match="material_config.json: specular_model 'phong'"):
         load_material(run, model)
+
+
+def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, blob_capture, tmp_path, monkeypatch):
+    """Ctrl-C in the material (or joint) stage finishes the step, writes a stage that every
+    loader reads for the steps done, marks it interrupted and exits 130; pressed before the
+    first step, it leaves the run's earlier stage as it was."""
+    import os
+    import signal
+
+    import pytest
+
+    from invrender.cli import main
+    from invrender.optim import material
+    from invrender.optim.material import JointFitConfig, MaterialFitConfig, fit_joint, fit_material
+
+    src, _ = blob_material_run
+    run = tmp_path / "blob"
+    shutil.copytree(src, run)
+    handler_before = signal.getsignal(signal.SIGINT)
+
+    def stage_files():
+        return {p.name: p.read_bytes() for p in [*run.glob("material_*"), *(run / "checkpoints").glob("material-*"),
+                                                 run / "light_sg.npy"]}
+
+    before = stage_files()
+    real_table = material._visibility_table
+
+    def table_then_ctrl_c(*args, **kwargs):
+        table = real_table(*args, **kwargs)
+        os.kill(os.getpid(), signal.SIGINT)
+        return table
+
+    monkeypatch.setattr(material, "_visibility_table", table_then_ctrl_c)
+    with pytest.raises(KeyboardInterrupt):
+        fit_material(run, blob_capture, MaterialFitConfig(iters=50, batch_rays=1024, lobes=32, log_every=20), quiet=True)
+    assert stage_files() == before
+    assert signal.getsignal(signal.SIGINT) is handler_before
+    monkeypatch.setattr(material, "_visibility_table", real_table)
+
+    class CtrlCAtStep3(material.Adam):
+        def step(self, *args, **kwargs):
+            super().step(*args, **kwargs)
+            self.steps = getattr(self, "steps", 0) + 1
+            if self.steps == 3:
+                os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(material, "Adam", CtrlCAtStep3)
+    assert main(["fit", "--out", str(run), "--stage", "material", "--iters", "50", "--quiet"]) == 130
+    assert [p.name for p in (run / "checkpoints").glob("material-*.npz")] == ["material-0000003.npz"]
+    m = json.loads((run / "material_metrics.json").read_text())
+    assert m["interrupted"] is True and m["iterations"] == 3
+    assert json.loads((run / "material_config.json").read_text())["iters"] == 50
+    assert signal.getsignal(signal.SIGINT) is handler_before
+    assert main(["eval", str(run), str(blob_capture), "--spp", "1"]) == 0
+
+    geo_before = int(np.load(sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1])["iteration"])
+    with pytest.raises(KeyboardInterrupt):
+        fit_joint(run, blob_capture, JointFitConfig(iters=30, batch_rays=1024, log_every=10), quiet=True)
+    geo_after = np.load(sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1])
+    assert int(geo_after["iteration"]) == geo_before + 3
+    assert sorted(p.name for p in (run / "checkpoints").glob("material-*.npz"))[-1] == "material-0000006.npz"
+    assert json.loads((run / "joint_metrics.json").read_text())["interrupted"] is True
+    assert signal.getsignal(signal.SIGINT) is handler_before

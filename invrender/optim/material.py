@@ -7,8 +7,13 @@ the light as ``RUN/light_sg.npy`` (``[K, 7]``: axis, sharpness, RGB amplitude, o
 ``RUN/envmap.exr`` (Mitsuba's envmap convention), ``RUN/material_log.jsonl`` and
 ``RUN/material_metrics.json``.
 
-Not modelled yet: shadows and self-occlusion of the environment (visibility), and
-interreflection; a surface in a cavity is explained by darker albedo.
+Shadows (the environment's self-occlusion) come from a visibility table traced once on the
+frozen geometry. Not modelled: interreflection; a surface in a cavity is explained by darker
+albedo.
+
+Ctrl-C ends either stage cleanly: the current step finishes, the stage's outputs are written
+for the steps done (``"interrupted": true`` in its metrics) and ``KeyboardInterrupt`` is raised
+again. Stopped before its first step, a stage leaves the run as it found it.
 """
 
 from __future__ import annotations
@@ -168,35 +173,46 @@ def load_material(run: str | Path, model):
 
 
 def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = None, quiet: bool = False) -> dict:
-    """Fit the SVBRDF and the SG light of *run* (geometry frozen). Returns the metrics."""
-    import drjit as dr
-    from tqdm import tqdm
-
-    from ..data.image_io import linear_to_srgb, write_exr
-    from ..render.idr import render_rays
+    """Fit the SVBRDF and the SG light of *run* (geometry frozen). Returns the metrics.
+    An earlier material stage of the run is replaced once the first step is done."""
+    from ..data.image_io import linear_to_srgb
     from ..render.physical import PhysicalRenderer
-    from .losses import mean, rgb_l1, scalar
+    from .trainer import StopOnSigint
 
-    ns = jit()
     run = Path(run)
     cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
     mc = mc or MaterialFitConfig()
-    for old in (run / "checkpoints").glob("material-*.npz"):  # a rerun replaces the stage
-        old.unlink()
-    (run / "material_config.json").write_text(json.dumps({**asdict(mc), "git": git_hash()}, indent=1, default=list))
 
     imgs, msks = vs.images[train], vs.masks[train]
     colour = _colour_masks(msks, mc.boundary_px)
     pix_ok = np.flatnonzero(colour.reshape(-1))
     if len(pix_ok) == 0:
         raise InvRenderError(f"{vs.root}: the masks of the training views are empty")
-    n_train, h, w = imgs.shape[:3]
     target_all = array3f(linear_to_srgb(imgs).reshape(-1, 3).T)
     # initial light: grey, bright enough that albedo 0.5 explains the mean in-mask radiance
     mean_rad = float(imgs.reshape(-1, 3)[pix_ok].mean())
     light = TrainableSGLight(initial_lobes(mc.lobes, radiance=max(mean_rad / 0.5, 1e-3), overlap=mc.light_overlap))
     phys = PhysicalRenderer(SVBRDFNetwork(mc.svbrdf, cfg.sdf.feature_dim), light, mc.visibility,
                             specular_model=mc.specular_model)
+    with StopOnSigint() as stop:
+        return _material_loop(run, mc, cfg, model, phys, light, imgs.shape[:3], pix_ok, target_all, stop, quiet)
+
+
+def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, shape, pix_ok, target_all,
+                   stop, quiet: bool) -> dict:
+    """:func:`fit_material`'s visibility table, optimisation and outputs. *shape*: the
+    training views' ``(n_views, H, W)``; *pix_ok*: the flat indices of the pixels fitted;
+    *stop*: the :class:`~invrender.optim.trainer.StopOnSigint` ending it early."""
+    import drjit as dr
+    from tqdm import tqdm
+
+    from ..data.image_io import write_exr
+    from ..render.idr import render_rays
+    from .losses import mean, rgb_l1, scalar
+    from .trainer import save_npz
+
+    ns = jit()
+    n_train, h, w = shape
     t_vis = time.perf_counter()
     if mc.shadows:
         table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet)
@@ -209,16 +225,23 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
             opt.lr_scale[k] = mc.light_lr / mc.lr
     sv = mc.svbrdf
     log_path = run / "material_log.jsonl"
-    log_path.write_text("")
     history, t0, compile_s = [], time.perf_counter(), None
-    bar = tqdm(total=mc.iters, desc="material", disable=quiet, dynamic_ncols=True)
 
-    from .trainer import save_npz
+    def replace_earlier_stage():  # once a step is done: a stage stopped before that changes nothing
+        for old in (run / "checkpoints").glob("material-*.npz"):
+            old.unlink()
+        (run / "material_config.json").write_text(json.dumps({**asdict(mc), "git": git_hash()}, indent=1,
+                                                             default=list))
+        log_path.write_text("")
 
     def save(it):
         save_npz(run / "checkpoints" / f"material-{it:07d}.npz", opt.state_numpy())
 
+    done = 0
+    bar = tqdm(total=mc.iters, desc="material", disable=quiet, dynamic_ncols=True)
     for it in range(mc.iters):
+        if stop.requested:
+            break
         t_it = time.perf_counter()
         rng = np.random.default_rng([mc.seed, 7, it])
         pix = pix_ok[rng.integers(0, len(pix_ok), mc.batch_rays)]
@@ -251,8 +274,10 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
         loss = loss + sv.smoothness_weight * l_smooth + sv.metallic_sparsity_weight * l_metal
         dr.backward(loss)
         opt.step(mc.lr * mc.lr_final_factor ** (it / max(1, mc.iters - 1)))
+        done = it + 1
         if compile_s is None:
             compile_s = time.perf_counter() - t_it
+            replace_earlier_stage()
         if (it + 1) % mc.log_every == 0 or it + 1 == mc.iters:
             mse = scalar(mean(dr.squared_norm(dr.detach(res.rgb_hit) - target))) / 3.0
             rec = {"iter": it + 1, "loss": scalar(loss), "rgb": scalar(l_rgb), "smooth": scalar(l_smooth),
@@ -266,14 +291,20 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
         if (it + 1) % mc.checkpoint_every == 0:
             save(it + 1)
     bar.close()
-    save(mc.iters)
+    if done == 0:
+        if stop.requested:
+            raise KeyboardInterrupt
+        raise InvRenderError(f"{run}: the material stage needs at least one step (iters = {mc.iters})")
+    save(done)
     phys.load_params(opt.params)
     lobes = light.lobes()
     np.save(run / "light_sg.npy", lobes.to_array())
     write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))
-    metrics = {"iterations": mc.iters, "fit_seconds": time.perf_counter() - t0, "first_step_seconds": compile_s,
-               "visibility_seconds": vis_seconds, "history": history}
+    metrics = {"iterations": done, "fit_seconds": time.perf_counter() - t0, "first_step_seconds": compile_s,
+               "visibility_seconds": vis_seconds, "interrupted": stop.requested, "history": history}
     (run / "material_metrics.json").write_text(json.dumps(metrics, indent=1))
+    if stop.requested:
+        raise KeyboardInterrupt
     return metrics
 
 
@@ -443,6 +474,14 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
     here for the current geometry and then held fixed. Writes a new geometry checkpoint
     ``ckpt-*.npz`` and material checkpoint ``material-*.npz`` (the loaders take the newest),
     ``mesh.ply`` and ``joint_log.jsonl`` / ``joint_metrics.json``."""
+    from .trainer import StopOnSigint
+
+    with StopOnSigint() as stop:
+        return _fit_joint(Path(run), dataset, jc or JointFitConfig(), stop, quiet)
+
+
+def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dict:
+    """:func:`fit_joint` with *stop*, the :class:`~invrender.optim.trainer.StopOnSigint` ending it early."""
     import drjit as dr
     from tqdm import tqdm
 
@@ -452,8 +491,6 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
     from .trainer import export_mesh, geometry_losses, save_npz
 
     ns = jit()
-    jc = jc or JointFitConfig()
-    run = Path(run)
     cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
     if (run / "transfer.json").exists():
         raise InvRenderError(f"{run}: a transferred run has no photos of its material to fine-tune on")
@@ -481,10 +518,11 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
     fc = cfg.fit
     alpha = fc.mask_alpha * 2.0 ** fc.mask_alpha_doublings
     log_path = run / "joint_log.jsonl"
-    log_path.write_text("")
-    history, t0 = [], time.perf_counter()
+    history, t0, done = [], time.perf_counter(), 0
     bar = tqdm(total=jc.iters, desc="joint", disable=quiet, dynamic_ncols=True)
     for it in range(jc.iters):
+        if stop.requested:
+            break
         rng = np.random.default_rng([jc.seed, 11, it])
         pix = rng.integers(0, n_train * h * w, jc.batch_rays)
         jitter = rng.random((2, jc.batch_rays))
@@ -507,6 +545,9 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
         loss = fc.rgb_weight * l_rgb + fc.mask_weight * l_mask + fc.eikonal_weight * l_eik
         dr.backward(loss)
         opt.step()
+        if done == 0:  # the run changes once a step is done
+            log_path.write_text("")
+        done = it + 1
         if (it + 1) % jc.log_every == 0 or it + 1 == jc.iters:
             rec = {"iter": it + 1, "loss": scalar(loss), "rgb": scalar(l_rgb), "mask": scalar(l_mask),
                    "eikonal": scalar(l_eik), "elapsed_s": time.perf_counter() - t0}
@@ -516,23 +557,30 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
             bar.set_postfix(loss=f"{rec['loss']:.4f}", rgb=f"{rec['rgb']:.4f}")
         bar.update(1)
     bar.close()
+    if done == 0:
+        if stop.requested:
+            raise KeyboardInterrupt
+        raise InvRenderError(f"{run}: the joint fine-tune needs at least one step (iters = {jc.iters})")
     model.load_params({**model.params(), **{k: opt.params[k] for k in geo_params}})
     phys.load_params({k: opt.params[k] for k in opt.params if not k.startswith("sdf/")})
     # checkpoints in the formats the geometry and material loaders read
     state = opt.state_numpy()
-    geo_state = {"iteration": np.array(geo_it + jc.iters), "adam.t": state["adam.t"]}
+    geo_state = {"iteration": np.array(geo_it + done), "adam.t": state["adam.t"]}
     for k, val in model.params().items():
         arr = np.array(val, np.float32)
         geo_state[f"param/{k}"] = arr
         geo_state[f"adam.m/{k}"] = state.get(f"adam.m/{k}", np.zeros_like(arr))
         geo_state[f"adam.v/{k}"] = state.get(f"adam.v/{k}", np.zeros_like(arr))
-    save_npz(run / "checkpoints" / f"ckpt-{geo_it + jc.iters:07d}.npz", geo_state)
+    save_npz(run / "checkpoints" / f"ckpt-{geo_it + done:07d}.npz", geo_state)
     mat_state = {key: val for key, val in state.items() if not key.split("/", 1)[-1].startswith("sdf/")}
-    save_npz(run / "checkpoints" / f"material-{mat_it + jc.iters:07d}.npz", mat_state)
+    save_npz(run / "checkpoints" / f"material-{mat_it + done:07d}.npz", mat_state)
     lobes = phys.light.lobes()
     np.save(run / "light_sg.npy", lobes.to_array())
     write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))
     export_mesh(model, vs, run / "mesh.ply", fc.mesh_resolution)
-    metrics = {"iterations": jc.iters, "fit_seconds": time.perf_counter() - t0, "history": history}
+    metrics = {"iterations": done, "fit_seconds": time.perf_counter() - t0, "interrupted": stop.requested,
+               "history": history}
     (run / "joint_metrics.json").write_text(json.dumps(metrics, indent=1))
+    if stop.requested:
+        raise KeyboardInterrupt
     return metrics

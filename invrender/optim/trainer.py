@@ -419,12 +419,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
 
     log_path = out / "log.jsonl"
     history = []
-    interrupted = {"flag": False}
-
-    def on_sigint(signum, frame):
-        interrupted["flag"] = True
-
-    old_handler = signal.signal(signal.SIGINT, on_sigint) if _main_thread() else None
+    interrupted = StopOnSigint()
     limit_min = stop_after_minutes if stop_after_minutes is not None else fc.minutes
     from tqdm import tqdm
 
@@ -435,7 +430,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     compile_s = None
     try:
         while it < fc.iters:
-            if interrupted["flag"] or (stop_at_iter is not None and it >= stop_at_iter):
+            if interrupted.requested or (stop_at_iter is not None and it >= stop_at_iter):
                 break
             if limit_min and (time.perf_counter() - t_start) / 60.0 >= limit_min:
                 break
@@ -504,8 +499,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
                 _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
     finally:
         bar.close()
-        if old_handler is not None:
-            signal.signal(signal.SIGINT, old_handler)
+        interrupted.restore()
         dr.set_thread_count(threads_before)
     save_checkpoint(it)
     fit_seconds = time.perf_counter() - t_start
@@ -514,9 +508,9 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if held:
         _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
     metrics = {"iterations": it, "fit_seconds": fit_seconds, "init_seconds": init_s, "first_step_seconds": compile_s,
-               "interrupted": interrupted["flag"], "mesh": str(mesh_path), "history": history}
+               "interrupted": interrupted.requested, "mesh": str(mesh_path), "history": history}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
-    if interrupted["flag"]:
+    if interrupted.requested:
         raise KeyboardInterrupt
     return metrics
 
@@ -604,6 +598,31 @@ def _main_thread() -> bool:
     import threading
 
     return threading.current_thread() is threading.main_thread()
+
+
+class StopOnSigint:
+    """Ctrl-C sets :attr:`requested` instead of raising ``KeyboardInterrupt``, so that a
+    fitting loop can finish its step, save what it has and then raise it itself.
+    :meth:`restore` (or leaving a ``with`` block) puts the earlier handler back. Installed
+    only in the main thread, the one Python delivers signals to; elsewhere it is inert."""
+
+    def __init__(self) -> None:
+        self.requested = False
+        self._old = signal.signal(signal.SIGINT, self._on_sigint) if _main_thread() else None
+
+    def _on_sigint(self, signum, frame) -> None:
+        self.requested = True
+
+    def restore(self) -> None:
+        if self._old is not None:
+            signal.signal(signal.SIGINT, self._old)
+            self._old = None
+
+    def __enter__(self) -> "StopOnSigint":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.restore()
 
 
 def export_mesh(model: Model, vs, path: Path, resolution: int) -> Path:
