@@ -20,7 +20,7 @@ from pathlib import Path
 
 import invrender  # noqa: F401  (libLLVM before drjit)
 from invrender.diagnose.core import SharedRenders, diagnose
-from invrender.optim.material import MaterialFitConfig, evaluate_material, fit_material
+from invrender.optim.material import MaterialFitConfig, evaluate_material, fit_material, material_stage_complete
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from validate_diagnosis import localisation, true_effect_share  # noqa: E402
@@ -29,7 +29,7 @@ if len(sys.argv) < 4:
     sys.exit(__doc__)
 run, iters, out = Path(sys.argv[1]), int(sys.argv[2]), Path(sys.argv[3])
 cases = [Path(c) for c in sys.argv[4:]]
-if not (run / "material_config.json").exists():
+if not material_stage_complete(run):
     t = time.time()
     fit_material(run, mc=MaterialFitConfig(iters=iters), quiet=True)
     print("material fit", round(time.time() - t), "s", flush=True)

@@ -122,10 +122,10 @@ def case_name(scene: str, effect: str, mult: float, seed: int) -> str:
 
 def fit_case(case: Path, run: Path, fit_iters: int | None, material_iters: int | None) -> None:
     """The default `invrender fit` (geometry, then material and light), iterations optionally shortened."""
-    from invrender.optim.material import MaterialFitConfig, fit_material
+    from invrender.optim.material import MaterialFitConfig, fit_material, material_stage_complete
     from invrender.optim.trainer import fit
 
-    if (run / "material_config.json").exists():
+    if material_stage_complete(run):
         return
     shutil.rmtree(run, ignore_errors=True)
     fit(str(case), str(run), quiet=True, iters_override=fit_iters)

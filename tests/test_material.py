@@ -145,10 +145,12 @@ def test_material_config_names_its_specular_shading(blob_material_run, tmp_path)
         load_material(run, model)
 
 
-def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, blob_capture, tmp_path, monkeypatch):
+def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, blob_capture, tmp_path, monkeypatch,
+                                                           capsys):
     """Ctrl-C in the material (or joint) stage finishes the step, writes a stage that every
     loader reads for the steps done, marks it interrupted and exits 130; pressed before the
-    first step, it leaves the run's earlier stage as it was."""
+    first step, it leaves the run exactly as it was; pressed twice, it aborts at once and
+    still leaves a loadable run."""
     import os
     import signal
 
@@ -156,18 +158,20 @@ def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, bl
 
     from invrender.cli import main
     from invrender.optim import material
-    from invrender.optim.material import JointFitConfig, MaterialFitConfig, fit_joint, fit_material
+    from invrender.optim.material import (JointFitConfig, MaterialFitConfig, fit_joint, fit_material,
+                                          material_stage_complete)
 
     src, _ = blob_material_run
     run = tmp_path / "blob"
     shutil.copytree(src, run)
     handler_before = signal.getsignal(signal.SIGINT)
+    mc = MaterialFitConfig(iters=50, batch_rays=1024, lobes=32, log_every=20)
+    jc = JointFitConfig(iters=30, batch_rays=1024, log_every=10)
 
-    def stage_files():
-        return {p.name: p.read_bytes() for p in [*run.glob("material_*"), *(run / "checkpoints").glob("material-*"),
-                                                 run / "light_sg.npy"]}
+    def files():
+        return {str(p.relative_to(run)): p.read_bytes() for p in sorted(run.rglob("*")) if p.is_file()}
 
-    before = stage_files()
+    # before the first step (during the shadow table): nothing changes
     real_table = material._visibility_table
 
     def table_then_ctrl_c(*args, **kwargs):
@@ -176,33 +180,58 @@ def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, bl
         return table
 
     monkeypatch.setattr(material, "_visibility_table", table_then_ctrl_c)
-    with pytest.raises(KeyboardInterrupt):
-        fit_material(run, blob_capture, MaterialFitConfig(iters=50, batch_rays=1024, lobes=32, log_every=20), quiet=True)
-    assert stage_files() == before
-    assert signal.getsignal(signal.SIGINT) is handler_before
+    before = files()
+    for stage in (lambda: fit_material(run, blob_capture, mc, quiet=True),
+                  lambda: fit_joint(run, blob_capture, jc, quiet=True)):
+        with pytest.raises(KeyboardInterrupt):
+            stage()
+        assert files() == before
+        assert signal.getsignal(signal.SIGINT) is handler_before
+    assert material_stage_complete(run)
     monkeypatch.setattr(material, "_visibility_table", real_table)
 
-    class CtrlCAtStep3(material.Adam):
+    presses_at = {}
+
+    class CtrlCAt(material.Adam):
         def step(self, *args, **kwargs):
             super().step(*args, **kwargs)
             self.steps = getattr(self, "steps", 0) + 1
-            if self.steps == 3:
+            for _ in range(presses_at.get(self.steps, 0)):
                 os.kill(os.getpid(), signal.SIGINT)
 
-    monkeypatch.setattr(material, "Adam", CtrlCAtStep3)
+    monkeypatch.setattr(material, "Adam", CtrlCAt)
+    # one press at step 3, through the CLI: a 3-step stage, exit 130
+    presses_at.update({3: 1})
+    capsys.readouterr()
     assert main(["fit", "--out", str(run), "--stage", "material", "--iters", "50", "--quiet"]) == 130
+    assert "Ctrl-C again to abort" in capsys.readouterr().err
     assert [p.name for p in (run / "checkpoints").glob("material-*.npz")] == ["material-0000003.npz"]
     m = json.loads((run / "material_metrics.json").read_text())
     assert m["interrupted"] is True and m["iterations"] == 3
     assert json.loads((run / "material_config.json").read_text())["iters"] == 50
+    assert (run / "material_log.jsonl").read_text() == ""  # the earlier stage's log is gone, none logged yet
+    assert not material_stage_complete(run)
     assert signal.getsignal(signal.SIGINT) is handler_before
     assert main(["eval", str(run), str(blob_capture), "--spp", "1"]) == 0
 
+    # two presses at step 5: aborted there, but the first step's checkpoint keeps the run loadable
+    presses_at.clear()
+    presses_at.update({5: 2})
+    with pytest.raises(KeyboardInterrupt):
+        fit_material(run, blob_capture, mc, quiet=True)
+    assert [p.name for p in (run / "checkpoints").glob("material-*.npz")] == ["material-0000001.npz"]
+    assert not (run / "material_metrics.json").exists() and not material_stage_complete(run)
+    assert signal.getsignal(signal.SIGINT) is handler_before
+    assert main(["eval", str(run), str(blob_capture), "--spp", "1"]) == 0
+
+    # the joint fine-tune, one press at step 3
+    presses_at.clear()
+    presses_at.update({3: 1})
     geo_before = int(np.load(sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1])["iteration"])
     with pytest.raises(KeyboardInterrupt):
-        fit_joint(run, blob_capture, JointFitConfig(iters=30, batch_rays=1024, log_every=10), quiet=True)
+        fit_joint(run, blob_capture, jc, quiet=True)
     geo_after = np.load(sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1])
     assert int(geo_after["iteration"]) == geo_before + 3
-    assert sorted(p.name for p in (run / "checkpoints").glob("material-*.npz"))[-1] == "material-0000006.npz"
+    assert sorted(p.name for p in (run / "checkpoints").glob("material-*.npz"))[-1] == "material-0000004.npz"
     assert json.loads((run / "joint_metrics.json").read_text())["interrupted"] is True
     assert signal.getsignal(signal.SIGINT) is handler_before

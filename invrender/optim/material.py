@@ -172,6 +172,14 @@ def load_material(run: str | Path, model):
     return mc, phys
 
 
+def material_stage_complete(run: str | Path) -> bool:
+    """Whether *run* has a material stage that ran to its end: one stopped by Ctrl-C has
+    ``"interrupted": true`` in ``material_metrics.json``, and one that crashed has none."""
+    metrics = Path(run) / "material_metrics.json"
+    return ((Path(run) / "material_config.json").exists() and metrics.exists()
+            and not json.loads(metrics.read_text()).get("interrupted", False))
+
+
 def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = None, quiet: bool = False) -> dict:
     """Fit the SVBRDF and the SG light of *run* (geometry frozen). Returns the metrics.
     An earlier material stage of the run is replaced once the first step is done."""
@@ -180,8 +188,11 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
     from .trainer import StopOnSigint
 
     run = Path(run)
-    cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
     mc = mc or MaterialFitConfig()
+    if mc.iters < 1:
+        raise InvRenderError(f"the material stage needs at least one step, not iters = {mc.iters}: pass "
+                             f"--iters N (--stage material) or --material-iters N with N >= 1")
+    cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
 
     imgs, msks = vs.images[train], vs.masks[train]
     colour = _colour_masks(msks, mc.boundary_px)
@@ -230,6 +241,8 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
     def replace_earlier_stage():  # once a step is done: a stage stopped before that changes nothing
         for old in (run / "checkpoints").glob("material-*.npz"):
             old.unlink()
+        (run / "material_metrics.json").unlink(missing_ok=True)  # written when the stage ends
+        save(1)  # the run stays loadable whatever happens next
         (run / "material_config.json").write_text(json.dumps({**asdict(mc), "git": git_hash()}, indent=1,
                                                              default=list))
         log_path.write_text("")
@@ -292,10 +305,10 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
             save(it + 1)
     bar.close()
     if done == 0:
-        if stop.requested:
-            raise KeyboardInterrupt
-        raise InvRenderError(f"{run}: the material stage needs at least one step (iters = {mc.iters})")
+        raise KeyboardInterrupt  # stopped before the first step: the run is as it was
     save(done)
+    if done > 1 and mc.checkpoint_every != 1:  # the first step's checkpoint was a stand-in
+        (run / "checkpoints" / "material-0000001.npz").unlink(missing_ok=True)
     phys.load_params(opt.params)
     lobes = light.lobes()
     np.save(run / "light_sg.npy", lobes.to_array())
@@ -476,8 +489,12 @@ def fit_joint(run: str | Path, dataset=None, jc: JointFitConfig | None = None, q
     ``mesh.ply`` and ``joint_log.jsonl`` / ``joint_metrics.json``."""
     from .trainer import StopOnSigint
 
+    jc = jc or JointFitConfig()
+    if jc.iters < 1:
+        raise InvRenderError(f"the joint fine-tune needs at least one step, not iters = {jc.iters}: pass "
+                             f"--iters N (--stage joint) or --joint-iters N with N >= 1")
     with StopOnSigint() as stop:
-        return _fit_joint(Path(run), dataset, jc or JointFitConfig(), stop, quiet)
+        return _fit_joint(Path(run), dataset, jc, stop, quiet)
 
 
 def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dict:
@@ -558,9 +575,7 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
         bar.update(1)
     bar.close()
     if done == 0:
-        if stop.requested:
-            raise KeyboardInterrupt
-        raise InvRenderError(f"{run}: the joint fine-tune needs at least one step (iters = {jc.iters})")
+        raise KeyboardInterrupt  # stopped before the first step: the run is as it was
     model.load_params({**model.params(), **{k: opt.params[k] for k in geo_params}})
     phys.load_params({k: opt.params[k] for k in opt.params if not k.startswith("sdf/")})
     # checkpoints in the formats the geometry and material loaders read

@@ -22,6 +22,7 @@ import dataclasses
 import json
 import math
 import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -602,21 +603,28 @@ def _main_thread() -> bool:
 
 class StopOnSigint:
     """Ctrl-C sets :attr:`requested` instead of raising ``KeyboardInterrupt``, so that a
-    fitting loop can finish its step, save what it has and then raise it itself.
-    :meth:`restore` (or leaving a ``with`` block) puts the earlier handler back. Installed
-    only in the main thread, the one Python delivers signals to; elsewhere it is inert."""
+    fitting loop can finish its step, save what it has and then raise it itself; a second
+    Ctrl-C raises at once. :meth:`restore` (or leaving a ``with`` block) puts the earlier
+    handler back. Installed only in the main thread, the one Python delivers signals to;
+    elsewhere it is inert."""
 
     def __init__(self) -> None:
         self.requested = False
-        self._old = signal.signal(signal.SIGINT, self._on_sigint) if _main_thread() else None
+        self._installed = _main_thread()
+        self._old = signal.signal(signal.SIGINT, self._on_sigint) if self._installed else None
 
     def _on_sigint(self, signum, frame) -> None:
+        if self.requested:
+            raise KeyboardInterrupt
         self.requested = True
+        print("invrender: stopping after this step and saving it (Ctrl-C again to abort)", file=sys.stderr,
+              flush=True)
 
     def restore(self) -> None:
-        if self._old is not None:
-            signal.signal(signal.SIGINT, self._old)
-            self._old = None
+        if self._installed:
+            # None: the earlier handler was not set from Python; Python's own is the closest
+            signal.signal(signal.SIGINT, self._old if self._old is not None else signal.default_int_handler)
+            self._installed = False
 
     def __enter__(self) -> "StopOnSigint":
         return self
