@@ -852,6 +852,7 @@ def test_diagnose_command_on_a_fitted_run(blob_material_run, blob_capture, tmp_p
     rep = json.loads((out / "report.json").read_text())
     assert rep["verdict"]["effect"] == "exposure"
     assert rep["training_poses"] == "written"  # fitted without --train-cameras
+    assert rep["stages"] == {"geometry": "complete", "material": "complete"}
     # a copy of the capture is another capture: the fit saw none of its photos, every view scores
     assert rep["gap"]["heldout_views"] == list(range(16)) and "cross-fitting" in rep["gap"]["scoring"]
     row = next(r for r in rep["effects"] if r["name"] == "exposure")

@@ -76,6 +76,8 @@ def test_transfer_onto_the_same_geometry_is_the_identity(blob_material_run, tmp_
     c = tmp_path / "c"
     assert main(["transfer", str(run), str(run), "--out", str(c)]) == 0
     assert (c / "transfer.json").exists() and (c / "checkpoints" / "source-geometry.npz").exists()
+    assert json.loads((c / "transfer.json").read_text())["source_stages"] == {"geometry": "complete",
+                                                                            "material": "complete"}
     imgs = []
     for r in (run, c):
         out = tmp_path / f"relit-{r.name}"

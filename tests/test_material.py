@@ -213,6 +213,8 @@ def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, bl
     assert not material_stage_complete(run)
     assert signal.getsignal(signal.SIGINT) is handler_before
     assert main(["eval", str(run), str(blob_capture), "--spp", "1"]) == 0
+    warned = capsys.readouterr().err  # the loaders say the stage was stopped, and how to finish it
+    assert "the material stage was stopped by Ctrl-C" in warned and "--stage material" in warned
 
     # two presses at step 5: aborted there, but the first step's checkpoint keeps the run loadable
     presses_at.clear()
@@ -235,3 +237,54 @@ def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, bl
     assert sorted(p.name for p in (run / "checkpoints").glob("material-*.npz"))[-1] == "material-0000004.npz"
     assert json.loads((run / "joint_metrics.json").read_text())["interrupted"] is True
     assert signal.getsignal(signal.SIGINT) is handler_before
+
+    # pressed during the last step: the stage ran to its end and is complete, and the run still stops
+    presses_at.clear()
+    presses_at.update({4: 1})
+    with pytest.raises(KeyboardInterrupt):
+        fit_material(run, blob_capture, MaterialFitConfig(iters=4, batch_rays=1024, lobes=32, log_every=2), quiet=True)
+    m = json.loads((run / "material_metrics.json").read_text())
+    assert m["interrupted"] is False and m["iterations"] == 4 and material_stage_complete(run)
+
+
+def test_stage_status_tells_complete_stopped_and_unfinished_stages_and_loaders_warn(tmp_path):
+    """``stage_status`` reads how each begun stage ended from the files it writes; the
+    warning names the run, the stage and the command that finishes it; a transferred run
+    reports the stages it was made from; the diagnosis page shows a stopped stage."""
+    import warnings
+
+    import pytest
+
+    from invrender.diagnose.report import _stopped_stages_note
+    from invrender.optim.evaluate import stage_status, warn_stopped_stages
+
+    run = tmp_path / "run"
+    run.mkdir()
+    assert stage_status(run) == {}
+    (run / "config.json").write_text("{}")
+    assert stage_status(run) == {"geometry": "unfinished"}  # begun, no metrics: crashed or running
+    (run / "metrics.json").write_text(json.dumps({"interrupted": False}))
+    (run / "material_config.json").write_text("{}")
+    (run / "material_metrics.json").write_text(json.dumps({"interrupted": True}))
+    (run / "joint_log.jsonl").write_text("")
+    assert stage_status(run) == {"geometry": "complete", "material": "interrupted", "joint": "unfinished"}
+    with pytest.warns(UserWarning) as caught:
+        assert warn_stopped_stages(run, ("geometry", "material", "joint")) == stage_status(run)
+    msgs = [str(w.message) for w in caught]
+    assert len(msgs) == 2 and all(str(run) in m for m in msgs)
+    assert "material stage was stopped by Ctrl-C" in msgs[0] and f"--out {run} --stage material" in msgs[0]
+    assert "no joint_metrics.json" in msgs[1] and "--stage joint" in msgs[1]
+    (run / "material_metrics.json").write_text(json.dumps({"iterations": 3}))  # written before the key existed
+    (run / "joint_metrics.json").write_text(json.dumps({"interrupted": False}))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        assert warn_stopped_stages(run, ("geometry", "material", "joint")) == {
+            "geometry": "complete", "material": "complete", "joint": "complete"}
+    # a transfer: the stages of its sources, and the hint sends the user there
+    (run / "transfer.json").write_text(json.dumps({"source_stages": {"geometry": "complete", "material": "interrupted"}}))
+    assert stage_status(run) == {"geometry": "complete", "material": "interrupted"}
+    with pytest.warns(UserWarning, match="transferred from .* finish that stage there and transfer again"):
+        warn_stopped_stages(run, ("material",))
+    note = _stopped_stages_note({"geometry": "complete", "material": "interrupted"}, "runs/x")
+    assert "material stage is interrupted" in note and "geometry" not in note and "--stage material" in note
+    assert _stopped_stages_note({"geometry": "complete"}, "runs/x") == "" and _stopped_stages_note(None, None) == ""

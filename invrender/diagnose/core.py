@@ -581,13 +581,15 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     writes ``OUT/report.json``, ``OUT/report.html``, ``OUT/where/NNNN.exr`` and
     ``OUT/residual/NNNN.exr`` (+ PNG heatmaps). Returns the report. *buffers* / *layers*:
     the model renders (:func:`render_buffers`, :func:`render_layers`) when already made."""
+    from ..optim.evaluate import stage_status
+
     cfg = cfg or DiagnoseConfig()
     t0 = time.perf_counter()
     deadline = t0 + cfg.budget_minutes * 60.0
     prep = prepare(run, dataset, cfg, quiet=quiet, buffers=buffers, layers=layers)
     return analyse(prep.buffers, out, cfg, **prep.context_args(), quiet=quiet, deadline=deadline,
                    info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
-                         "training_poses": prep.fitted.training_poses},
+                         "training_poses": prep.fitted.training_poses, "stages": stage_status(run)},
                    timings=prep.timings, own=prep.own)
 
 

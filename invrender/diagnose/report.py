@@ -145,6 +145,21 @@ def _limits_section(limits: dict | None) -> str:
             + _parallax_text((limits or {}).get("light_parallax")))
 
 
+def _stopped_stages_note(stages: dict | None, run: str | None) -> str:
+    """A warning paragraph when a stage of the run did not run to its end (``report["stages"]``)."""
+    from ..optim.evaluate import RESUME_HINT
+
+    stopped = {k: v for k, v in (stages or {}).items() if v != "complete"}
+    if not stopped:
+        return ""
+    hints = "; ".join(RESUME_HINT[k].format(run=run) for k in stopped if k in RESUME_HINT)
+    return ("<p style='color:#b2182b'><b>The run's "
+            + ", ".join(f"{html.escape(k)} stage is {html.escape(v)}" for k, v in stopped.items())
+            + "</b>: the model diagnosed is what its steps so far made, and part of the gap may be the fit's "
+              f"unfinished work. Finish it ({html.escape(hints)}; for a transferred run, in the run it came "
+              "from) and diagnose again.</p>")
+
+
 def _short_git(git: str | None) -> str:
     """The report's git hash shortened to 10 digits, its ``-dirty`` mark kept."""
     if not git:
@@ -199,6 +214,7 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
              "<h1>Sim-to-real gap diagnosis</h1>",
              f"<p>run <code>{html.escape(str(report.get('run')))}</code>, captures <code>{html.escape(str(report.get('dataset')))}</code>"
              f", git {html.escape(_short_git(report.get('git')))}</p>",
+             _stopped_stages_note(report.get("stages"), report.get("run")),
              f"<h2>Verdict: {html.escape(verdict['effect'])}{' (absorbed by the fit)' if verdict.get('absorbed') else ''}</h2>",
              f"<p>gap closed on held-out pixels {_fmt(verdict['gap_closed'], 3)}, confidence {_fmt(verdict['confidence'], 3)}."
              f" Gap: PSNR {gap['psnr']:.2f} dB, L1 {gap['l1']:.5f} (noise floor {gap['floor_l1']:.5f}).</p>",

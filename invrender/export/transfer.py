@@ -53,7 +53,16 @@ def transfer(run_a: str | Path, run_b: str | Path, out: str | Path) -> dict:
     shutil.copy2(light_run / "light_sg.npy", out / "light_sg.npy")
     if (light_run / "envmap.exr").exists():
         shutil.copy2(light_run / "envmap.exr", out / "envmap.exr")
+    from ..optim.evaluate import warn_stopped_stages
+
+    stages_a = warn_stopped_stages(run_a, ("material", "joint"))
+    stages_b = warn_stopped_stages(run_b, ("geometry", "joint"))
+    # the stages each part of RUN_C comes from: B's geometry (its joint fine-tune moves it too), A's material
+    source_stages = {"geometry": stages_b.get("geometry"), "material": stages_a.get("material"),
+                     "joint": max((s.get("joint") for s in (stages_a, stages_b) if s.get("joint")),
+                                  key=("complete", "interrupted", "unfinished").index, default=None)}
     info = {"material_run": str(run_a.resolve()), "geometry_run": str(run_b.resolve()),
-            "light_run": str(light_run.resolve())}
+            "light_run": str(light_run.resolve()),
+            "source_stages": {k: v for k, v in source_stages.items() if v is not None}}
     (out / TRANSFER_FILE).write_text(json.dumps(info, indent=1))
     return info

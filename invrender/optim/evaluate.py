@@ -26,6 +26,59 @@ def read_run_config(run: str | Path) -> RunConfig:
     return RunConfig.from_dict(json.loads(cfg_path.read_text())["config"], where=str(cfg_path))
 
 
+STAGE_FILES = {"geometry": ("config.json", "metrics.json"),
+               "material": ("material_config.json", "material_metrics.json"),
+               "joint": ("joint_log.jsonl", "joint_metrics.json")}
+"""Per stage of a run: (the file that shows it was begun, the metrics it writes when it ends)."""
+
+
+def stage_status(run: str | Path) -> dict[str, str]:
+    """How each stage *run* has ended: ``"complete"``; ``"interrupted"`` (stopped by Ctrl-C:
+    the steps done were written, its metrics say ``"interrupted": true``); or
+    ``"unfinished"`` (begun, no metrics: it crashed, was killed or is still running). Stages
+    not begun are left out. A transferred run reports the stages of the runs it was made
+    from (its ``transfer.json``)."""
+    run = Path(run)
+    transfer = run / "transfer.json"
+    if transfer.exists():
+        return dict(json.loads(transfer.read_text()).get("source_stages", {}))
+    status = {}
+    for stage, (begun, ended) in STAGE_FILES.items():
+        if not (run / begun).exists():
+            continue
+        if not (run / ended).exists():
+            status[stage] = "unfinished"
+        else:
+            status[stage] = "interrupted" if json.loads((run / ended).read_text()).get("interrupted") else "complete"
+    return status
+
+
+RESUME_HINT = {"geometry": "`invrender fit --resume --out {run}`",
+               "material": "`invrender fit --out {run} --stage material`",
+               "joint": "`invrender fit --out {run} --stage joint`"}
+
+
+def warn_stopped_stages(run: str | Path, stages: tuple[str, ...]) -> dict[str, str]:
+    """Warn (``warnings.warn``) for each of *stages* that *run* began and did not end, with
+    the command that runs it again; returns :func:`stage_status`."""
+    import warnings
+
+    status = stage_status(run)
+    transferred = (Path(run) / "transfer.json").exists()
+    for stage in stages:
+        how = status.get(stage, "complete")
+        if how != "complete":
+            why = ("was stopped by Ctrl-C" if how == "interrupted"
+                   else f"has no {STAGE_FILES[stage][1]} (it crashed, was killed or is still running)")
+            if transferred:
+                warnings.warn(f"{run}: the {stage} stage of the run it was transferred from {why} (transfer.json); "
+                              f"finish that stage there and transfer again", stacklevel=3)
+            else:
+                warnings.warn(f"{run}: the {stage} stage {why}; what it wrote is used as it is. To finish it, "
+                              f"run " + RESUME_HINT[stage].format(run=run), stacklevel=3)
+    return status
+
+
 def load_run(run: str | Path, vs, cfg: RunConfig | None = None) -> tuple[RunConfig, Model]:
     """Rebuild the model of *run* from its config and latest checkpoint, for the views of *vs*
     (already resampled as in the run)."""
@@ -34,6 +87,7 @@ def load_run(run: str | Path, vs, cfg: RunConfig | None = None) -> tuple[RunConf
     ckpts = sorted((run / "checkpoints").glob("ckpt-*.npz"))
     if not ckpts:
         raise InvRenderError(f"{run}/checkpoints: no checkpoint")
+    warn_stopped_stages(run, ("geometry",))
     train, _ = holdout_split(vs.n_views, cfg.data.holdout_every)
     return cfg, model_from_checkpoint(cfg, vs.K[train], vs.c2w[train], ckpts[-1])
 

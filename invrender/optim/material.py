@@ -149,6 +149,9 @@ def load_material(run: str | Path, model):
     ckpts = sorted((run / "checkpoints").glob("material-*.npz"))
     if not ckpts:
         raise InvRenderError(f"{run}/checkpoints: no material checkpoint")
+    from .evaluate import warn_stopped_stages
+
+    warn_stopped_stages(run, ("material", "joint"))
     from ..render.physical import traced_visibility
 
     transferred = (run / "transfer.json").exists()
@@ -314,7 +317,8 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
     np.save(run / "light_sg.npy", lobes.to_array())
     write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))
     metrics = {"iterations": done, "fit_seconds": time.perf_counter() - t0, "first_step_seconds": compile_s,
-               "visibility_seconds": vis_seconds, "interrupted": stop.requested, "history": history}
+               "visibility_seconds": vis_seconds, "interrupted": stop.requested and done < mc.iters,
+               "history": history}
     (run / "material_metrics.json").write_text(json.dumps(metrics, indent=1))
     if stop.requested:
         raise KeyboardInterrupt
@@ -564,6 +568,7 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
         opt.step()
         if done == 0:  # the run changes once a step is done
             log_path.write_text("")
+            (run / "joint_metrics.json").unlink(missing_ok=True)  # written when the stage ends
         done = it + 1
         if (it + 1) % jc.log_every == 0 or it + 1 == jc.iters:
             rec = {"iter": it + 1, "loss": scalar(loss), "rgb": scalar(l_rgb), "mask": scalar(l_mask),
@@ -593,8 +598,8 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
     np.save(run / "light_sg.npy", lobes.to_array())
     write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))
     export_mesh(model, vs, run / "mesh.ply", fc.mesh_resolution)
-    metrics = {"iterations": done, "fit_seconds": time.perf_counter() - t0, "interrupted": stop.requested,
-               "history": history}
+    metrics = {"iterations": done, "fit_seconds": time.perf_counter() - t0,
+               "interrupted": stop.requested and done < jc.iters, "history": history}
     (run / "joint_metrics.json").write_text(json.dumps(metrics, indent=1))
     if stop.requested:
         raise KeyboardInterrupt

@@ -478,6 +478,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
                 dr.eval(*opt.params.values())
                 dr.sync_thread()
                 compile_s = time.perf_counter() - t_it
+                (out / "metrics.json").unlink(missing_ok=True)  # an earlier session's: written when this one ends
             if it % fc.log_every == 0 or it == fc.iters:
                 w_sum = scalar(dr.sum(w_hit))
                 mse = scalar(dr.sum(dr.squared_norm(dr.detach(res.rgb_hit) - t_hit) * w_hit)) / max(1.0, 3 * w_sum)
@@ -509,7 +510,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if held:
         _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
     metrics = {"iterations": it, "fit_seconds": fit_seconds, "init_seconds": init_s, "first_step_seconds": compile_s,
-               "interrupted": interrupted.requested, "mesh": str(mesh_path), "history": history}
+               "interrupted": interrupted.requested and it < fc.iters, "mesh": str(mesh_path), "history": history}
     (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
     if interrupted.requested:
         raise KeyboardInterrupt
