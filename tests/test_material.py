@@ -235,8 +235,12 @@ def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, bl
     geo_after = np.load(sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1])
     assert int(geo_after["iteration"]) == geo_before + 3
     assert sorted(p.name for p in (run / "checkpoints").glob("material-*.npz"))[-1] == "material-0000004.npz"
-    assert json.loads((run / "joint_metrics.json").read_text())["interrupted"] is True
+    joint = json.loads((run / "joint_metrics.json").read_text())
+    assert joint["interrupted"] is True and joint["iterations"] == 3 and joint["iters_planned"] == 30
     assert signal.getsignal(signal.SIGINT) is handler_before
+    capsys.readouterr()
+    assert main(["eval", str(run), str(blob_capture), "--spp", "1"]) == 0
+    assert f"--out {run} --stage joint --iters 27`" in capsys.readouterr().err
 
     # pressed during the last step: the stage ran to its end and is complete, and the run still stops
     presses_at.clear()
@@ -248,23 +252,27 @@ def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, bl
 
 
 def test_stage_status_tells_complete_stopped_and_unfinished_stages_and_loaders_warn(tmp_path):
-    """``stage_status`` reads how each begun stage ended from the files it writes; the
-    warning names the run, the stage and the command that finishes it; a transferred run
-    reports the stages it was made from; the diagnosis page shows a stopped stage."""
+    """``stage_status`` reads how each begun stage ended from the files it writes (a metrics
+    file cut short reads as unfinished); the warning names the run, the stage and the command
+    that finishes it with the stage's own settings, once per run, stage and status; a
+    transferred run reports the stages it was made from and sends the user there; the
+    diagnosis page shows a stopped stage."""
     import warnings
 
     import pytest
 
     from invrender.diagnose.report import _stopped_stages_note
-    from invrender.optim.evaluate import stage_status, warn_stopped_stages
+    from invrender.optim.evaluate import finish_hint, stage_status, warn_stopped_stages
 
     run = tmp_path / "run"
     run.mkdir()
     assert stage_status(run) == {}
     (run / "config.json").write_text("{}")
     assert stage_status(run) == {"geometry": "unfinished"}  # begun, no metrics: crashed or running
+    (run / "metrics.json").write_text('{"iterations": 3, "interr')  # a write cut short
+    assert stage_status(run) == {"geometry": "unfinished"}
     (run / "metrics.json").write_text(json.dumps({"interrupted": False}))
-    (run / "material_config.json").write_text("{}")
+    (run / "material_config.json").write_text(json.dumps({"iters": 500, "specular_model": "split_sum"}))
     (run / "material_metrics.json").write_text(json.dumps({"interrupted": True}))
     (run / "joint_log.jsonl").write_text("")
     assert stage_status(run) == {"geometry": "complete", "material": "interrupted", "joint": "unfinished"}
@@ -272,8 +280,14 @@ def test_stage_status_tells_complete_stopped_and_unfinished_stages_and_loaders_w
         assert warn_stopped_stages(run, ("geometry", "material", "joint")) == stage_status(run)
     msgs = [str(w.message) for w in caught]
     assert len(msgs) == 2 and all(str(run) in m for m in msgs)
-    assert "material stage was stopped by Ctrl-C" in msgs[0] and f"--out {run} --stage material" in msgs[0]
-    assert "no joint_metrics.json" in msgs[1] and "--stage joint" in msgs[1]
+    assert "material stage was stopped by Ctrl-C" in msgs[0]
+    assert f"--out {run} --stage material --iters 500 --specular-model split_sum" in msgs[0]
+    assert "no joint_metrics.json" in msgs[1] and "--stage joint`" in msgs[1]
+    with warnings.catch_warnings():  # said once per run, stage and status
+        warnings.simplefilter("error")
+        warn_stopped_stages(run, ("geometry", "material", "joint"))
+    (run / "joint_metrics.json").write_text(json.dumps({"interrupted": True, "iterations": 120, "iters_planned": 300}))
+    assert "--stage joint --iters 180`" in finish_hint(run, "joint")
     (run / "material_metrics.json").write_text(json.dumps({"iterations": 3}))  # written before the key existed
     (run / "joint_metrics.json").write_text(json.dumps({"interrupted": False}))
     with warnings.catch_warnings():
@@ -281,10 +295,17 @@ def test_stage_status_tells_complete_stopped_and_unfinished_stages_and_loaders_w
         assert warn_stopped_stages(run, ("geometry", "material", "joint")) == {
             "geometry": "complete", "material": "complete", "joint": "complete"}
     # a transfer: the stages of its sources, and the hint sends the user there
-    (run / "transfer.json").write_text(json.dumps({"source_stages": {"geometry": "complete", "material": "interrupted"}}))
+    (run / "transfer.json").write_text(json.dumps({"material_run": "/runs/a", "geometry_run": "/runs/b",
+                                                   "source_stages": {"geometry": "complete",
+                                                                     "material": "interrupted"}}))
     assert stage_status(run) == {"geometry": "complete", "material": "interrupted"}
-    with pytest.warns(UserWarning, match="transferred from .* finish that stage there and transfer again"):
+    with pytest.warns(UserWarning, match="transferred from, the material stage .* finish it in /runs/a, the run it "
+                                         "was transferred from, and transfer again"):
         warn_stopped_stages(run, ("material",))
-    note = _stopped_stages_note({"geometry": "complete", "material": "interrupted"}, "runs/x")
-    assert "material stage is interrupted" in note and "geometry" not in note and "--stage material" in note
+    note = _stopped_stages_note(stage_status(run), str(run))
+    assert "material stage is interrupted" in note and "geometry" not in note and "/runs/a" in note
+    (run / "transfer.json").unlink()
+    (run / "material_metrics.json").write_text(json.dumps({"interrupted": True}))
+    note = _stopped_stages_note(stage_status(run), str(run))
+    assert "--stage material --iters 500" in note
     assert _stopped_stages_note({"geometry": "complete"}, "runs/x") == "" and _stopped_stages_note(None, None) == ""

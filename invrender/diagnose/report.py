@@ -146,18 +146,18 @@ def _limits_section(limits: dict | None) -> str:
 
 
 def _stopped_stages_note(stages: dict | None, run: str | None) -> str:
-    """A warning paragraph when a stage of the run did not run to its end (``report["stages"]``)."""
-    from ..optim.evaluate import RESUME_HINT
+    """A warning paragraph when a stage of the run did not run to its end (``report["stages"]``),
+    with how to finish each (:func:`~invrender.optim.evaluate.finish_hint`, read from the run)."""
+    from ..optim.evaluate import finish_hint
 
     stopped = {k: v for k, v in (stages or {}).items() if v != "complete"}
     if not stopped:
         return ""
-    hints = "; ".join(RESUME_HINT[k].format(run=run) for k in stopped if k in RESUME_HINT)
+    hints = " ".join(f"To finish the {k} stage, {finish_hint(run, k)}." for k in stopped) if run else ""
     return ("<p style='color:#b2182b'><b>The run's "
             + ", ".join(f"{html.escape(k)} stage is {html.escape(v)}" for k, v in stopped.items())
             + "</b>: the model diagnosed is what its steps so far made, and part of the gap may be the fit's "
-              f"unfinished work. Finish it ({html.escape(hints)}; for a transferred run, in the run it came "
-              "from) and diagnose again.</p>")
+              f"unfinished work. {html.escape(hints)}</p>")
 
 
 def _short_git(git: str | None) -> str:

@@ -32,50 +32,82 @@ STAGE_FILES = {"geometry": ("config.json", "metrics.json"),
 """Per stage of a run: (the file that shows it was begun, the metrics it writes when it ends)."""
 
 
+def _read_json(path: Path) -> dict | None:
+    """The JSON object in *path*, or None where it is missing or unreadable (a write cut short)."""
+    try:
+        return json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+
+
 def stage_status(run: str | Path) -> dict[str, str]:
     """How each stage *run* has ended: ``"complete"``; ``"interrupted"`` (stopped by Ctrl-C:
     the steps done were written, its metrics say ``"interrupted": true``); or
-    ``"unfinished"`` (begun, no metrics: it crashed, was killed or is still running). Stages
-    not begun are left out. A transferred run reports the stages of the runs it was made
-    from (its ``transfer.json``)."""
+    ``"unfinished"`` (begun, no readable metrics: it crashed, was killed or is still running).
+    Stages not begun are left out. A transferred run reports the stages of the runs it was
+    made from (its ``transfer.json``)."""
     run = Path(run)
-    transfer = run / "transfer.json"
-    if transfer.exists():
-        return dict(json.loads(transfer.read_text()).get("source_stages", {}))
+    if (run / "transfer.json").exists():
+        return dict((_read_json(run / "transfer.json") or {}).get("source_stages", {}))
     status = {}
     for stage, (begun, ended) in STAGE_FILES.items():
-        if not (run / begun).exists():
-            continue
-        if not (run / ended).exists():
-            status[stage] = "unfinished"
-        else:
-            status[stage] = "interrupted" if json.loads((run / ended).read_text()).get("interrupted") else "complete"
+        if (run / begun).exists():
+            metrics = _read_json(run / ended)
+            status[stage] = ("unfinished" if metrics is None
+                             else "interrupted" if metrics.get("interrupted") else "complete")
     return status
 
 
-RESUME_HINT = {"geometry": "`invrender fit --resume --out {run}`",
-               "material": "`invrender fit --out {run} --stage material`",
-               "joint": "`invrender fit --out {run} --stage joint`"}
+def finish_hint(run: str | Path, stage: str) -> str:
+    """How to finish *stage* of *run*: the command, with the settings the stage was begun with."""
+    run = Path(run)
+    transfer = _read_json(run / "transfer.json") if (run / "transfer.json").exists() else None
+    if transfer is not None:
+        src = transfer.get("geometry_run" if stage == "geometry" else "material_run", "the source run")
+        return f"finish it in {src}, the run it was transferred from, and transfer again"
+    if stage == "geometry":
+        return f"run `invrender fit --resume --out {run}` (it fits the material stage again on the finished geometry)"
+    if stage == "material":
+        mc = _read_json(run / "material_config.json") or {}
+        flags = f" --iters {mc['iters']}" if "iters" in mc else ""
+        if mc.get("specular_model", "sg_product") != "sg_product":
+            flags += f" --specular-model {mc['specular_model']}"
+        return f"run `invrender fit --out {run} --stage material{flags}` (it fits the stage again from the start)"
+    joint = _read_json(run / "joint_metrics.json") or {}
+    left = joint.get("iters_planned", 0) - joint.get("iterations", 0)
+    flags = f" --iters {left}" if joint.get("interrupted") and left > 0 else ""
+    return f"run `invrender fit --out {run} --stage joint{flags}` (it goes on from the run as it is)"
+
+
+_WARNED: set = set()
+"""(run, stage, status, transferred) already warned about in this process."""
 
 
 def warn_stopped_stages(run: str | Path, stages: tuple[str, ...]) -> dict[str, str]:
-    """Warn (``warnings.warn``) for each of *stages* that *run* began and did not end, with
-    the command that runs it again; returns :func:`stage_status`."""
+    """Warn (``warnings.warn``, once per run, stage and status in a process) for each of
+    *stages* that *run* began and did not end, with the command that finishes it
+    (:func:`finish_hint`); returns :func:`stage_status`."""
     import warnings
 
     status = stage_status(run)
     transferred = (Path(run) / "transfer.json").exists()
     for stage in stages:
         how = status.get(stage, "complete")
-        if how != "complete":
-            why = ("was stopped by Ctrl-C" if how == "interrupted"
-                   else f"has no {STAGE_FILES[stage][1]} (it crashed, was killed or is still running)")
-            if transferred:
-                warnings.warn(f"{run}: the {stage} stage of the run it was transferred from {why} (transfer.json); "
-                              f"finish that stage there and transfer again", stacklevel=3)
-            else:
-                warnings.warn(f"{run}: the {stage} stage {why}; what it wrote is used as it is. To finish it, "
-                              f"run " + RESUME_HINT[stage].format(run=run), stacklevel=3)
+        key = (str(Path(run).resolve()), stage, how, transferred)
+        if how == "complete" or key in _WARNED:
+            continue
+        _WARNED.add(key)
+        if how == "interrupted":
+            what = f"the {stage} stage was stopped by Ctrl-C; the steps it did are used"
+        elif stage == "joint":
+            what = ("the joint stage did not finish (no joint_metrics.json: it crashed, was killed or is still "
+                    "running); it saves its steps only at its end, so the run is as the stages before it left it")
+        else:
+            what = (f"the {stage} stage did not finish (no {STAGE_FILES[stage][1]}: it crashed, was killed or is "
+                    f"still running); its last checkpoint is used")
+        if transferred:
+            what = "in the run it was transferred from, " + what
+        warnings.warn(f"{run}: {what}. To finish it, {finish_hint(run, stage)}", stacklevel=3)
     return status
 
 

@@ -106,7 +106,10 @@ def run_views_and_geometry(run: Path, dataset=None):
     from .evaluate import read_run_config
     from .trainer import holdout_split
 
+    from .evaluate import warn_stopped_stages
+
     cfg = read_run_config(run)
+    warn_stopped_stages(run, ("geometry",))
     if dataset is None:
         dataset = json.loads((run / "config.json").read_text())["dataset"]
     vs = run_viewset(cfg, dataset)
@@ -126,8 +129,9 @@ def _colour_masks(masks: np.ndarray, boundary_px: int) -> np.ndarray:
                      for m in masks])
 
 
-def load_material(run: str | Path, model):
-    """The fitted :class:`PhysicalRenderer` of *run* (latest material checkpoint)."""
+def load_material(run: str | Path, model, warn: tuple[str, ...] = ("material", "joint")):
+    """The fitted :class:`PhysicalRenderer` of *run* (latest material checkpoint). *warn*: the
+    stages to warn about when they did not run to their end."""
     from ..render.physical import PhysicalRenderer
 
     run = Path(run)
@@ -151,7 +155,7 @@ def load_material(run: str | Path, model):
         raise InvRenderError(f"{run}/checkpoints: no material checkpoint")
     from .evaluate import warn_stopped_stages
 
-    warn_stopped_stages(run, ("material", "joint"))
+    warn_stopped_stages(run, warn)
     from ..render.physical import traced_visibility
 
     transferred = (run / "transfer.json").exists()
@@ -515,7 +519,7 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
     cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
     if (run / "transfer.json").exists():
         raise InvRenderError(f"{run}: a transferred run has no photos of its material to fine-tune on")
-    mc, phys = load_material(run, model)
+    mc, phys = load_material(run, model, warn=("material",))  # this stage is the joint one
     geo_it = int(np.load(sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1])["iteration"])
     mat_it = int(sorted((run / "checkpoints").glob("material-*.npz"))[-1].stem.split("-")[1])
     imgs, msks = vs.images[train], vs.masks[train]
@@ -598,7 +602,7 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
     np.save(run / "light_sg.npy", lobes.to_array())
     write_exr(run / "envmap.exr", lobes_to_envmap(lobes, 256, 512))
     export_mesh(model, vs, run / "mesh.ply", fc.mesh_resolution)
-    metrics = {"iterations": done, "fit_seconds": time.perf_counter() - t0,
+    metrics = {"iterations": done, "iters_planned": jc.iters, "fit_seconds": time.perf_counter() - t0,
                "interrupted": stop.requested and done < jc.iters, "history": history}
     (run / "joint_metrics.json").write_text(json.dumps(metrics, indent=1))
     if stop.requested:
