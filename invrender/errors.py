@@ -20,3 +20,8 @@ class EnvironmentSetupError(InvRenderError):
 
 class SceneSpecError(InvRenderError):
     """A scene description (TOML) is invalid."""
+
+
+class NoSurfaceHit(InvRenderError):
+    """None of a batch of rays hits the SDF's surface (an empty or non-finite SDF, or no
+    object in view); the fit says which and how to go on."""

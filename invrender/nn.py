@@ -299,7 +299,9 @@ class Adam:
             self.v[k] = dr.zeros(type(p), p.shape)
 
     def step(self, lr: float | None = None) -> None:
-        """One update from the gradients accumulated on ``self.params``."""
+        """One update from the gradients accumulated on ``self.params``. Non-finite gradient
+        entries count as 0: one NaN (a 0/0 in a rare batch) would otherwise turn the
+        parameter and both moments to NaN for the rest of the run."""
         import drjit as dr
 
         ns = jit()
@@ -309,6 +311,7 @@ class Adam:
         corr = np.sqrt(1 - b2**self.t) / (1 - b1**self.t)
         for k, p in self.params.items():
             g = dr.grad(p)
+            g = dr.select(dr.isfinite(g), g, 0.0)  # a NaN or inf entry would poison the moments for good
             step = dr.opaque(ns.Float, lr * self.lr_scale[k] * corr)
             m = dr.fma(self.m[k], b1, g * (1 - b1))
             v = dr.fma(self.v[k], b2, dr.square(g) * (1 - b2))

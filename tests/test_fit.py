@@ -78,6 +78,74 @@ def test_resume_continues_bit_for_bit(blob_capture, tmp_path):
     assert json.loads((tmp_path / "short" / "config.json").read_text())["config"]["fit"]["iters"] == 10
 
 
+def test_ctrl_c_in_the_geometry_stage_is_recorded_and_a_press_in_its_last_step_completes_it(blob_capture, tmp_path,
+                                                                                            monkeypatch):
+    """Ctrl-C stops the geometry after the step it came in (metrics ``"interrupted": true``,
+    the loaders warn and say how to resume); a press during the last step still stops the
+    run, but the stage ran to its end and is complete."""
+    import os
+    import signal
+
+    import pytest
+
+    from invrender import load_dataset
+    from invrender.optim import trainer
+    from invrender.optim.evaluate import load_run, stage_status
+
+    presses_at = {}
+
+    class CtrlCAt(trainer.Adam):
+        def step(self, *args, **kwargs):
+            super().step(*args, **kwargs)
+            self.steps = getattr(self, "steps", 0) + 1
+            if self.steps in presses_at:
+                os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(trainer, "Adam", CtrlCAt)
+    run = tmp_path / "run"
+    presses_at[4] = 1
+    with pytest.raises(KeyboardInterrupt):
+        trainer.fit(blob_capture, run, _tiny(10), quiet=True)
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["interrupted"] is True and m["iterations"] == 4 and stage_status(run) == {"geometry": "interrupted"}
+    with pytest.warns(UserWarning, match=f"the geometry stage was stopped by Ctrl-C.*fit --resume --out {run}"):
+        load_run(run, load_dataset(blob_capture))
+    presses_at.clear()
+    presses_at[6] = 1  # the resumed session's 6th step is the run's 10th and last
+    with pytest.raises(KeyboardInterrupt):
+        trainer.fit(None, run, resume=True, quiet=True)
+    m = json.loads((run / "metrics.json").read_text())
+    assert m["interrupted"] is False and m["iterations"] == 10 and stage_status(run) == {"geometry": "complete"}
+
+
+def test_a_batch_no_ray_hits_stops_the_fit_saying_why_and_how_to_go_on(blob_capture, tmp_path, monkeypatch):
+    """Parameters turned non-finite leave an SDF with no surface: the next batch has no hit,
+    and the fit stops with an error that names the step, the parameters and the checkpoint
+    to resume from (it was a ZeroDivisionError deep in the hash grid)."""
+    import pytest
+
+    from invrender.errors import InvRenderError
+    from invrender.optim import trainer
+
+    class PoisonAt3(trainer.Adam):
+        def step(self, *args, **kwargs):
+            super().step(*args, **kwargs)
+            self.steps = getattr(self, "steps", 0) + 1
+            if self.steps == 3:
+                key = next(k for k in self.params if k.startswith("sdf/"))
+                p = self.params[key]
+                self.replace(key, p * float("nan"))
+
+    monkeypatch.setattr(trainer, "Adam", PoisonAt3)
+    cfg = _tiny(10)
+    cfg.fit = dataclasses.replace(cfg.fit, checkpoint_every=2)
+    run = tmp_path / "run"
+    with pytest.raises(InvRenderError, match=r"step 4: none of the \d+ rays hits the SDF's surface: the parameters "
+                                             r"sdf/.* are not finite; its last checkpoint is ckpt-0000002.npz: "
+                                             r"`invrender fit --resume --out "):
+        trainer.fit(blob_capture, run, cfg, quiet=True)
+
+
 def test_cli_fit_and_eval(blob_capture, tmp_path, capsys):
     from invrender.cli import main
 

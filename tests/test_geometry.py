@@ -235,6 +235,29 @@ def test_mesh_extraction_of_analytic_sphere():
     assert m.is_watertight and m.volume == pytest.approx(4 / 3 * np.pi * 0.6**3, rel=0.01)
 
 
+def test_adam_drops_non_finite_gradient_entries():
+    """A NaN or inf gradient entry leaves its parameter and moments as a zero gradient would
+    (one 0/0 in a rare batch used to turn a network to NaN for good); the finite entries and
+    the tensors step as usual."""
+    import drjit as dr
+
+    from invrender.nn import Adam
+    from invrender.variant import jit
+
+    ns = jit()
+    opt = Adam({"a": ns.Float([1.0, 2.0, 3.0]), "t": ns.TensorXf(ns.Float([1.0, -1.0, 0.5, 2.0]), (2, 2))}, lr=0.1)
+    a, t = opt.params["a"], opt.params["t"]
+    dr.backward(dr.sum(dr.sqrt(a - 2.0)) + dr.sum(t * t))  # d/da: NaN at 1, inf at 2, 0.5 at 3
+    g = np.array(dr.grad(a))
+    assert np.isnan(g[0]) and np.isinf(g[1])
+    opt.step()
+    np.testing.assert_allclose(np.array(opt.params["a"]), [1.0, 2.0, 2.9], atol=1e-6)
+    np.testing.assert_allclose(np.array(opt.m["a"]), [0.0, 0.0, 0.05], atol=1e-7)
+    np.testing.assert_allclose(np.array(opt.v["a"]), [0.0, 0.0, 0.00025], atol=1e-9)
+    # the tensor: every entry moves against its gradient's sign by the first step's lr
+    np.testing.assert_allclose(np.array(opt.params["t"]).ravel(), [0.9, -0.9, 0.4, 1.9], atol=1e-6)
+
+
 def test_udiv_is_exact():
     """nn.udiv (float estimate + one correction) equals integer division, including lanes
     next to multiples of the divisor and divisors that make the float reciprocal inexact."""

@@ -33,7 +33,7 @@ from ..appearance.neural_renderer import NeuralRenderer, NeuralRendererConfig
 from ..camera.pinhole import CameraRig
 from ..config import dataclass_from_dict, git_hash
 from ..data.image_io import linear_to_srgb
-from ..errors import InvRenderError
+from ..errors import InvRenderError, NoSurfaceHit
 from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig, min_sdf_along, ray_sphere
 from ..render.idr import render_rays, scatter_hits
@@ -452,7 +452,10 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             colour_mask = dr.gather(ns.Bool, lv.colour_mask, pix_d)
             o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float(col.astype(np.float32)),
                                   ns.Float(row.astype(np.float32)))
-            res = render_rays(model.sdf, model.renderer, o, d, cfg.trace, with_min_sdf=True)  # mask loss
+            try:
+                res = render_rays(model.sdf, model.renderer, o, d, cfg.trace, with_min_sdf=True)  # mask loss
+            except NoSurfaceHit as e:
+                raise _no_surface_error(e, it, opt, out) from None
             n = fc.batch_rays
             # colour: hits inside the mask
             m_hit = dr.gather(ns.Bool, colour_mask, res.hit_index)
@@ -515,6 +518,18 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if interrupted.requested:
         raise KeyboardInterrupt
     return metrics
+
+
+def _no_surface_error(e: Exception, it: int, opt, out: Path) -> InvRenderError:
+    """The error for a training batch that no ray of hits: why, and how to go on."""
+    bad = [k for k, v in opt.params.items() if not np.isfinite(np.array(v)).all()]
+    why = (f"the parameters {', '.join(bad)} are not finite" if bad else
+           "the SDF has no surface the cameras see (check the dataset's cameras and scale_mat, or the "
+           "[sdf] initial sphere)")
+    ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz"))
+    then = (f"; its last checkpoint is {ckpts[-1].name}: `invrender fit --resume --out {out}` goes on from there"
+            if ckpts else "")
+    return InvRenderError(f"{out}: step {it + 1}: {e}: {why}{then}")
 
 
 def save_npz(path: Path, arrays: dict) -> None:

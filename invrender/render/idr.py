@@ -71,6 +71,10 @@ def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None, with_
     o, d = ns.Array3f(o), ns.Array3f(d)  # also accepts Mitsuba's Point3f / Vector3f
     tr = sphere_trace(sdf, dr.detach(o), dr.detach(d), trace_cfg, with_min_sdf=with_min_sdf)
     idx = dr.compress(tr.hit)
+    if dr.width(idx) == 0:  # Dr.Jit's kernels take no empty arrays
+        from ..errors import NoSurfaceHit
+
+        raise NoSurfaceHit(f"none of the {dr.width(tr.hit)} rays hits the SDF's surface")
     o_h = dr.gather(ns.Array3f, o, idx)
     d_h = dr.gather(ns.Array3f, d, idx)
     t_h = dr.gather(ns.Float, tr.t, idx)
