@@ -239,7 +239,8 @@ def main() -> None:
                "gap_closed_true": true_row["gap_closed"] if true_row else None,
                "gap_closed_verdict": rep["verdict"]["gap_closed"], "localisation_iou": loc,
                "gap_share_true_effect": share, "gap_share_own_capture": _own_share(rep),
-               "gap_psnr": rep["gap"]["psnr"], "seconds_fit": t_fit, "seconds_diagnose": t_diag,
+               "gap_psnr": rep["gap"]["psnr"], "gap_above_floor": gap_above_floor(rep),
+               "seconds_fit": t_fit, "seconds_diagnose": t_diag,
                **absorbed_stats(rep)}
         results.append(res)
         print(f"{name:34s} -> {predicted:16s} (gap closed true {res['gap_closed_true'] if res['gap_closed_true'] is not None else float('nan'):.2f}, "
@@ -262,6 +263,29 @@ def _own_share(rep: dict) -> float | None:
     views alone (they have no ``share_heldout``) and so speaks of another gap."""
     own = rep["gap"].get("own_capture") or {}
     return own.get("share") if "share_heldout" in own else None
+
+
+def gap_above_floor(rep: dict) -> float | None:
+    """The report's held-out gap above its noise floor (``heldout_l1 - floor_l1``)."""
+    g = rep["gap"]
+    return g["heldout_l1"] - g["floor_l1"] if g.get("heldout_l1") is not None else None
+
+
+def excess_over_clean(results: list[dict]) -> dict[str, float]:
+    """Full mode: per effect case, the part of its held-out gap above the floor that its
+    scene's clean captures, fitted alike, do not have, ``1 - clean / case`` (the clean cases'
+    mean). A fit leaves its own model error on every capture, so this is about the most an
+    extension of the right effect can close; a fit that absorbed the effect leaves it near 0."""
+    clean: dict[str, list[float]] = {}
+    for r in results:
+        if r["effect"] == "none" and r.get("gap_above_floor") is not None:
+            clean.setdefault(r["scene"], []).append(r["gap_above_floor"])
+    out = {}
+    for r in results:
+        above = r.get("gap_above_floor")
+        if r["effect"] != "none" and above and above > 0 and clean.get(r["scene"]):
+            out[r["case"]] = 1.0 - float(np.mean(clean[r["scene"]])) / above
+    return out
 
 
 def write_benchmarks(path: Path, mode: str, summary: str) -> None:
@@ -326,7 +350,8 @@ def rescore(res: dict, out: Path, mode: str) -> dict:
             "confidence": v["confidence"], "gap_closed_verdict": v["gap_closed"],
             "gap_closed_true": true_row["gap_closed"] if true_row else None,
             "localisation_iou": localisation(diag, case, rep["gap"]["heldout_views"]) if effect != "none" else None,
-            "gap_psnr": rep["gap"]["psnr"], "gap_share_own_capture": _own_share(rep), **absorbed_stats(rep)}
+            "gap_psnr": rep["gap"]["psnr"], "gap_share_own_capture": _own_share(rep),
+            "gap_above_floor": gap_above_floor(rep), **absorbed_stats(rep)}
 
 
 def summarise(results: list[dict], mode: str, seconds: float | None, args, rescored: str | None = None,
@@ -365,10 +390,13 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
     lines.append("")
     with_share = any(r.get("gap_share_true_effect") is not None for r in results)
     with_own = any(r.get("gap_share_own_capture") is not None for r in results)
+    excess = excess_over_clean(results) if mode == "full" else {}
     lines.append("| effect | cases | top-1 | localisation IoU | gap closed (true effect, held-out) |"
                  + (" true effect's share of the gap |" if with_share else "")
-                 + (" the captures' share against the run's own (no ground truth) |" if with_own else ""))
-    lines.append("|---|---|---|---|---|" + ("---|" if with_share else "") + ("---|" if with_own else ""))
+                 + (" the captures' share against the run's own (no ground truth) |" if with_own else "")
+                 + (" the gap's excess over the clean fits' (about the most it can close) |" if excess else ""))
+    lines.append("|---|---|---|---|---|" + ("---|" if with_share else "") + ("---|" if with_own else "")
+                 + ("---|" if excess else ""))
     for t in names:
         rows = [r for r in results if r["effect"] == t]
         if not rows:
@@ -380,7 +408,9 @@ def summarise(results: list[dict], mode: str, seconds: float | None, args, resco
         lines.append(f"| {t} | {len(rows)} | {np.mean([r['predicted'] == t for r in rows]):.2f} | "
                      f"{np.mean(loc) if loc else float('nan'):.2f} | {np.mean(gc) if gc else float('nan'):.2f} |"
                      + (f" {np.mean(share) if share else float('nan'):.2f} |" if with_share else "")
-                     + (f" {np.mean(own) if own else float('nan'):.2f} |" if with_own else ""))
+                     + (f" {np.mean(own) if own else float('nan'):.2f} |" if with_own else "")
+                     + (f" {np.mean(ex) if (ex := [excess[r['case']] for r in rows if r['case'] in excess]) else float('nan'):.2f} |"
+                        if excess else ""))
     absorbed = [r for r in results if r["effect"] in ("none", "interreflection", "tone_curve", "near_light")
                 and any(r.get(stat) is not None for _, stat in ABSORBED_STATS)]
     if absorbed and mode == "full":  # in shared mode every case has the same fit, so the same statistics
