@@ -1840,6 +1840,13 @@ def test_the_light_probe_under_the_fitted_lobes_is_the_models_own_render(blob_ma
     run, _ = blob_material_run
     fitted = load_fitted_run(run, blob_capture)
     buf = render_buffers(fitted, quiet=True, anisotropy=False)
+    # rendered in chunks of 4 rows, of which the first (above the object) has no surface: the same buffers
+    w = buf.coverage.shape[2]
+    assert not buf.hit[0, :4].any()
+    chunked = render_buffers(fitted, quiet=True, chunk=4 * w, anisotropy=False, light_probe=False)
+    np.testing.assert_array_equal(chunked.hit, buf.hit)
+    np.testing.assert_allclose(chunked.radiance, buf.radiance, rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(chunked.coverage, buf.coverage)
     probe = buf.light_probe
     assert probe.response.shape[1:] == (LIGHT_PROBE_LOBES, 3) and len(probe.pixels) > 0
     v, y, x = probe.pixels.T

@@ -187,6 +187,31 @@ def test_edge_supersampling_refines_only_silhouette_pixels(blob_capture, blob_ru
     assert np.abs(base["hit"] - dense["hit"]).sum() > np.abs(edge["hit"] - dense["hit"]).sum()
 
 
+def test_a_render_whose_chunks_or_view_show_no_surface_comes_out_empty_there(blob_capture, blob_run):
+    """Rays are rendered in chunks, and a chunk that no ray of hits (the rows above the
+    object in a larger image) or a view with no object in it renders as background: it
+    raised a ZeroDivisionError in the hash grid, then ``NoSurfaceHit``."""
+    from invrender import load_dataset
+    from invrender.camera.pinhole import CameraRig
+    from invrender.optim.evaluate import load_run
+
+    run, _, _ = blob_run
+    vs = load_dataset(blob_capture)
+    _, model = load_run(run, vs)
+    h, w = vs.resolution
+    rig = CameraRig(vs.K[0][None], vs.c2w[0][None])
+    whole = model.render_view(0, h, w, rig=rig)
+    rows = np.flatnonzero(whole["hit"].any(1))
+    assert rows[0] >= 4, "the object must leave the top rows empty for this test"
+    chunked = model.render_view(0, h, w, rig=rig, chunk=4 * w)  # the first chunk: 4 empty rows
+    assert np.array_equal(chunked["hit"], whole["hit"])
+    assert np.allclose(chunked["rgb_srgb"], whole["rgb_srgb"], atol=1e-6)
+    away = vs.c2w[0].copy()
+    away[:3, :3] = away[:3, :3] @ np.diag([1.0, -1.0, -1.0])  # turned half round: the object behind it
+    empty = model.render_camera(vs.K[0], away, h, w, spp=4, edge_spp=16)
+    assert not empty["hit"].any() and not empty["rgb_srgb"].any()
+
+
 def test_run_configs_written_before_a_model_field_load_with_the_old_model():
     """A run's config.json without ``renderer.reflection_frequencies`` predates it: it loads
     with 0, so its checkpoint's renderer weights keep their shape; new configs keep theirs."""

@@ -336,37 +336,39 @@ def render_buffers(fitted: FittedRun, quiet: bool = False, chunk: int = 1 << 14,
                 row = (pix // w).astype(np.float32)
                 view_idx = dr.zeros(ns.UInt32, len(pix))
                 o, d = rig.rays(view_idx, ns.Float(col), ns.Float(row))
+                cap.clear()
                 out = render_rays(model.sdf, rec, o, d, cfg.trace)
                 hi = np.array(out.hit_index, np.int64)
                 yy, xx = pix[hi] // w, pix[hi] % w
                 hit_all[v, yy, xx] = True
-                sh, sh0, p = cap["sh"], cap["sh0"], cap["p"]
+                if len(hi):  # a chunk with no surface in it keeps the zeros
+                    sh, sh0, p = cap["sh"], cap["sh0"], cap["p"]
 
-                def put(name, value):
-                    arr = np.array(value, np.float32)
-                    bufs[name][v, yy, xx] = arr.T if arr.ndim == 2 else arr
+                    def put(name, value):
+                        arr = np.array(value, np.float32)
+                        bufs[name][v, yy, xx] = arr.T if arr.ndim == 2 else arr
 
-                put("radiance", sh.total)
-                put("radiance_unshadowed", sh0.total)
-                put("diffuse", sh.diffuse)
-                put("specular", sh.specular)
-                put("p_norm", cap["x"])
-                put("normal", cap["normal"])
-                put("view_dir", cap["view_dir"])
-                put("albedo", p.base_color)
-                put("roughness", p.roughness)
-                put("metallic", p.metallic)
-                put("ambient_occlusion", cap["ao"])
-                bufs["depth"][v, yy, xx] = np.array(out.t, np.float32)[hi]
-                if aniso is not None and len(hi):
-                    t2 = time.perf_counter()
-                    tangents = [azimuthal_tangent(cap["x"], cap["normal"], a, centre) for a in axes]
-                    tangents += [meridional_tangent(cap["x"], cap["normal"], a, centre) for a in axes]
-                    iso, changed = specular_quadrature(light, p, cap["normal"], -cap["view_dir"], tangents,
-                                                       PROBE_ANISOTROPIC, spec_level, visibility=cap["vis"])
-                    for i, c in enumerate(changed):
-                        aniso[i, v, yy, xx] = c - iso
-                    t_aniso += time.perf_counter() - t2
+                    put("radiance", sh.total)
+                    put("radiance_unshadowed", sh0.total)
+                    put("diffuse", sh.diffuse)
+                    put("specular", sh.specular)
+                    put("p_norm", cap["x"])
+                    put("normal", cap["normal"])
+                    put("view_dir", cap["view_dir"])
+                    put("albedo", p.base_color)
+                    put("roughness", p.roughness)
+                    put("metallic", p.metallic)
+                    put("ambient_occlusion", cap["ao"])
+                    bufs["depth"][v, yy, xx] = np.array(out.t, np.float32)[hi]
+                    if aniso is not None:
+                        t2 = time.perf_counter()
+                        tangents = [azimuthal_tangent(cap["x"], cap["normal"], a, centre) for a in axes]
+                        tangents += [meridional_tangent(cap["x"], cap["normal"], a, centre) for a in axes]
+                        iso, changed = specular_quadrature(light, p, cap["normal"], -cap["view_dir"], tangents,
+                                                           PROBE_ANISOTROPIC, spec_level, visibility=cap["vis"])
+                        for i, c in enumerate(changed):
+                            aniso[i, v, yy, xx] = c - iso
+                        t_aniso += time.perf_counter() - t2
                 cov = np.zeros(len(pix), np.float32)
                 for dx, dy in sub:
                     o2, d2 = rig.rays(view_idx, ns.Float(col + dx), ns.Float(row + dy))

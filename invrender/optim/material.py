@@ -225,9 +225,10 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
     from tqdm import tqdm
 
     from ..data.image_io import write_exr
-    from ..render.idr import render_rays
+    from ..errors import NoSurfaceHit
+    from ..render.idr import render_rays, require_hits
     from .losses import mean, rgb_l1, scalar
-    from .trainer import save_npz
+    from .trainer import _no_surface_error, save_npz
 
     ns = jit()
     n_train, h, w = shape
@@ -274,7 +275,10 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
         if mc.shadows:
             rows = ns.UInt32(row_of_pixel[pix].astype(np.uint32))
             phys.visibility_source = _table_source(table, rows, mc.visibility.directions)
-        res = render_rays(model.sdf, phys, o, d, cfg.trace)
+        try:
+            res = require_hits(render_rays(model.sdf, phys, o, d, cfg.trace))
+        except NoSurfaceHit as e:
+            raise _no_surface_error(e, it, opt, run, "material") from None
         target = dr.gather(ns.Array3f, target_all, dr.gather(ns.UInt32, ns.UInt32(pix.astype(np.uint32)), res.hit_index))
         n_hit = dr.width(res.hit_index)
         l_rgb = rgb_l1(res.rgb_hit, target, dr.full(ns.Float, 1.0, n_hit), mc.batch_rays)
@@ -419,6 +423,8 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4, edge_spp: int
             o, d = CameraRig(vs.K[pos][None], vs.c2w[pos][None]).rays(
                 dr.zeros(ns.UInt32, h * w), ns.Float((pix % w).astype(np.float32)), ns.Float((pix // w).astype(np.float32)))
             out = render_rays(model.sdf, recorder, o, d, cfg.trace)
+            if "p" not in captured:  # the view shows no surface: no BRDF parameters to compare
+                continue
             p = captured["p"]
             alb = np.array(scatter_hits(p.base_color, out.hit_index, h * w)).T
             rough = np.array(scatter_hits(ns.Array3f(p.roughness), out.hit_index, h * w))[0]
@@ -511,9 +517,10 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
     from tqdm import tqdm
 
     from ..data.image_io import linear_to_srgb, write_exr
-    from ..render.idr import render_rays
+    from ..errors import NoSurfaceHit
+    from ..render.idr import render_rays, require_hits
     from .losses import rgb_l1, scalar
-    from .trainer import export_mesh, geometry_losses, save_npz
+    from .trainer import _no_surface_error, export_mesh, geometry_losses, save_npz
 
     ns = jit()
     cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
@@ -559,7 +566,10 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
                                                    mc.visibility.directions)
         o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float((rem % w + jitter[0] - 0.5).astype(np.float32)),
                               ns.Float((rem // w + jitter[1] - 0.5).astype(np.float32)))
-        res = render_rays(model.sdf, phys, o, d, cfg.trace, with_min_sdf=True)  # mask loss
+        try:
+            res = require_hits(render_rays(model.sdf, phys, o, d, cfg.trace, with_min_sdf=True))  # mask loss
+        except NoSurfaceHit as e:
+            raise _no_surface_error(e, it, opt, run, "joint") from None
         pix_d = ns.UInt32(pix.astype(np.uint32))
         gt_mask = dr.gather(ns.Bool, mask_all, pix_d)
         hit_pix = dr.gather(ns.UInt32, pix_d, res.hit_index)

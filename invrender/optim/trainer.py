@@ -36,7 +36,7 @@ from ..data.image_io import linear_to_srgb
 from ..errors import InvRenderError, NoSurfaceHit
 from ..geometry.sdf import SDFConfig, SDFNetwork
 from ..geometry.trace import TraceConfig, min_sdf_along, ray_sphere
-from ..render.idr import render_rays, scatter_hits
+from ..render.idr import render_rays, require_hits, scatter_hits
 from ..variant import jit
 from ..nn import Adam, array3f, concat_flat
 from .losses import eikonal_loss, mask_loss, opaque, rgb_l1, scalar
@@ -453,7 +453,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float(col.astype(np.float32)),
                                   ns.Float(row.astype(np.float32)))
             try:
-                res = render_rays(model.sdf, model.renderer, o, d, cfg.trace, with_min_sdf=True)  # mask loss
+                res = require_hits(render_rays(model.sdf, model.renderer, o, d, cfg.trace, with_min_sdf=True))  # mask loss
             except NoSurfaceHit as e:
                 raise _no_surface_error(e, it, opt, out) from None
             n = fc.batch_rays
@@ -520,16 +520,19 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     return metrics
 
 
-def _no_surface_error(e: Exception, it: int, opt, out: Path) -> InvRenderError:
-    """The error for a training batch that no ray of hits: why, and how to go on."""
+def _no_surface_error(e: Exception, it: int, opt, out: Path, stage: str = "geometry") -> InvRenderError:
+    """The error for a training batch of *stage* that no ray of hits: why, and how to go on."""
     bad = [k for k, v in opt.params.items() if not np.isfinite(np.array(v)).all()]
     why = (f"the parameters {', '.join(bad)} are not finite" if bad else
            "the SDF has no surface the cameras see (check the dataset's cameras and scale_mat, or the "
            "[sdf] initial sphere)")
-    ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz"))
-    then = (f"; its last checkpoint is {ckpts[-1].name}: `invrender fit --resume --out {out}` goes on from there"
-            if ckpts else "")
-    return InvRenderError(f"{out}: step {it + 1}: {e}: {why}{then}")
+    if stage == "geometry":
+        ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz"))
+        then = (f"; its last checkpoint is {ckpts[-1].name}: `invrender fit --resume --out {out}` goes on from there"
+                if ckpts else "")
+    else:
+        then = f"; the {stage} stage starts from the fitted geometry ({out}/mesh.ply): fit it again if it is empty"
+    return InvRenderError(f"{out}: {stage} step {it + 1}: {e}: {why}{then}")
 
 
 def save_npz(path: Path, arrays: dict) -> None:

@@ -22,7 +22,9 @@ from ..variant import jit
 
 @dataclass
 class RayBatchOutput:
-    """What :func:`render_rays` returns. Arrays over the hits are compacted (``hit_index``)."""
+    """What :func:`render_rays` returns. Arrays over the hits are compacted (``hit_index``);
+    when no ray hits they are empty (width 0) and the appearance model was not called
+    (:func:`require_hits` turns that into an error where a batch must hit)."""
 
     hit: object
     """Bool [N]: the SDF was hit."""
@@ -71,10 +73,10 @@ def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None, with_
     o, d = ns.Array3f(o), ns.Array3f(d)  # also accepts Mitsuba's Point3f / Vector3f
     tr = sphere_trace(sdf, dr.detach(o), dr.detach(d), trace_cfg, with_min_sdf=with_min_sdf)
     idx = dr.compress(tr.hit)
-    if dr.width(idx) == 0:  # Dr.Jit's kernels take no empty arrays
-        from ..errors import NoSurfaceHit
-
-        raise NoSurfaceHit(f"none of the {dr.width(tr.hit)} rays hits the SDF's surface")
+    if dr.width(idx) == 0:  # no hit: the networks take no empty arrays, so nothing is shaded
+        empty = dr.zeros(ns.Array3f, 0)
+        return RayBatchOutput(hit=tr.hit, hit_index=idx, rgb_hit=empty, normal_hit=empty, x_hit=empty,
+                              t=tr.t, x_trace=tr.x, in_sphere=tr.in_sphere)
     o_h = dr.gather(ns.Array3f, o, idx)
     d_h = dr.gather(ns.Array3f, d, idx)
     t_h = dr.gather(ns.Float, tr.t, idx)
@@ -89,11 +91,24 @@ def render_rays(sdf, renderer, o, d, trace_cfg: TraceConfig | None = None, with_
                           t=tr.t, x_trace=tr.x, in_sphere=tr.in_sphere)
 
 
+def require_hits(res: RayBatchOutput) -> RayBatchOutput:
+    """*res*, or :class:`~invrender.errors.NoSurfaceHit` when none of its rays hits: for a
+    training batch, whose losses need hits (a chunk of a rendered image may well have none)."""
+    import drjit as dr
+
+    if dr.width(res.hit_index) == 0:
+        from ..errors import NoSurfaceHit
+
+        raise NoSurfaceHit(f"none of the {dr.width(res.hit)} rays hits the SDF's surface")
+    return res
+
+
 def scatter_hits(values_hit, hit_index, n: int, background: float = 0.0):
     """Expand compacted per-hit Array3f values to all N rays (background elsewhere)."""
     import drjit as dr
 
     ns = jit()
     out = dr.full(ns.Array3f, background, n)
-    dr.scatter(out, values_hit, hit_index)
+    if dr.width(hit_index):
+        dr.scatter(out, values_hit, hit_index)
     return out
