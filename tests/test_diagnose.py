@@ -1710,6 +1710,42 @@ def test_a_response_curve_the_fit_baked_into_its_albedo_is_the_verdict_where_not
     assert rep["verdict"]["effect"] == "none", rep["verdict"]
 
 
+def test_a_response_curve_the_fit_absorbed_in_part_is_mapped_whole(tmp_path):
+    """A fit under one lighting takes part of a camera response into its albedo, and the
+    photos keep the rest: the extension closes the held-out gap (the verdict is not an
+    absorbed one), but its change of the image is only the rest. The map of where the
+    effect lies adds the part the albedo shows (validation, full mode, `knot` tone curve 1x:
+    top-10 % IoU 0.78 against 0.09 for the extension's change alone). On this disc the curve's
+    change is flat about its peak, so the test compares correlations, not the top 10 %."""
+    import dataclasses
+
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose.core import analyse
+
+    def compressive(rho, n, p, e):
+        return _response(rho * e[..., None], 0.75) / e[..., None]
+
+    model = _baked_albedo_buffers(compressive)
+    clean = _baked_albedo_buffers(lambda rho, n, p, e: rho)  # the true albedo: photos without the curve
+    rest = dataclasses.replace(model, radiance=_response(model.radiance, 0.5).astype(np.float32))
+    buf = with_photo(model, rest.composite())
+    rep = analyse(buf, tmp_path / "curve", _cfg(), quiet=True)
+    v = rep["verdict"]
+    assert v["effect"] == "tone_curve" and not v.get("absorbed") and v["gap_closed"] > 0.5, v
+    row = next(r for r in rep["effects"] if r["name"] == "tone_curve")
+    assert row["params"]["absorbed_curve_s"] == pytest.approx(0.75, abs=0.2), row["params"]
+    assert "absorbed" in rep["where"]["map_source"], rep["where"]["map_source"]
+    for vid in rep["gap"]["heldout_views"]:
+        k = buf.view_ids.index(vid)
+        where = read_exr(tmp_path / "curve" / "where" / f"{vid:04d}.exr", ("Y",))[..., 0]
+        inside = buf.coverage[k] >= 1
+        whole = np.abs(buf.photo[k] - clean.photo[k]).mean(-1)[inside]  # what the curve changed
+        left = np.abs(buf.photo[k] - model.photo[k]).mean(-1)[inside]  # what the fit left of it
+        c_where, c_left = np.corrcoef(where[inside], whole)[0, 1], np.corrcoef(left, whole)[0, 1]
+        print(f"view {vid}: the map's correlation with the curve's whole change {c_where:.2f}, the part left's {c_left:.2f}")
+        assert c_where > 0.75 and c_where > c_left + 0.15
+
+
 def test_an_absorbed_effect_is_the_verdict_only_where_no_effect_closes_the_held_out_gap():
     """The verdict's order: an effect that closes the held-out gap wins over evidence that
     the fit absorbed another; absorbed evidence below its bar is no verdict."""

@@ -631,11 +631,16 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         pose.params["cameras_file"] = REFINED_CAMERAS  # the row's params are this dict
 
     # ---- where map: the verdict's own map (Extension.where), else its predicted change of the
-    # image, else (none) the residual
+    # image, else (none) the residual; for an effect the fit absorbed (in part), what it absorbed
     ext = extensions.get(decision["effect"])
     if ext is not None and decision.get("absorbed") and ext.absorbed_where is not None:
         where = ext.absorbed_where
         where_source = f"{decision['effect']}: the change the model predicts for it (absorbed by the fit)"
+    elif ext is not None and ext.partly_absorbed and ext.absorbed_where is not None and ext.prediction is not None:
+        # the part the fit absorbed and the part the extension fits, as one change of the photos
+        where = np.abs(ext.absorbed_where + luminance(ext.prediction - ctx.base))
+        where_source = (f"{decision['effect']}: the change the fit absorbed (its albedo shows it) plus "
+                        f"|model with {decision['effect']} - model|")
     elif ext is not None and ext.where is not None:
         where = ext.where
         where_source = (f"{decision['effect']}: expected |effect| given the residual" if ext.prediction is None

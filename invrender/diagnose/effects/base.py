@@ -132,6 +132,11 @@ class Extension:
     the change the model predicts for it (the indirect or near light; a response curve's
     change of the radiance), which the fitted parameters already reproduce, so the
     extension's change of the image does not show it."""
+    partly_absorbed: bool = False
+    """The extension measured that the fit absorbed part of the effect, and
+    :attr:`absorbed_where` is the change that part makes (the tone curve whose contrast slope
+    the fitted albedo shows). The extension's prediction then holds only what the fit left,
+    so the diagnosis maps the two changes together, whatever the verdict's kind."""
 
 
 def _irls_l1(A: np.ndarray, y: np.ndarray, iters: int, weighted_solve: Callable,

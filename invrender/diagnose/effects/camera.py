@@ -356,7 +356,8 @@ class ToneCurve(Effect):
                           "model": "log y = a + sum_j s_j seg_j(log x), s_j >= 0",
                           "curve_applied": bool(beyond > 0), "gain_instead": None if beyond > 0 else g,
                           "explains_noise": shaped, "absorbed_curve_s": s_absorbed},
-                         noise=measured_noise(ctx) if shaped else None, absorbed_where=absorbed_where)
+                         noise=measured_noise(ctx) if shaped else None, absorbed_where=absorbed_where,
+                         partly_absorbed=absorbed_where is not None)
 
 
 RELATIVE_R2_SPREAD = 0.01

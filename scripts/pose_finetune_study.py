@@ -1,0 +1,138 @@
+"""Does a fine-tune of the geometry with camera refinement close more of a pose error's
+held-out gap than the camera refinement on the frozen model?
+
+In ``--mode full`` of the validation the pose-error capture is fitted with the default fit,
+which refines no camera: its geometry is a compromise between views that disagree by about
+2.4 px, and the diagnosis's `pose_error` extension (each view's camera refined against the
+frozen model) closes 0.12 of the held-out gap on the `knot` 1x (docs/benchmarks.md). This
+study resumes the run's geometry stage for STEPS more steps with ``train_cameras`` on (the
+corrections start at zero, or at the diagnosis's frozen-model refinement with
+``--init-from``), refits the material and light (``--material-iters``), and scores the
+`pose_error` extension on the fine-tuned run's held-out views, whose cameras it refines on
+the frozen fine-tuned model.
+
+    python scripts/pose_finetune_study.py RUN CAPTURE OUT --report DIAG [--steps 1000]
+        [--camera-lr 3e-3] [--init-from] [--material-iters 500] [--truth CAPTURE_WITH_TRUE_CAMERAS]
+
+``--report`` is the run's diagnosis (its ``report.json`` gives the held-out base and the
+floor). ``--truth``: a capture of the same camera layout with the true cameras (the
+validation's clean capture of the scene); the study then reports the training cameras'
+reprojection error against them (median px over points of the bounding sphere at half its
+radius, after the similarity that best maps the rig onto the true one), before and after.
+Writes ``OUT/study.json``; the fine-tuned run is ``OUT/run``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+
+import invrender  # noqa: F401  (libLLVM before drjit)
+from invrender.camera.pinhole import apply_pose_corrections, rig_similarity
+from invrender.data import load_dataset
+from invrender.diagnose import LIBRARY, DiagnoseConfig, prepare
+from invrender.diagnose.core import score
+from invrender.optim.material import MaterialFitConfig, fit_material
+from invrender.optim.trainer import fit
+
+ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+ap.add_argument("run", type=Path)
+ap.add_argument("capture")
+ap.add_argument("out", type=Path)
+ap.add_argument("--report", type=Path, required=True, help="the run's diagnosis directory")
+ap.add_argument("--steps", type=int, default=1000)
+ap.add_argument("--camera-lr", type=float, default=3e-3, help="fit.camera_lr of the fine-tune (the schedule scales it)")
+ap.add_argument("--init-from", action="store_true", help="start from the report's frozen-model camera refinement")
+ap.add_argument("--material-iters", type=int, default=500, help="0: geometry and cameras only, no scoring")
+ap.add_argument("--truth", default=None, help="a capture with the true cameras of the same layout")
+args = ap.parse_args()
+
+report = json.loads((args.report / "report.json").read_text())
+base = {"l1": report["gap"]["heldout_l1"], "floor_l1": report["gap"]["floor_l1"]}
+meta = json.loads((args.run / "meta.json").read_text())
+train_ids = meta["train_views"]
+run = args.out / "run"
+if run.exists():
+    raise SystemExit(f"{run} exists: choose another OUT")
+run.mkdir(parents=True)
+for f in ("config.json", "meta.json", "metrics.json", "log.jsonl"):
+    shutil.copy(args.run / f, run / f)
+(run / "checkpoints").mkdir()
+(run / "previews").mkdir()
+last = sorted(args.run.glob("checkpoints/ckpt-*.npz"))[-1]
+state = dict(np.load(last))
+start = int(state["iteration"])
+corr = {"camera.omega": np.zeros((len(train_ids), 3)), "camera.tau": np.zeros((len(train_ids), 3))}
+if args.init_from:
+    cams = next(e for e in report["effects"] if e["name"] == "pose_error")["params"]["cameras"]
+    ids = report["gap"]["view_ids"]
+    corr["camera.omega"] = np.array([cams[ids.index(v)]["omega"] for v in train_ids])
+    corr["camera.tau"] = np.array([cams[ids.index(v)]["tau_world"] for v in train_ids])
+for k, v in corr.items():
+    state[f"param/cam/{k}"] = v.astype(np.float32).ravel()
+    state[f"adam.m/cam/{k}"] = np.zeros(v.size, np.float32)
+    state[f"adam.v/cam/{k}"] = np.zeros(v.size, np.float32)
+np.savez(run / "checkpoints" / last.name, **state)
+saved = json.loads((run / "config.json").read_text())
+saved["config"]["fit"].update(train_cameras=True, camera_lr=args.camera_lr)
+(run / "config.json").write_text(json.dumps(saved, indent=1))
+
+res = {"run": str(args.run), "capture": args.capture, "steps": args.steps, "camera_lr": args.camera_lr,
+       "init_from_report": args.init_from, "base": base}
+t = time.perf_counter()
+fit(None, run, resume=True, iters_override=start + args.steps, quiet=True)
+res["geometry_seconds"] = round(time.perf_counter() - t, 1)
+
+if args.truth:
+    written, truth = load_dataset(args.capture), load_dataset(args.truth)
+    pos = [written.view_ids.index(v) for v in train_ids]
+    fitted = dict(np.load(sorted(run.glob("checkpoints/ckpt-*.npz"))[-1]))
+    refined = apply_pose_corrections(written.c2w[pos], fitted["param/cam/camera.omega"].reshape(-1, 3),
+                                     fitted["param/cam/camera.tau"].reshape(-1, 3))
+    initial = apply_pose_corrections(written.c2w[pos], corr["camera.omega"], corr["camera.tau"])
+    rng = np.random.default_rng(0)
+    pts = rng.normal(size=(512, 3))
+    pts *= 0.5 / np.linalg.norm(pts, axis=1, keepdims=True)  # [512, 3] on the sphere of radius 0.5
+
+    def reprojection_px(c2w: np.ndarray) -> float:
+        """Median px between the points imaged by *c2w* [n, 4, 4], aligned to the true rig,
+        and by the true cameras."""
+        true = truth.c2w[pos]
+        s, Q, t_ = rig_similarity(c2w[:, :3, :3], c2w[:, :3, 3], true[:, :3, :3], true[:, :3, 3])
+        errs = []
+        for k, i in enumerate(pos):
+            R_a, c_a = Q @ c2w[k, :3, :3], s * Q @ c2w[k, :3, 3] + t_
+            uv = []
+            for R, c in ((R_a, c_a), (true[k, :3, :3], true[k, :3, 3])):
+                x = (pts - c) @ R @ written.K[i].T
+                uv.append(x[:, :2] / x[:, 2:3])
+            errs.append(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))
+        return round(float(np.median(errs)), 3)
+
+    res["train_reprojection_px"] = {"written": reprojection_px(written.c2w[pos]), "start": reprojection_px(initial),
+                                    "fine_tuned": reprojection_px(refined)}
+    print("training cameras' reprojection error (px):", res["train_reprojection_px"], flush=True)
+
+if args.material_iters > 0:
+    t = time.perf_counter()
+    fit_material(run, mc=MaterialFitConfig(iters=args.material_iters), quiet=True)
+    res["material_seconds"] = round(time.perf_counter() - t, 1)
+    cfg = DiagnoseConfig(effects=("pose_error",), model_limits=False)
+    t = time.perf_counter()
+    ctx = prepare(run, args.capture, cfg).context(cfg)
+    ext = LIBRARY["pose_error"].extend(ctx)
+    s = score(ctx, ext.prediction, ext.noise)
+    res["diagnosis_seconds"] = round(time.perf_counter() - t, 1)
+    span = base["l1"] - base["floor_l1"]
+    res["fine_tuned"] = {"heldout_l1": s["l1_before"], "with_pose_extension": s["l1_after"],
+                         "gap_closed_alone": (base["l1"] - s["l1_before"]) / span,
+                         "gap_closed_with_extension": (base["l1"] - s["l1_after"]) / span}
+    frozen = next(e for e in report["effects"] if e["name"] == "pose_error")
+    res["frozen_extension_gap_closed"] = frozen["gap_closed"]
+    print(json.dumps(res["fine_tuned"], indent=1), flush=True)
+(args.out / "study.json").write_text(json.dumps(res, indent=1))
