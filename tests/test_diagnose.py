@@ -478,6 +478,33 @@ def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
     assert not stats["object"].supported
 
 
+def test_a_vignetting_is_mapped_by_its_falloff_not_the_brightness_the_fit_got_wrong(tmp_path):
+    """A fit to vignetted photos takes the mean fall-off into its albedo, so its object is
+    darker than the photos at the image centre and the extension's radial gain starts above
+    1 there. The map of where the effect lies is the fall-off alone: it grows outwards as the
+    true change does, with no ring where the gain crosses 1 (full-mode `knot` vignetting 1x:
+    IoU 0.35 with the gain in the map, 0.84 without)."""
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose.core import analyse
+
+    buf, rng = fake_buffers(offsets=RIG_OFFSETS)
+    size = buf.hit.shape[1]
+    yy, xx = np.mgrid[0:size, 0:size] + 0.5
+    falloff = 1.0 - 1.2 * ((xx - size / 2) ** 2 + (yy - size / 2) ** 2) / (2 * (size / 2) ** 2)
+    photo_obj = buf.radiance * falloff[None, ..., None] / 0.8  # the model: the mean fall-off (0.8) absorbed
+    img = buf.composite(photo_obj)
+    img = img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0))
+    rep = analyse(with_photo(buf, img), tmp_path, _cfg(), quiet=True)
+    assert rep["verdict"]["effect"] == "vignetting", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
+    row = next(r for r in rep["effects"] if r["name"] == "vignetting")
+    assert min(row["params"]["rgb_gain"]) > 1.1, row["params"]
+    true_change = np.abs(buf.coverage[..., None] * photo_obj * (1.0 - 1.0 / falloff[None, ..., None])).mean(-1)
+    ious = [top_iou(read_exr(tmp_path / "where" / f"{vid:04d}.exr", ("Y",))[..., 0], true_change[buf.view_ids.index(vid)])
+            for vid in rep["gap"]["heldout_views"]]
+    print(f"top-10 % IoU of the map against the fall-off's change: {np.mean(ious):.2f}")
+    assert np.mean(ious) > 0.85  # 1.00; with the gain in the map 0.65
+
+
 def test_vignetting_against_own_captures_reads_the_slope_the_captures_add(tmp_path):
     """Other captures of the object, read against the run's own (``Context.own``). The model
     misses a brightening that its own photos show where a point is imaged further out (a model

@@ -6,7 +6,7 @@ import numpy as np
 
 from ..where import image_radius, luminance
 from .base import (
-    Context, Effect, Extension, Signature, _direction_basis, _interior, _per_view_gains, channel_gain, corr,
+    Context, Effect, Extension, Signature, _direction_basis, _interior, _per_view_gains, change_beyond_gain, channel_gain, corr,
     l1_lstsq, view_direction_r2,
 )
 from .noise import measured_noise
@@ -562,7 +562,15 @@ class Vignetting(Effect):
         return Signature(fall, fall > self.FALLOFF and on_surface, stats)
 
     def extend(self, ctx):
+        """The radial gain g (1 + a r^2 + b r^4) on the model's object. Its where-map is the
+        fall-off alone, |model with it - model x g|: a lens's vignetting is 1 at the image
+        centre, and g is the brightness the fit got wrong, most of all when it absorbed the
+        mean fall-off into its albedo (own-fit `knot` 1x: g = 1.07; with g in it the map is 0
+        where g (1 + a r^2 + b r^4) crosses 1, and its top 10 % meet the true effect's at IoU
+        0.35, without it at 0.84; docs/benchmarks.md, thirty-second session)."""
         g, a, b, r2, _ = self._fit(ctx)
         gain = (1.0 + a * r2 + b * r2 * r2)[..., None] * g
-        return Extension(ctx.image(ctx.obj * gain), {"rgb_gain": g.round(5).tolist(), "a_r2": float(a), "b_r4": float(b),
-                                                     "model": "(1 + a r^2 + b r^4), r = 1 at the corners"})
+        pred = ctx.image(ctx.obj * gain)
+        return Extension(pred, {"rgb_gain": g.round(5).tolist(), "a_r2": float(a), "b_r4": float(b),
+                                "model": "(1 + a r^2 + b r^4), r = 1 at the corners"},
+                         where=change_beyond_gain(ctx, pred, g))
