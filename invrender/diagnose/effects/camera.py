@@ -6,8 +6,8 @@ import numpy as np
 
 from ..where import image_radius, luminance
 from .base import (
-    Context, Effect, Extension, Signature, _direction_basis, _interior, _per_view_gains, change_beyond_gain, channel_gain, corr,
-    l1_lstsq, view_direction_r2,
+    Context, Effect, Extension, Signature, _direction_basis, _interior, _per_view_gains, change_beyond_gain,
+    channel_gain, corr, l1_lstsq, view_direction_r2,
 )
 from .noise import measured_noise
 from .baked import BAKED_SIGNIFICANCE, MaterialCells, _partial_slope, jackknife_se
