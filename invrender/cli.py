@@ -255,6 +255,9 @@ def diagnose_cmd(
                                           "list: interreflection, shadowing, exposure, white_balance, tone_curve, "
                                           "vignetting, defocus, noise, subsurface, anisotropy, near_light, pose_error)"),
     budget_minutes: float = typer.Option(15.0, "--budget-minutes", help="wall-clock budget; effects not reached are skipped"),
+    finetune_steps: int = typer.Option(200, "--finetune-steps",
+                                       help="material and light steps of the fine-tune through an exposure verdict's "
+                                            "gains (0: off)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
 ):
@@ -263,7 +266,9 @@ def diagnose_cmd(
     from .diagnose import DiagnoseConfig, diagnose
 
     _use_variant()
-    cfg = DiagnoseConfig(budget_minutes=budget_minutes)
+    if finetune_steps < 0:
+        raise InvRenderError(f"--finetune-steps {finetune_steps}: give 0 (off) or a number of steps")
+    cfg = DiagnoseConfig(budget_minutes=budget_minutes, finetune_steps=finetune_steps)
     if effects:
         cfg.effects = tuple(e.strip() for e in effects.split(",") if e.strip())
     rep = diagnose(run, dataset, out, cfg, quiet=quiet)
@@ -281,8 +286,11 @@ def diagnose_cmd(
                                 f"{100 * r['area_share']:.0f}% of the pixels)" for r in top))
     for r in rep["effects"][:4]:
         if not r.get("skipped"):
+            ft = r.get("fine_tune") or {}
             print(f"  {r['name']:16s} gap closed {r['gap_closed']:+.2f}  signature {r['signature']:.3f}"
-                  f"{'' if r['supported'] else ' (not supported)'}")
+                  f"{'' if r['supported'] else ' (not supported)'}"
+                  + (f"  (with the material fine-tuned; {ft['frozen']['gap_closed']:+.2f} on the fitted one)"
+                     if "frozen" in ft else ""))
     lr = (rep.get("model_limits") or {}).get("light_resolution")
     if lr:
         print(f"  model limit: a finer light ({lr['lobes']} lobes) closes {lr['gap_closed']:+.2f} of the held-out gap "

@@ -209,6 +209,55 @@ def test_injected_effect_is_found(effect, tmp_path):
         assert "pose_error/cameras.npz</code>: put it beside the photos" in (tmp_path / "report.html").read_text()
 
 
+def test_the_exposure_verdict_is_fine_tuned_through_its_gains(tmp_path):
+    """Per-view exposures corrupt the material a fit shares between the views. The verdict's
+    brief fine-tune refits the material to the photos with the extension's gains taken out
+    (here a stand-in refit that knows the true material, and checks what it is given): the
+    extension, refitted on that model, closes more of the held-out gap, and the frozen
+    figures are kept beside."""
+    import dataclasses
+
+    from invrender.diagnose import DiagnoseConfig
+    from invrender.diagnose.core import analyse
+
+    buf, rng = fake_buffers()
+    gains = 2.0 ** rng.uniform(-0.5, 0.5, buf.n_views)
+    photos = buf.composite() * gains[:, None, None, None]
+    photos = photos + rng.normal(size=photos.shape) * 0.005 * np.sqrt(np.maximum(photos, 0))
+    wrong = 1.0 + 0.1 * np.sin(buf.p_norm[..., :1] * 9.0)  # the material the fit got wrong
+    fitted = dataclasses.replace(buf, radiance=(buf.radiance * wrong).astype(np.float32))
+    given = {}
+
+    def refit(corrected, workdir):
+        given["photos"], given["workdir"] = corrected, workdir
+        assert workdir.is_dir() and workdir.parent == tmp_path / "ft"
+        return with_photo(buf, photos)
+
+    cfg = DiagnoseConfig(effects=("exposure", "white_balance", "vignetting", "noise"), pixel_filter_sigma=0.0)
+    frozen = analyse(with_photo(fitted, photos), tmp_path / "frozen", cfg, quiet=True)
+    rep = analyse(with_photo(fitted, photos), tmp_path / "ft", cfg, quiet=True, refit_material=refit)
+    assert frozen["verdict"]["effect"] == rep["verdict"]["effect"] == "exposure", [(r["name"], round(r["gap_closed"], 3), r.get("beyond_scale_gap_closed")) for r in frozen["effects"]]
+    row = next(r for r in rep["effects"] if r["name"] == "exposure")
+    before = next(r for r in frozen["effects"] if r["name"] == "exposure")
+    ft = row["fine_tune"]
+    assert ft["steps"] == cfg.finetune_steps and ft["frozen"]["gap_closed"] == pytest.approx(before["gap_closed"])
+    print(f"exposure: frozen {before['gap_closed']:.3f}, fine-tuned {row['gap_closed']:.3f}, "
+          f"the refit model alone {ft['model_alone_gap_closed']:.3f}")
+    assert row["gap_closed"] > before["gap_closed"] + 0.1 and row["gap_closed"] > 0.9
+    assert rep["verdict"]["gap_closed"] == pytest.approx(row["gap_closed"])
+    assert not given["workdir"].exists()  # the fine-tuned copy is removed
+    assert "material and light fine-tuned for" in (tmp_path / "ft" / "report.html").read_text()
+    # what the refit was given: the photos with the fitted gains taken out, one exposure for every view
+    inside = buf.coverage >= 1
+    level = [np.median(given["photos"][v][inside[v]] / fitted.radiance[v][inside[v]]) for v in range(buf.n_views)]
+    print(f"per-view exposure spread: photos {np.ptp(np.log2(gains)):.2f} stops, given to the refit {np.ptp(np.log2(level)):.2f}")
+    assert np.ptp(np.log2(level)) < 0.25 * np.ptp(np.log2(gains))
+    # no fine-tune when the verdict is not one of cfg.finetune_effects, or with finetune_steps 0
+    off = analyse(with_photo(fitted, photos), tmp_path / "off", dataclasses.replace(cfg, finetune_steps=0), quiet=True,
+                  refit_material=refit)
+    assert "fine_tune" not in next(r for r in off["effects"] if r["name"] == "exposure")
+
+
 def test_defocus_finds_the_focus_plane_behind_the_visible_surface():
     """A thin lens focused on the object's centre blurs by sigma = k |1 - z_f / z|: sharp
     where the surface is at z_f, more blurred in front of it. The camera sees only the near

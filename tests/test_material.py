@@ -251,6 +251,71 @@ def test_ctrl_c_ends_the_material_and_joint_stages_cleanly(blob_material_run, bl
     assert m["interrupted"] is False and m["iterations"] == 4 and material_stage_complete(run)
 
 
+def test_finetune_material_refits_a_copy_of_the_run_to_the_photos_given(blob_material_run, blob_capture, tmp_path):
+    """The diagnosis's brief fine-tune: a copy of the run whose material and light start
+    from the run's and follow the photos given (here 1.5 times brighter: the light's energy
+    rises); the run itself is untouched."""
+    import pytest
+
+    from invrender import load_dataset
+    from invrender.errors import InvRenderError
+    from invrender.optim.material import finetune_material, load_material, run_views_and_geometry
+
+    run, _ = blob_material_run
+    before = {p.name: p.read_bytes() for p in (run / "checkpoints").glob("material-*.npz")}
+    vs = load_dataset(blob_capture)
+    copy = tmp_path / "copy"
+    m = finetune_material(run, copy, vs.images * 1.5, 30, lr_factor=3.0, dataset=blob_capture)
+    assert m["iterations"] == 30 and not m["interrupted"]
+    assert {p.name: p.read_bytes() for p in (run / "checkpoints").glob("material-*.npz")} == before
+
+    def energy(r):
+        _, phys = load_material(r, run_views_and_geometry(r, blob_capture)[4], warn=())
+        lobes = phys.light.lobes()
+        return float((lobes.amplitude / lobes.sharpness[:, None]).sum())
+
+    psnr = [h["psnr_batch"] for h in m["history"]]
+    print(f"light energy: run {energy(run):.3f}, fine-tuned to 1.5x photos {energy(copy):.3f}; batch PSNR {psnr}")
+    assert energy(copy) > energy(run) and psnr[-1] > psnr[0] + 1.0
+    with pytest.raises(InvRenderError, match="exists"):
+        finetune_material(run, copy, vs.images, 1, dataset=blob_capture)
+    with pytest.raises(InvRenderError, match="photos of shape"):
+        finetune_material(run, tmp_path / "other", vs.images[:2], 1, dataset=blob_capture)
+
+
+def test_ctrl_c_cuts_the_shadow_table_short(blob_material_run, blob_capture, monkeypatch):
+    """The material and joint stages trace a shadow table before their first step (a minute
+    or more at 128 px and above); a Ctrl-C during it stops it at the next chunk instead of
+    waiting for the whole table."""
+    import invrender.render.visibility as visibility
+    from invrender.optim import material
+    from invrender.optim.material import MaterialFitConfig, _colour_masks, run_views_and_geometry
+
+    run, _ = blob_material_run
+    cfg, vs, train, _, model = run_views_and_geometry(run, blob_capture)
+    mc = MaterialFitConfig()
+    pix = np.flatnonzero(_colour_masks(vs.masks[train], mc.boundary_px).reshape(-1))
+    h, w = vs.resolution
+    chunk = len(pix) // 4 + 1
+    full = np.array(material._visibility_table(model, pix, h, w, cfg.trace, mc.visibility, True, chunk=chunk))
+    assert full.size == len(pix) * mc.visibility.directions and (full < 1).any()
+
+    class Stop:
+        requested = False
+
+    calls = []
+    real = visibility.trace_visibility
+
+    def pressed_in_the_first_chunk(*args, **kwargs):
+        calls.append(1)
+        Stop.requested = True
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(visibility, "trace_visibility", pressed_in_the_first_chunk)
+    assert material._visibility_table(model, pix, h, w, cfg.trace, mc.visibility, True, chunk=chunk, stop=Stop) is None
+    assert len(calls) == 1  # of 4 chunks
+
+
 def test_stage_status_tells_complete_stopped_and_unfinished_stages_and_loaders_warn(tmp_path):
     """``stage_status`` reads how each begun stage ended from the files it writes (a metrics
     file cut short reads as unfinished); the warning names the run, the stage and the command

@@ -79,6 +79,17 @@ def test_idr_integrator_matches_direct_rendering_and_occlusion(mitsuba_setup):
     red = (img2[..., 0] > 0.85) & (img2[..., 1] < 0.15)
     assert red.sum() > 10 and (red & inside).sum() > 0  # the bar covers part of the object
 
+    # a camera turned away from the object: no ray hits it, and the image is empty (it raised
+    # a ZeroDivisionError in the hash grid)
+    from invrender.render.scene import perspective_sensor, world_c2w
+
+    away = world_c2w(vs, 0).copy()
+    away[:3, :3] = away[:3, :3] @ np.diag([1.0, -1.0, -1.0])
+    scene3 = mi.load_dict({"type": "scene", "sensor": perspective_sensor(mi, vs.K[0], away, w, h, spp=1),
+                           "integrator": {"type": "invrender_idr"},
+                           "obj": {"type": "neural_sdf", "checkpoint": str(run), "resolution": 64}})
+    assert not np.array(mi.render(scene3, seed=0)).any()
+
 
 def test_adjoint_rendering_matches_finite_differences(mitsuba_setup):
     """Mitsuba's adjoint pass (``render_backward``) through invrender_idr's sample() reaches the

@@ -88,6 +88,20 @@ class DiagnoseConfig:
     (:func:`invrender.diagnose.limits.light_parallax`); each costs a light probe's render
     and a refit (15-45 s each for 32 views). Empty: not measured."""
 
+    finetune_steps: int = 200
+    """Steps of the brief light and material fine-tune through the verdict's extension, when
+    its effect is one of :attr:`finetune_effects` and the photos are the run's own: the run's
+    material and light are fitted again, from the fitted ones and at a third of the material
+    stage's learning rates, to the training photos with the extension's change taken out;
+    the model is rendered again and the extension refitted and scored on it
+    (:func:`optim.material.finetune_material`). About 4 min for 32 views at 128 px. 0: off."""
+    finetune_effects: tuple[str, ...] = ("exposure",)
+    """The effects whose verdict is fine-tuned (:attr:`finetune_steps`). Measured on the
+    full-mode `knot` 1x captures (docs/benchmarks.md, thirty-second session), 200 steps on
+    the corrected photos against the same steps on the raw ones: exposure +0.125 of the
+    held-out gap (per-view gains corrupt the material and light the views share), white
+    balance +0.029, the tone curve +0.011, for about 4 min each."""
+
     @property
     def probe_radii(self) -> tuple[float, ...]:
         """The :attr:`parallax_radii` whose light probes are rendered: none unless
@@ -587,18 +601,41 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     t0 = time.perf_counter()
     deadline = t0 + cfg.budget_minutes * 60.0
     prep = prepare(run, dataset, cfg, quiet=quiet, buffers=buffers, layers=layers)
+    refit = None
+    if prep.fitted.own_capture and cfg.finetune_steps > 0:
+        def refit(photos: np.ndarray, workdir: Path):
+            return _material_refit_buffers(run, dataset, photos, cfg, workdir, prep.buffers, quiet)
     return analyse(prep.buffers, out, cfg, **prep.context_args(), quiet=quiet, deadline=deadline,
                    info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
                          "training_poses": prep.fitted.training_poses, "stages": stage_status(run)},
-                   timings=prep.timings, own=prep.own)
+                   timings=prep.timings, own=prep.own, refit_material=refit)
+
+
+def _material_refit_buffers(run, dataset, photos: np.ndarray, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool):
+    """The buffers of *run* with its material and light fine-tuned to *photos* (``[V, H, W,
+    3]`` linear, the captures' views) for ``cfg.finetune_steps`` steps, in a copy of the run
+    under *workdir* (:func:`optim.material.finetune_material`), rendered as *like* was but
+    without the probes no extension reads."""
+    from ..optim.material import finetune_material
+    from .buffers import load_fitted_run, render_buffers
+
+    copy = Path(workdir) / "run"
+    finetune_material(run, copy, photos, cfg.finetune_steps, dataset=dataset, quiet=quiet)
+    fitted = load_fitted_run(copy, dataset)
+    buf = render_buffers(fitted, quiet=quiet, anisotropy=False, light_probe=False)
+    return dataclasses.replace(buf, independent=like.independent, poses_fitted=like.poses_fitted)
 
 
 def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
             shadows_modelled: bool = True, quiet: bool = False, deadline: float | None = None,
-            info: dict | None = None, timings: dict | None = None, own: OwnCapture | None = None) -> dict:
+            info: dict | None = None, timings: dict | None = None, own: OwnCapture | None = None,
+            refit_material=None) -> dict:
     """The diagnosis of rendered :class:`ModelBuffers` *buf* (no run or Mitsuba needed for
     the effects that use neither the path-traced *layers* nor *shadow_fn*): writes the maps,
-    ``report.json`` and ``report.html`` into *out* and returns the report."""
+    ``report.json`` and ``report.html`` into *out* and returns the report. *refit_material*
+    ``(photos [V, H, W, 3], workdir) -> ModelBuffers``: the model rendered again with its
+    material and light fine-tuned to *photos*, for the verdict's fine-tune
+    (:attr:`DiagnoseConfig.finetune_steps`); None: no fine-tune."""
     from .report import write_html
 
     cfg = cfg or DiagnoseConfig()
@@ -625,6 +662,19 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     t_limits = time.perf_counter() - t_limits
     own_gap = own_capture_gap(ctx, own)
     decision = verdict(rows, cfg, scale_ref, own_gap)
+    t_finetune = 0.0
+    if (refit_material is not None and decision["effect"] in cfg.finetune_effects and not decision.get("absorbed")
+            and not split.cross_fitted and cfg.finetune_steps > 0):
+        t1 = time.perf_counter()
+        row = next(r for r in rows if r["name"] == decision["effect"])
+        if deadline - t1 < FINETUNE_RESERVE_S:
+            row["fine_tune"] = {"skipped": "budget"}
+        else:
+            row.update(_fine_tuned_row(ctx, row, extensions[decision["effect"]], refit_material, cfg, gap_region,
+                                       floor_abs, scale_ref, out))
+            rows.sort(key=lambda r: -r["shrink"])
+            decision = verdict(rows, cfg, scale_ref, own_gap)
+        t_finetune = time.perf_counter() - t1
     pose = extensions.get("pose_error")
     if pose is not None and "cameras" in pose.params:
         write_refined_cameras(out / REFINED_CAMERAS, buf, pose.params["cameras"])
@@ -673,7 +723,8 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         "scale_refit": scale_ref,
         "model_limits": limits,
         "verdict": decision,
-        "timings": {**(timings or {}), "model_limits": t_limits, "analysis": time.perf_counter() - t0,
+        "timings": {**(timings or {}), "model_limits": t_limits, "fine_tune": t_finetune,
+                    "analysis": time.perf_counter() - t0,
                     "total": sum((timings or {}).values()) + time.perf_counter() - t0},
     }
     report = json.loads(json.dumps(report, default=_jsonable))
@@ -762,6 +813,50 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
         extensions[name] = ext
     rows.sort(key=lambda r: -r["shrink"])
     return rows, extensions, scale_ref
+
+
+FINETUNE_RESERVE_S = 240.0
+"""The fine-tune of the verdict (:attr:`DiagnoseConfig.finetune_steps`) starts only with this
+much of the budget left: it took 3.5-4 min on the full-mode `knot` captures."""
+
+
+def _fine_tuned_row(ctx: Context, row: dict, ext: Extension, refit_material, cfg: DiagnoseConfig, gap_region,
+                    floor_abs: float, scale_ref: dict, out: Path) -> dict:
+    """The verdict's *row* after the brief light and material fine-tune through its
+    extension *ext*: the photos with the extension's change taken out (linear) refit the
+    run's material and light (*refit_material*, in a temporary directory under *out*), the
+    extension is fitted again on the model rendered with them, and scored on the held-out
+    pixels against the same photos and base as every row. The frozen model's figures move to
+    ``fine_tune.frozen``; ``fine_tune.model_alone_gap_closed`` is the fine-tuned model's
+    without its extension. The where-map stays the frozen extension's."""
+    import tempfile
+
+    t0 = time.perf_counter()
+    corrected = np.maximum(ctx.buf.photo - (ext.prediction - ctx.base), 0.0).astype(np.float32)
+    with tempfile.TemporaryDirectory(prefix="fine-tune-", dir=out) as tmp:
+        buf2 = refit_material(corrected, Path(tmp))
+    ctx2 = make_context(buf2, cfg, layers=ctx.layers, shadow_fn=ctx.shadow_fn, shadows_modelled=ctx.shadows_modelled)
+    ext2 = LIBRARY[row["name"]].extend(ctx2)
+    sc = score(ctx, ext2.prediction, ext2.noise, gap_region)
+    alone = score(ctx, ctx2.base, None, gap_region)
+    denom = sc["l1_before"] - floor_abs
+
+    def closed(shrink: float) -> float:
+        return float(shrink / denom) if denom > 1e-9 else 0.0
+
+    rg = None
+    if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
+        rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
+    em = ctx.split.eval_mask()
+    scale_err = abs_residual(ctx.buf.photo, ctx.image(refit_gain(ctx, ctx.obj)[0]))
+    keys = ("l1_after", "heldout_psnr_after", "shrink", "shrink_se", "region_l1_after", "gap_closed",
+            "region_gap_closed", "beyond_scale_shrink", "beyond_scale_se", "beyond_scale_gap_closed", "params")
+    return {**sc, "gap_closed": closed(sc["shrink"]), "region_gap_closed": rg,
+            "beyond_scale_shrink": scale_ref["l1_after"] - sc["l1_after"],
+            "beyond_scale_se": _paired_se(scale_err - abs_residual(ctx.buf.photo, ext2.prediction), em),
+            "beyond_scale_gap_closed": closed(sc["shrink"]) - scale_ref["gap_closed"], "params": ext2.params,
+            "fine_tune": {"steps": cfg.finetune_steps, "model_alone_gap_closed": closed(alone["shrink"]),
+                          "seconds": time.perf_counter() - t0, "frozen": {k: row.get(k) for k in keys}}}
 
 
 def _fold_of_view(ctx: Context, folds) -> np.ndarray:

@@ -248,6 +248,15 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
             r["heldout_psnr_after"], r["gap_closed"], r.get("beyond_scale_gap_closed"), r.get("region_gap_closed")])
             + "</tr>")
     parts.append("</table>")
+    for r in report["effects"]:
+        ft = r.get("fine_tune") or {}
+        if "frozen" in ft:
+            parts.append(f"<p>{html.escape(r['name'])}: scored with the run's material and light fine-tuned for "
+                         f"{ft['steps']} steps to the photos with its change taken out (in a copy of the run); on the "
+                         f"fitted material it closes {_fmt(ft['frozen']['gap_closed'], 3)}, the fine-tuned model "
+                         f"without it {_fmt(ft['model_alone_gap_closed'], 3)}.</p>")
+        elif ft.get("skipped"):
+            parts.append(f"<p>{html.escape(r['name'])}: the material fine-tune was skipped ({html.escape(ft['skipped'])}).</p>")
     parts.append(_limits_section(report.get("model_limits")))
     parts.append(_noise_section(report.get("noise")))
     parts.append("<h2>Views</h2><p>photo · model · |residual| · where (same colour scale; where = "

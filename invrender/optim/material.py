@@ -216,6 +216,40 @@ def fit_material(run: str | Path, dataset=None, mc: MaterialFitConfig | None = N
         return _material_loop(run, mc, cfg, model, phys, light, imgs.shape[:3], pix_ok, target_all, stop, quiet)
 
 
+def finetune_material(run: str | Path, out: str | Path, photos: np.ndarray, steps: int, lr_factor: float = 1 / 3,
+                      dataset=None, quiet: bool = True) -> dict:
+    """A copy of *run* in *out* (which must not exist) whose material and light are fitted
+    again, from the run's own, for *steps* steps to *photos* (``[n_views, H, W, 3]`` linear,
+    the views of *dataset* as :func:`run_views_and_geometry` loads them; the training views
+    are used) at *lr_factor* times the material stage's learning rates. The geometry stays
+    the run's. This is the diagnosis's brief light and material fine-tune through an
+    extension: *photos* are the captures with the extension's change taken out. Returns the
+    copy's material metrics; Ctrl-C stops it as it stops the material stage."""
+    import dataclasses
+    import shutil
+
+    from ..data.image_io import linear_to_srgb
+    from .trainer import StopOnSigint
+
+    run, out = Path(run), Path(out)
+    if out.exists():
+        raise InvRenderError(f"{out} exists: the fine-tuned copy of {run} needs a new directory")
+    if steps < 1:
+        raise InvRenderError(f"the material fine-tune needs at least one step, not {steps}")
+    cfg, vs, train, _, model = run_views_and_geometry(run, dataset)
+    if photos.shape != vs.images.shape:
+        raise InvRenderError(f"photos of shape {photos.shape} for the {vs.images.shape} views of {vs.root}")
+    mc, phys = load_material(run, model, warn=())
+    shutil.copytree(run, out, ignore=shutil.ignore_patterns("previews"))
+    imgs = np.maximum(photos[list(train)], 0.0).astype(np.float32)
+    pix_ok = np.flatnonzero(_colour_masks(vs.masks[list(train)], mc.boundary_px).reshape(-1))
+    target = array3f(linear_to_srgb(imgs).reshape(-1, 3).T)
+    mft = dataclasses.replace(mc, iters=steps, lr=mc.lr * lr_factor, light_lr=mc.light_lr * lr_factor,
+                              checkpoint_every=10**9, log_every=max(steps // 4, 1), seed=mc.seed + 1)
+    with StopOnSigint() as stop:
+        return _material_loop(out, mft, cfg, model, phys, phys.light, imgs.shape[:3], pix_ok, target, stop, quiet)
+
+
 def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, shape, pix_ok, target_all,
                    stop, quiet: bool) -> dict:
     """:func:`fit_material`'s visibility table, optimisation and outputs. *shape*: the
@@ -234,7 +268,9 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
     n_train, h, w = shape
     t_vis = time.perf_counter()
     if mc.shadows:
-        table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet)
+        table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet, stop=stop)
+        if table is None:  # Ctrl-C while the table was traced: before the first step, the run is as it was
+            raise KeyboardInterrupt
         row_of_pixel = np.full(n_train * h * w, 0, np.int64)
         row_of_pixel[pix_ok] = np.arange(len(pix_ok))
     vis_seconds = time.perf_counter() - t_vis
@@ -349,10 +385,12 @@ def _table_source(table, rows, m: int):
     return source
 
 
-def _visibility_table(model, pix, h: int, w: int, trace_cfg, vis_cfg, quiet: bool, chunk: int = 1 << 14):
+def _visibility_table(model, pix, h: int, w: int, trace_cfg, vis_cfg, quiet: bool, chunk: int = 1 << 14,
+                      stop=None):
     """Visibility samples ``Float [len(pix) * M]`` at the pixel-centre surface points of the
     training pixels *pix* (flat indices into ``[n_train, h, w]``); pixels whose centre ray
-    misses see everything."""
+    misses see everything. None when *stop* (a :class:`~invrender.optim.trainer.StopOnSigint`)
+    is requested between two chunks: a Ctrl-C does not wait for the whole table."""
     import drjit as dr
     from tqdm import tqdm
 
@@ -366,8 +404,11 @@ def _visibility_table(model, pix, h: int, w: int, trace_cfg, vis_cfg, quiet: boo
     def normals(x, normal, view_dir, feature):
         return normal
 
-    with dr.suspend_grad():
-        for s in tqdm(range(0, len(pix), chunk), desc="visibility", disable=quiet, dynamic_ncols=True):
+    with dr.suspend_grad(), tqdm(range(0, len(pix), chunk), desc="visibility", disable=quiet,
+                                 dynamic_ncols=True) as chunks:
+        for s in chunks:
+            if stop is not None and stop.requested:
+                return None
             p = pix[s:s + chunk]
             v, rem = p // (h * w), p % (h * w)
             o, d = model.rig.rays(ns.UInt32(v.astype(np.uint32)), ns.Float((rem % w).astype(np.float32)),
@@ -538,7 +579,9 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
     phys.visibility_source = None
     if mc.shadows:
         pix_ok = np.flatnonzero(colour.reshape(-1))
-        table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet)
+        table = _visibility_table(model, pix_ok, h, w, cfg.trace, mc.visibility, quiet, stop=stop)
+        if table is None:  # Ctrl-C while the table was traced: before the first step, the run is as it was
+            raise KeyboardInterrupt
         row_of_pixel = np.zeros(n_train * h * w, np.int64)
         row_of_pixel[pix_ok] = np.arange(len(pix_ok))
     geo_params = {k: v for k, v in model.params().items() if k.startswith("sdf/")}

@@ -74,7 +74,8 @@ def register() -> None:
                     o_n = (mi.Point3f(ray.o) - c) / loaded.radius
                     model = loaded.model
                     out = render_rays(model.sdf, model.renderer, o_n, mi.Vector3f(ray.d), model.cfg.trace)
-                    rgb = scatter_hits(_srgb_to_linear(out.rgb_hit), out.hit_index, n)
+                    hits = dr.width(out.hit_index) > 0  # none: the per-hit arrays are empty
+                    rgb = scatter_hits(_srgb_to_linear(out.rgb_hit) if hits else out.rgb_hit, out.hit_index, n)
                     t_sdf = dr.select(out.hit, out.t * loaded.radius, dr.inf)
                     use_sdf = out.hit & (t_sdf <= t_other) & active
                     L = dr.select(use_sdf, mi.Spectrum(rgb), L)
