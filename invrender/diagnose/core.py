@@ -664,7 +664,8 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     decision = verdict(rows, cfg, scale_ref, own_gap)
     t_finetune = 0.0
     if (refit_material is not None and decision["effect"] in cfg.finetune_effects and not decision.get("absorbed")
-            and not split.cross_fitted and cfg.finetune_steps > 0):
+            and not split.cross_fitted and cfg.finetune_steps > 0
+            and extensions[decision["effect"]].prediction is not None):  # noise changes no mean to take out
         t1 = time.perf_counter()
         row = next(r for r in rows if r["name"] == decision["effect"])
         if deadline - t1 < FINETUNE_RESERVE_S:
