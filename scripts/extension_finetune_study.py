@@ -19,7 +19,6 @@ of each fine-tuned model alone and with its extension) and leaves the two fine-t
 of the run in ``OUT``.
 """
 
-import dataclasses
 import json
 import shutil
 import sys
@@ -29,12 +28,9 @@ from pathlib import Path
 import numpy as np
 
 import invrender  # noqa: F401  (libLLVM before drjit)
-from invrender.data.image_io import linear_to_srgb
 from invrender.diagnose import LIBRARY, DiagnoseConfig, prepare
 from invrender.diagnose.core import score
-from invrender.nn import array3f
-from invrender.optim.material import _colour_masks, _material_loop, load_material, run_views_and_geometry
-from invrender.optim.trainer import StopOnSigint
+from invrender.optim.material import finetune_material
 
 if len(sys.argv) != 7:
     sys.exit(__doc__)
@@ -68,17 +64,9 @@ def fine_tune(name: str, photos: np.ndarray) -> dict:
     tmp = out / f"run-{name}"
     if tmp.exists():
         shutil.rmtree(tmp)
-    shutil.copytree(run, tmp)
-    run_cfg, vs, train, _, model = run_views_and_geometry(tmp, capture)
-    mc, phys = load_material(tmp, model)
-    imgs = np.maximum(photos[list(train)], 0.0).astype(np.float32)
-    pix_ok = np.flatnonzero(_colour_masks(vs.masks[list(train)], mc.boundary_px).reshape(-1))
-    target = array3f(linear_to_srgb(imgs).reshape(-1, 3).T)
-    mft = dataclasses.replace(mc, iters=steps, lr=mc.lr / 3, light_lr=mc.light_lr / 3, checkpoint_every=10**9,
-                              log_every=max(steps // 4, 1), seed=mc.seed + 1)
     t = time.time()
-    with StopOnSigint() as stop:
-        _material_loop(tmp, mft, run_cfg, model, phys, phys.light, imgs.shape[:3], pix_ok, target, stop, True)
+    # the diagnosis's own fine-tune (a third of the material stage's learning rates)
+    finetune_material(run, tmp, np.asarray(photos, np.float32), steps, dataset=capture)
     t_ft = time.time() - t
     t = time.time()
     ctx2 = prepare(tmp, capture, cfg).context(cfg)

@@ -758,7 +758,7 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
     Returns (rows sorted by held-out shrink, extensions by name, the scale refit's row)."""
     from tqdm import tqdm
 
-    buf, em = ctx.buf, ctx.split.eval_mask()
+    buf = ctx.buf
     folds = ctx.split.folds()
     # the reference every extension is measured against: the brief light/material refit
     # alone (a per-channel scale of the object layer, which each extension also fits);
@@ -795,22 +795,10 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
                 noise = FoldNoise([e.noise if e.noise is not None else FloorNoise(ctx) for e in fx],
                                   _fold_of_view(ctx, folds))
             scored = Extension(pred, {}, noise=noise)
-        sc = score(ctx, scored.prediction, scored.noise, gap_region)
-        denom = sc["l1_before"] - floor_abs
-        gap_closed = float(sc["shrink"] / denom) if denom > 1e-9 else 0.0
-        rg = None
-        if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
-            rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
-        if scored.prediction is not None and em.any():
-            beyond = {"beyond_scale_shrink": scale_sc["l1_after"] - sc["l1_after"],
-                      "beyond_scale_se": _paired_se(scale_err - abs_residual(buf.photo, scored.prediction), em),
-                      "beyond_scale_gap_closed": gap_closed - scale_ref["gap_closed"]}
-        else:  # noise: explains variance, not the mean, and has no scale to compare with
-            beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
         rows.append({"name": name, "signature": sig.score, "supported": bool(sig.supported), "signature_stats": sig.stats,
                      "absorbed": sig.absorbed,
-                     **sc, "gap_closed": gap_closed, "region_gap_closed": rg, **beyond, "params": ext.params,
-                     "seconds": time.perf_counter() - t1})
+                     **_row_scores(ctx, scored.prediction, scored.noise, gap_region, floor_abs, scale_ref, scale_err),
+                     "params": ext.params, "seconds": time.perf_counter() - t1})
         extensions[name] = ext
     rows.sort(key=lambda r: -r["shrink"])
     return rows, extensions, scale_ref
@@ -838,26 +826,36 @@ def _fine_tuned_row(ctx: Context, row: dict, ext: Extension, refit_material, cfg
         buf2 = refit_material(corrected, Path(tmp))
     ctx2 = make_context(buf2, cfg, layers=ctx.layers, shadow_fn=ctx.shadow_fn, shadows_modelled=ctx.shadows_modelled)
     ext2 = LIBRARY[row["name"]].extend(ctx2)
-    sc = score(ctx, ext2.prediction, ext2.noise, gap_region)
-    alone = score(ctx, ctx2.base, None, gap_region)
+    # the scale refit's residual, as run_effects has it (the fine-tune runs on own captures only: no folds)
+    scale_err = abs_residual(ctx.buf.photo, ctx.image(refit_gain(ctx, ctx.obj)[0]))
+    scores = _row_scores(ctx, ext2.prediction, ext2.noise, gap_region, floor_abs, scale_ref, scale_err)
+    alone = _row_scores(ctx, ctx2.base, None, gap_region, floor_abs, scale_ref, scale_err)
+    keys = ("l1_after", "heldout_psnr_after", "shrink", "shrink_se", "region_l1_after", "gap_closed",
+            "region_gap_closed", "beyond_scale_shrink", "beyond_scale_se", "beyond_scale_gap_closed", "params")
+    return {**scores, "params": ext2.params,
+            "fine_tune": {"steps": cfg.finetune_steps, "model_alone_gap_closed": alone["gap_closed"],
+                          "seconds": time.perf_counter() - t0, "frozen": {k: row.get(k) for k in keys}}}
+
+
+def _row_scores(ctx: Context, pred: np.ndarray | None, noise, gap_region, floor_abs: float, scale_ref: dict,
+                scale_err: np.ndarray) -> dict:
+    """An effect row's scores of the prediction *pred* (and *noise*): :func:`score`, the gap
+    closed overall and in *gap_region*, and beyond the scale refit *scale_ref* (whose
+    per-pixel residual is *scale_err*)."""
+    em = ctx.split.eval_mask()
+    sc = score(ctx, pred, noise, gap_region)
     denom = sc["l1_before"] - floor_abs
-
-    def closed(shrink: float) -> float:
-        return float(shrink / denom) if denom > 1e-9 else 0.0
-
+    gap_closed = float(sc["shrink"] / denom) if denom > 1e-9 else 0.0
     rg = None
     if sc["region_l1_before"] is not None and sc["region_l1_after"] is not None:
         rg = float((sc["region_l1_before"] - sc["region_l1_after"]) / max(sc["region_l1_before"] - floor_abs, 1e-9))
-    em = ctx.split.eval_mask()
-    scale_err = abs_residual(ctx.buf.photo, ctx.image(refit_gain(ctx, ctx.obj)[0]))
-    keys = ("l1_after", "heldout_psnr_after", "shrink", "shrink_se", "region_l1_after", "gap_closed",
-            "region_gap_closed", "beyond_scale_shrink", "beyond_scale_se", "beyond_scale_gap_closed", "params")
-    return {**sc, "gap_closed": closed(sc["shrink"]), "region_gap_closed": rg,
-            "beyond_scale_shrink": scale_ref["l1_after"] - sc["l1_after"],
-            "beyond_scale_se": _paired_se(scale_err - abs_residual(ctx.buf.photo, ext2.prediction), em),
-            "beyond_scale_gap_closed": closed(sc["shrink"]) - scale_ref["gap_closed"], "params": ext2.params,
-            "fine_tune": {"steps": cfg.finetune_steps, "model_alone_gap_closed": closed(alone["shrink"]),
-                          "seconds": time.perf_counter() - t0, "frozen": {k: row.get(k) for k in keys}}}
+    if pred is not None and em.any():
+        beyond = {"beyond_scale_shrink": scale_ref["l1_after"] - sc["l1_after"],
+                  "beyond_scale_se": _paired_se(scale_err - abs_residual(ctx.buf.photo, pred), em),
+                  "beyond_scale_gap_closed": gap_closed - scale_ref["gap_closed"]}
+    else:  # noise: explains variance, not the mean, and has no scale to compare with
+        beyond = {"beyond_scale_shrink": None, "beyond_scale_se": None, "beyond_scale_gap_closed": None}
+    return {**sc, "gap_closed": gap_closed, "region_gap_closed": rg, **beyond}
 
 
 def _fold_of_view(ctx: Context, folds) -> np.ndarray:
