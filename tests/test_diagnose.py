@@ -532,7 +532,7 @@ def test_a_vignetting_is_mapped_by_its_falloff_not_the_brightness_the_fit_got_wr
     darker than the photos at the image centre and the extension's radial gain starts above
     1 there. The map of where the effect lies is the fall-off alone: it grows outwards as the
     true change does, with no ring where the gain crosses 1 (full-mode `knot` vignetting 1x:
-    IoU 0.35 with the gain in the map, 0.84 without)."""
+    IoU 0.35 with the gain in the map, 0.83 without)."""
     from invrender.data.image_io import read_exr
     from invrender.diagnose.core import analyse
 

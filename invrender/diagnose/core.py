@@ -94,13 +94,14 @@ class DiagnoseConfig:
     material and light are fitted again, from the fitted ones and at a third of the material
     stage's learning rates, to the training photos with the extension's change taken out;
     the model is rendered again and the extension refitted and scored on it
-    (:func:`optim.material.finetune_material`). About 4 min for 32 views at 128 px. 0: off."""
+    (:func:`optim.material.finetune_material`). 150 s for 32 views at 128 px. 0: off."""
     finetune_effects: tuple[str, ...] = ("exposure",)
     """The effects whose verdict is fine-tuned (:attr:`finetune_steps`). Measured on the
     full-mode `knot` 1x captures (docs/benchmarks.md, thirty-second session), 200 steps on
     the corrected photos against the same steps on the raw ones: exposure +0.125 of the
     held-out gap (per-view gains corrupt the material and light the views share), white
-    balance +0.029, the tone curve +0.011, for about 4 min each."""
+    balance +0.029, the tone curve +0.011; the fine-tune and its render took 135-155 s for
+    exposure and white balance."""
 
     @property
     def probe_radii(self) -> tuple[float, ...]:
@@ -806,7 +807,8 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
 
 FINETUNE_RESERVE_S = 240.0
 """The fine-tune of the verdict (:attr:`DiagnoseConfig.finetune_steps`) starts only with this
-much of the budget left: it took 3.5-4 min on the full-mode `knot` captures."""
+much of the budget left: it took 150 s on the full-mode `knot` exposure capture, and larger
+captures take longer."""
 
 
 def _fine_tuned_row(ctx: Context, row: dict, ext: Extension, refit_material, cfg: DiagnoseConfig, gap_region,

@@ -567,7 +567,7 @@ class Vignetting(Effect):
         centre, and g is the brightness the fit got wrong, most of all when it absorbed the
         mean fall-off into its albedo (own-fit `knot` 1x: g = 1.07; with g in it the map is 0
         where g (1 + a r^2 + b r^4) crosses 1, and its top 10 % meet the true effect's at IoU
-        0.35, without it at 0.84; docs/benchmarks.md, thirty-second session)."""
+        0.35, without it at 0.83; docs/benchmarks.md, thirty-second session)."""
         g, a, b, r2, _ = self._fit(ctx)
         gain = (1.0 + a * r2 + b * r2 * r2)[..., None] * g
         pred = ctx.image(ctx.obj * gain)
