@@ -383,10 +383,11 @@ def _look_at(centre) -> np.ndarray:
     return c2w
 
 
-def _sphere_view(K, c2w, size):
+def _sphere_view(K, c2w, size, texture_error: float = 0.0):
     """A textured unit sphere at the origin seen by *c2w*: (coverage from 2 x 2 rays, hit,
     depth along the ray, radiance at pixel centres filled over partly covered pixels), the
-    way ``render_buffers`` renders a model."""
+    way ``render_buffers`` renders a model. *texture_error*: the amplitude of a fine
+    pattern on the surface, a fit's own texture error."""
     from invrender.diagnose.buffers import _fill_nearest
 
     yy, xx = np.mgrid[0:size, 0:size].astype(float)
@@ -403,9 +404,42 @@ def _sphere_view(K, c2w, size):
     hit, t, p = trace(xx, yy)
     cov = np.mean([trace(xx + dx, yy + dy)[0] for dx in (-0.25, 0.25) for dy in (-0.25, 0.25)], 0)
     texture = 0.35 + 0.25 * np.sin(7 * p[..., 0]) * np.cos(6 * p[..., 1]) + 0.1 * p[..., 2]
+    texture = texture + texture_error * np.sin(41 * p[..., 0] + 3) * np.sin(37 * p[..., 1]) * np.sin(43 * p[..., 2] + 1)
     rad = np.stack([texture, 0.8 * texture + 0.05, 0.5 * texture + 0.1], -1) * hit[..., None]
     rad = _fill_nearest(rad[None], hit[None])[0]
     return cov.astype(np.float32), hit, np.where(hit, t, 0.0).astype(np.float32), rad.astype(np.float32)
+
+
+def _moved_sphere_capture(texture_error: float = 0.0, size: int = 56, n: int = 6):
+    """A context whose model is :func:`_sphere_view` seen by the written cameras (with
+    *texture_error*) and whose photos the clean sphere seen by cameras moved (0.06 units at
+    3) and turned (0.4 degrees), over a 0.1 background, with noise 0.003: ``(ctx, shot views,
+    written c2w, moved c2w)``."""
+    import dataclasses
+
+    from invrender.diagnose.effects import Context
+    from invrender.diagnose.where import make_split
+    from scipy.spatial.transform import Rotation
+
+    K = FAKE_K(size)
+    rng = np.random.default_rng(3)
+    c2w = np.stack([_look_at(3.0 * np.array([np.sin(a), 0.3, -np.cos(a)]) / np.linalg.norm([np.sin(a), 0.3, -np.cos(a)]))
+                    for a in np.linspace(0, 2 * np.pi, n, endpoint=False)])
+    moved_c2w = c2w.copy()
+    for v in range(n):
+        moved_c2w[v, :3, :3] = c2w[v, :3, :3] @ Rotation.from_rotvec(rng.normal(size=3) * np.radians(0.4) / np.sqrt(3)).as_matrix()
+        moved_c2w[v, :3, 3] += rng.normal(size=3) * 0.06 / np.sqrt(3)
+    model = [_sphere_view(K, c2w[v], size, texture_error) for v in range(n)]
+    shot = [_sphere_view(K, moved_c2w[v], size) for v in range(n)]
+    buf, _ = fake_buffers(n_views=n, size=size)
+    cov, hit, depth, rad = (np.stack([m[i] for m in model]) for i in range(4))
+    photo = np.stack([s[0][..., None] * s[3] + (1 - s[0][..., None]) * 0.1 for s in shot])
+    photo = photo + rng.normal(size=photo.shape) * 0.003
+    buf = dataclasses.replace(buf, coverage=cov, hit=hit, depth=depth, radiance=rad, radiance_unshadowed=rad,
+                              diffuse=rad, mask=np.stack([s[0] for s in shot]) >= 0.5,
+                              background=np.full((n, size, size, 3), 0.1, np.float32),
+                              photo=photo.astype(np.float32), K=np.tile(K, (n, 1, 1)), c2w=c2w)
+    return Context(buf, make_split(buf), 0.003, 0.0), shot, c2w, moved_c2w
 
 
 def test_camera_refinement_recovers_the_cameras_with_their_parallax(tmp_path):
@@ -421,30 +455,10 @@ def test_camera_refinement_recovers_the_cameras_with_their_parallax(tmp_path):
     import dataclasses
 
     from invrender.data.viewset import project_points
-    from invrender.diagnose.effects import LIBRARY, Context, refit_gain
-    from invrender.diagnose.where import make_split
-    from scipy.spatial.transform import Rotation
+    from invrender.diagnose.effects import LIBRARY, refit_gain
 
-    size, n = 56, 6
-    K = FAKE_K(size)
-    rng = np.random.default_rng(3)
-    c2w = np.stack([_look_at(3.0 * np.array([np.sin(a), 0.3, -np.cos(a)]) / np.linalg.norm([np.sin(a), 0.3, -np.cos(a)]))
-                    for a in np.linspace(0, 2 * np.pi, n, endpoint=False)])
-    moved_c2w = c2w.copy()
-    for v in range(n):
-        moved_c2w[v, :3, :3] = c2w[v, :3, :3] @ Rotation.from_rotvec(rng.normal(size=3) * np.radians(0.4) / np.sqrt(3)).as_matrix()
-        moved_c2w[v, :3, 3] += rng.normal(size=3) * 0.06 / np.sqrt(3)
-    model = [_sphere_view(K, c2w[v], size) for v in range(n)]
-    shot = [_sphere_view(K, moved_c2w[v], size) for v in range(n)]
-    buf, _ = fake_buffers(n_views=n, size=size)
-    cov, hit, depth, rad = (np.stack([m[i] for m in model]) for i in range(4))
-    photo = np.stack([s[0][..., None] * s[3] + (1 - s[0][..., None]) * 0.1 for s in shot])
-    photo = photo + rng.normal(size=photo.shape) * 0.003
-    buf = dataclasses.replace(buf, coverage=cov, hit=hit, depth=depth, radiance=rad, radiance_unshadowed=rad,
-                              diffuse=rad, mask=np.stack([s[0] for s in shot]) >= 0.5,
-                              background=np.full((n, size, size, 3), 0.1, np.float32),
-                              photo=photo.astype(np.float32), K=np.tile(K, (n, 1, 1)), c2w=c2w)
-    ctx = Context(buf, make_split(buf), 0.003, 0.0)
+    ctx, shot, c2w, moved_c2w = _moved_sphere_capture()
+    buf, K, n = ctx.buf, ctx.buf.K[0], ctx.buf.n_views
     pose = LIBRARY["pose_error"]
     _, _, cams, _ = pose.refine_cameras(ctx)
     refined = pose.refined_c2w(buf, cams)
@@ -492,6 +506,34 @@ def test_camera_refinement_recovers_the_cameras_with_their_parallax(tmp_path):
         return float(np.abs(buf.photo - pred)[scored].mean()) - floor
 
     assert gap(rigid) < 0.85 * gap(affine) and gap(affine) < 0.3 * gap(ctx.base), (gap(rigid), gap(affine), gap(ctx.base))
+
+
+def test_a_pose_error_is_mapped_where_the_photos_change_not_where_the_model_does():
+    """A fit made under wrong cameras takes their error in as texture of its own, which
+    moves with any motion of its image. Here the model carries a fine pattern (0.06) that
+    the photos lack. The pose extension maps the photo's change under the inverse of the
+    camera correction (``PoseError.photo_change``): it finds the effect (the photos less the
+    clean sphere seen by the written cameras) at a top-10 % IoU of 0.73-0.84 per view; the
+    model's change under the correction (``change_beyond_gain``, the map before) at
+    0.42-0.49. With no texture error both maps find it alike (0.72-0.84 and 0.63-0.83)."""
+    from invrender.diagnose.effects import LIBRARY
+    from invrender.diagnose.effects.base import change_beyond_gain
+
+    ctx, shot, c2w, _ = _moved_sphere_capture(texture_error=0.06)
+    buf = ctx.buf
+    pose = LIBRARY["pose_error"]
+    ext = pose.extend(ctx)
+    model_change = change_beyond_gain(ctx, ext.prediction, np.array(ext.params["rgb_gain"]))
+    photo_iou, model_iou = [], []
+    for v in range(buf.n_views):
+        cov, _, _, rad = _sphere_view(buf.K[v], c2w[v], buf.coverage.shape[1])
+        written = cov[..., None] * rad + (1 - cov[..., None]) * 0.1
+        taken = shot[v][0][..., None] * shot[v][3] + (1 - shot[v][0][..., None]) * 0.1
+        effect = np.abs(taken - written).mean(-1)
+        photo_iou.append(top_iou(ext.where[v], effect))
+        model_iou.append(top_iou(model_change[v], effect))
+    assert min(photo_iou) > 0.6 and max(model_iou) < 0.55 and min(np.subtract(photo_iou, model_iou)) > 0.15, \
+        (np.round(photo_iou, 3), np.round(model_iou, 3))
 
 
 def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):

@@ -124,9 +124,11 @@ class Extension:
     shows in the photos' noise), scored as the expected |noise| it adds."""
     where: np.ndarray | None = None
     """``[V, H, W]`` where the effect lies: for ``noise`` (which leaves the mean alone) the
-    expected |extra noise|, for an effect that adds light or moves the image the change
-    beyond the extension's own scale refit; None: the diagnosis maps the whole change the
-    extension makes to the image (camera effects, whose scale is part of the effect)."""
+    expected |extra noise|, for an effect that adds light or blurs the image the change
+    beyond the extension's own scale refit, for ``pose_error`` the photo's own change under
+    the camera correction (:meth:`PoseError.photo_change`); None: the diagnosis maps the
+    whole change the extension makes to the image (camera effects, whose scale is part of
+    the effect)."""
     absorbed_where: np.ndarray | None = None
     """``[V, H, W]`` where the effect lies when the fit absorbed it (:attr:`Signature.absorbed`):
     the change the model predicts for it (the indirect or near light; a response curve's
@@ -271,7 +273,7 @@ def refit_gain(ctx: Context, obj: np.ndarray, coverage=None) -> tuple[np.ndarray
 def change_beyond_gain(ctx: Context, prediction: np.ndarray, gain: np.ndarray) -> np.ndarray:
     """``[V, H, W]`` |prediction - the model at the same per-channel gain|, channel mean: what
     an extension changes in the image beyond the scale it refits along with its effect (the
-    where-map of an effect that adds light or moves and blurs the image, so that a
+    where-map of an effect that adds light or blurs the image, so that a
     brightness change of the whole object does not outweigh the effect's own)."""
     return np.abs(prediction - ctx.image(ctx.obj * gain)).mean(-1)
 

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..buffers import ModelBuffers
-from .base import Effect, Extension, Signature, change_beyond_gain, refit_gain
+from .base import Effect, Extension, Signature, refit_gain
 
 
 class PoseError(Effect):
@@ -340,7 +340,9 @@ class PoseError(Effect):
         affine warp of the signature it has the parallax of a moved camera and none of the
         shears no camera makes. Returns ``(obj [V, H, W, 3], coverage [V, H, W], per view:
         {rotation_deg, translation, omega, tau_world, median_motion_px}, [V] median motion
-        px)``; the translation is in the normalised frame (the bounding sphere's radius 1)."""
+        px)``; the translation is in the normalised frame (the bounding sphere's radius 1).
+        The corrections' warp parameters (``[V, 6]``, :meth:`camera_correction`'s *p*) are
+        kept in ``ctx.cache["pose_rigid_warps"]``."""
         from scipy.optimize import least_squares
 
         if "pose_rigid" in ctx.cache:
@@ -348,7 +350,7 @@ class PoseError(Effect):
         buf = ctx.buf
         obj_w = np.empty_like(ctx.obj)
         cov_w = np.empty_like(buf.coverage)
-        per_view, shifts = [], []
+        per_view, shifts, warps = [], [], []
         for v in range(buf.n_views):
             m = ctx.split.fit_pixels(v)
             ridge = self.RIGID_RIDGE * np.sqrt(3.0 * max(int(m.sum()), 1))
@@ -367,6 +369,7 @@ class PoseError(Effect):
                                 bounds=(-self.MAX_MOTION_PX, self.MAX_MOTION_PX))
             (o, c), disp = self._rigid_warp(ctx, v, sol.x, (ctx.obj[v], buf.coverage[v]))
             obj_w[v], cov_w[v] = o, c
+            warps.append(sol.x)
             omega, tau_cam = self.camera_correction(ctx, v, sol.x)
             covered = buf.coverage[v] > 0
             shift = float(np.median(disp[covered])) if covered.any() else 0.0
@@ -377,6 +380,7 @@ class PoseError(Effect):
                              "tau_world": (buf.c2w[v, :3, :3] @ tau_cam).round(6).tolist(),
                              "median_motion_px": round(shift, 3)})
         ctx.cache["pose_rigid"] = (obj_w, cov_w, per_view, np.array(shifts))
+        ctx.cache["pose_rigid_warps"] = np.array(warps)  # [V, 6] the corrections' parameters
         return ctx.cache["pose_rigid"]
 
     @staticmethod
@@ -387,8 +391,31 @@ class PoseError(Effect):
 
         return apply_pose_corrections(buf.c2w, [c["omega"] for c in per_view], [c["tau_world"] for c in per_view])
 
+    def photo_change(self, ctx) -> np.ndarray:
+        """``[V, H, W]`` where the pose error changes the photos: |the photo as the written
+        camera would have taken it - the photo|, channel mean, within the analysis domain
+        (elsewhere the model's image is the photo's own background plate). The photo was
+        taken by the camera :meth:`refine_cameras` corrects the written one to, so the
+        written camera's view of it is the photo warped by the inverse correction (-p, to
+        first order; the depths are the model's). The extension's map: a pose error changes
+        a photo where the photo has structure along its motion, the outline and the edges of
+        its shading, whatever the model got wrong there. A fit made under the wrong cameras
+        takes their error in as texture and bumps of its own, which move with any motion of
+        its image: on the own-fit ``knot`` pose error 1x the model's change under the
+        correction finds 0.31 of the effect's top 10 % of pixels (IoU), the photo's change
+        0.54 (docs/benchmarks.md, round of 2026-12-25)."""
+        self.refine_cameras(ctx)
+        warps = ctx.cache["pose_rigid_warps"]
+        photo = ctx.buf.photo
+        out = np.zeros(ctx.buf.coverage.shape, np.float32)
+        for v in range(ctx.buf.n_views):
+            (seen,), _ = self._rigid_warp(ctx, v, -warps[v], (photo[v],))
+            out[v] = np.abs(seen - photo[v]).mean(-1) * ctx.split.domain[v]
+        return out
+
     def extend(self, ctx):
-        """Camera refinement (:meth:`refine_cameras`), then a per-channel gain."""
+        """Camera refinement (:meth:`refine_cameras`), then a per-channel gain; mapped by
+        :meth:`photo_change`."""
         obj_w, cov_w, per_view, shifts = self.refine_cameras(ctx)
         obj_w, g = refit_gain(ctx, obj_w, cov_w)
         pred = ctx.image(obj_w, cov_w)
@@ -396,4 +423,4 @@ class PoseError(Effect):
         return Extension(pred, {"cameras": per_view, "median_rotation_deg": round(float(np.median(rot)), 4),
                                 "median_translation": round(float(np.median([c["translation"] for c in per_view])), 5),
                                 "per_view_shift_px": shifts.round(3).tolist(),
-                                "rgb_gain": g.round(4).tolist()}, where=change_beyond_gain(ctx, pred, g))
+                                "rgb_gain": g.round(4).tolist()}, where=self.photo_change(ctx))
