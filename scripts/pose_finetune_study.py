@@ -5,9 +5,11 @@ In ``--mode full`` of the validation the pose-error capture is fitted with the d
 which refines no camera: its geometry is a compromise between views that disagree by about
 2.4 px, and the diagnosis's `pose_error` extension (each view's camera refined against the
 frozen model) closes 0.12 of the held-out gap on the `knot` 1x (docs/benchmarks.md). This
-study resumes the run's geometry stage for STEPS more steps with ``train_cameras`` on (the
+study resumes the run's geometry stage for STEPS more steps with ``train_cameras`` on, as the
+diagnosis's fine-tune of a `pose_error` verdict does (``optim.trainer.finetune_poses``; the
 corrections start at zero, or at the diagnosis's frozen-model refinement with
-``--init-from``), refits the material and light (``--material-iters``), and scores the
+``--init-from``), fits the material and light again from scratch (``--material-iters``; the
+diagnosis fine-tunes the fitted ones instead, ``optim.material.finetune_material``), and scores the
 `pose_error` extension on the fine-tuned run's held-out views, whose cameras it refines on
 the frozen fine-tuned model.
 
@@ -26,7 +28,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import shutil
 import time
 from pathlib import Path
 
@@ -38,7 +39,7 @@ from invrender.data import load_dataset
 from invrender.diagnose import LIBRARY, DiagnoseConfig, prepare
 from invrender.diagnose.core import score
 from invrender.optim.material import MaterialFitConfig, fit_material
-from invrender.optim.trainer import fit
+from invrender.optim.trainer import finetune_poses
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 ap.add_argument("run", type=Path)
@@ -57,35 +58,17 @@ base = {"l1": report["gap"]["heldout_l1"], "floor_l1": report["gap"]["floor_l1"]
 meta = json.loads((args.run / "meta.json").read_text())
 train_ids = meta["train_views"]
 run = args.out / "run"
-if run.exists():
-    raise SystemExit(f"{run} exists: choose another OUT")
-run.mkdir(parents=True)
-for f in ("config.json", "meta.json", "metrics.json", "log.jsonl"):
-    shutil.copy(args.run / f, run / f)
-(run / "checkpoints").mkdir()
-(run / "previews").mkdir()
-last = sorted(args.run.glob("checkpoints/ckpt-*.npz"))[-1]
-state = dict(np.load(last))
-start = int(state["iteration"])
-corr = {"camera.omega": np.zeros((len(train_ids), 3)), "camera.tau": np.zeros((len(train_ids), 3))}
+start = (np.zeros((len(train_ids), 3)), np.zeros((len(train_ids), 3)))  # (omega, tau) per training view
 if args.init_from:
     cams = next(e for e in report["effects"] if e["name"] == "pose_error")["params"]["cameras"]
     ids = report["gap"]["view_ids"]
-    corr["camera.omega"] = np.array([cams[ids.index(v)]["omega"] for v in train_ids])
-    corr["camera.tau"] = np.array([cams[ids.index(v)]["tau_world"] for v in train_ids])
-for k, v in corr.items():
-    state[f"param/cam/{k}"] = v.astype(np.float32).ravel()
-    state[f"adam.m/cam/{k}"] = np.zeros(v.size, np.float32)
-    state[f"adam.v/cam/{k}"] = np.zeros(v.size, np.float32)
-np.savez(run / "checkpoints" / last.name, **state)
-saved = json.loads((run / "config.json").read_text())
-saved["config"]["fit"].update(train_cameras=True, camera_lr=args.camera_lr)
-(run / "config.json").write_text(json.dumps(saved, indent=1))
+    start = (np.array([cams[ids.index(v)]["omega"] for v in train_ids]),
+             np.array([cams[ids.index(v)]["tau_world"] for v in train_ids]))
 
 res = {"run": str(args.run), "capture": args.capture, "steps": args.steps, "camera_lr": args.camera_lr,
        "init_from_report": args.init_from, "base": base}
 t = time.perf_counter()
-fit(None, run, resume=True, iters_override=start + args.steps, quiet=True)
+finetune_poses(args.run, run, args.steps, args.camera_lr, corrections=start)
 res["geometry_seconds"] = round(time.perf_counter() - t, 1)
 
 if args.truth:
@@ -94,7 +77,7 @@ if args.truth:
     fitted = dict(np.load(sorted(run.glob("checkpoints/ckpt-*.npz"))[-1]))
     refined = apply_pose_corrections(written.c2w[pos], fitted["param/cam/camera.omega"].reshape(-1, 3),
                                      fitted["param/cam/camera.tau"].reshape(-1, 3))
-    initial = apply_pose_corrections(written.c2w[pos], corr["camera.omega"], corr["camera.tau"])
+    initial = apply_pose_corrections(written.c2w[pos], *start)
     rng = np.random.default_rng(0)
     pts = rng.normal(size=(512, 3))
     pts *= 0.5 / np.linalg.norm(pts, axis=1, keepdims=True)  # [512, 3] on the sphere of radius 0.5

@@ -536,6 +536,53 @@ def test_a_pose_error_is_mapped_where_the_photos_change_not_where_the_model_does
         (np.round(photo_iou, 3), np.round(model_iou, 3))
 
 
+def test_the_pose_error_verdict_is_fine_tuned_through_the_training_poses(tmp_path):
+    """A fit made through mis-posed views is a compromise between them (here: the model
+    carries a fine pattern the photos lack). A ``pose_error`` verdict is scored again on the
+    model fine-tuned through refined training poses (*refit_poses*; here a stand-in that
+    gives the sphere without the pattern, and checks where it is asked to work): its
+    cameras, refined on that model, close more of the held-out gap; the frozen figures are
+    kept beside, and the material refit of the other verdicts is not asked for."""
+    import dataclasses
+
+    from invrender.diagnose import DiagnoseConfig
+    from invrender.diagnose.core import analyse
+
+    ctx, _, c2w, _ = _moved_sphere_capture(texture_error=0.06)
+    fitted = ctx.buf
+    clean = np.stack([_sphere_view(fitted.K[v], c2w[v], fitted.coverage.shape[1])[3] for v in range(fitted.n_views)])
+    refined = dataclasses.replace(fitted, radiance=clean, radiance_unshadowed=clean, diffuse=clean)
+    asked = []
+
+    def refit_poses(workdir):
+        asked.append(workdir)
+        assert workdir.is_dir() and workdir.parent == tmp_path / "ft"
+        return refined
+
+    def refit_material(photos, workdir):
+        raise AssertionError("a pose_error verdict refits its material after its poses, in refit_poses")
+
+    cfg = DiagnoseConfig(effects=("pose_error", "exposure", "defocus"), pixel_filter_sigma=0.0, model_limits=False)
+    frozen = analyse(fitted, tmp_path / "frozen", cfg, quiet=True)
+    rep = analyse(fitted, tmp_path / "ft", cfg, quiet=True, refit_material=refit_material, refit_poses=refit_poses)
+    assert frozen["verdict"]["effect"] == rep["verdict"]["effect"] == "pose_error", \
+        [(r["name"], round(r["gap_closed"], 3)) for r in frozen["effects"]]
+    row = next(r for r in rep["effects"] if r["name"] == "pose_error")
+    before = next(r for r in frozen["effects"] if r["name"] == "pose_error")
+    ft = row["fine_tune"]
+    print(f"pose_error: frozen {before['gap_closed']:.3f}, fine-tuned {row['gap_closed']:.3f}, "
+          f"the refit model alone {ft['model_alone_gap_closed']:.3f}")
+    assert ft["geometry_steps"] == cfg.pose_finetune_steps and ft["steps"] == cfg.finetune_steps
+    assert ft["frozen"]["gap_closed"] == pytest.approx(before["gap_closed"])
+    assert row["gap_closed"] > before["gap_closed"] + 0.1
+    assert rep["verdict"]["gap_closed"] == pytest.approx(row["gap_closed"])
+    assert len(asked) == 1 and not asked[0].exists()  # the fine-tuned copies are removed
+    assert "geometry fine-tuned for 500 steps through refined training poses" in (tmp_path / "ft" / "report.html").read_text()
+    off = analyse(fitted, tmp_path / "off", dataclasses.replace(cfg, pose_finetune_steps=0), quiet=True,
+                  refit_material=refit_material, refit_poses=refit_poses)
+    assert "fine_tune" not in next(r for r in off["effects"] if r["name"] == "pose_error") and len(asked) == 1
+
+
 def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):
     """The same radial darkening, once attached to the image (a lens: a point is darker when
     imaged far out) and once to the object (darker towards the disc's rim in every view, as a

@@ -283,6 +283,47 @@ def test_finetune_material_refits_a_copy_of_the_run_to_the_photos_given(blob_mat
         finetune_material(run, tmp_path / "other", vs.images[:2], 1, dataset=blob_capture)
 
 
+def test_finetune_poses_goes_on_from_the_runs_geometry_with_its_cameras_refined(blob_material_run, blob_capture,
+                                                                                tmp_path):
+    """The diagnosis's fine-tune of a ``pose_error`` verdict: a copy of the run whose
+    geometry stage goes on from its last checkpoint for the steps given, with the training
+    poses refined at the rate given (from zero corrections: the run refined none), its
+    material copied as it was; the run itself is untouched, and the copy is loaded through
+    its refined poses."""
+    import pytest
+
+    from invrender.diagnose.buffers import load_fitted_run
+    from invrender.errors import InvRenderError
+    from invrender.optim.trainer import finetune_poses
+
+    run, _ = blob_material_run
+    before = {p.name: p.read_bytes() for p in (run / "checkpoints").glob("*.npz")}
+    config_before = (run / "config.json").read_text()
+    last = sorted((run / "checkpoints").glob("ckpt-*.npz"))[-1]
+    start = int(np.load(last)["iteration"])
+    assert "param/cam/camera.omega" not in np.load(last)
+    copy = tmp_path / "copy"
+    m = finetune_poses(run, copy, 20, camera_lr=3e-3)
+    assert m["iterations"] == start + 20 and not m["interrupted"]
+    assert sorted(p.name for p in (copy / "checkpoints").glob("ckpt-*.npz")) == [last.name, f"ckpt-{start + 20:07d}.npz"]
+    state = np.load(copy / "checkpoints" / f"ckpt-{start + 20:07d}.npz")
+    n_train = len(json.loads((run / "meta.json").read_text())["train_views"])
+    omega, tau = state["param/cam/camera.omega"], state["param/cam/camera.tau"]
+    print(f"after 20 steps: |omega| max {np.abs(omega).max():.2e} rad, |tau| max {np.abs(tau).max():.2e}")
+    assert omega.shape == tau.shape == (3 * n_train,) and np.abs(omega).max() > 0 and np.abs(tau).max() > 0
+    fit_cfg = json.loads((copy / "config.json").read_text())["config"]["fit"]
+    assert fit_cfg["train_cameras"] and fit_cfg["camera_lr"] == 3e-3
+    for p in (run / "checkpoints").glob("material-*.npz"):  # the material as fitted, to be fine-tuned next
+        assert (copy / "checkpoints" / p.name).read_bytes() == p.read_bytes()
+    assert {p.name: p.read_bytes() for p in (run / "checkpoints").glob("*.npz")} == before
+    assert (run / "config.json").read_text() == config_before
+    assert load_fitted_run(copy, blob_capture).training_poses == "refined"
+    with pytest.raises(InvRenderError, match="exists"):
+        finetune_poses(run, copy, 1)
+    with pytest.raises(InvRenderError, match="at least one step"):
+        finetune_poses(run, tmp_path / "other", 0)
+
+
 def test_ctrl_c_cuts_the_shadow_table_short(blob_material_run, blob_capture, monkeypatch):
     """The material and joint stages trace a shadow table before their first step (a minute
     or more at 128 px and above); a Ctrl-C during it stops it at the next chunk instead of

@@ -95,13 +95,26 @@ class DiagnoseConfig:
     stage's learning rates, to the training photos with the extension's change taken out;
     the model is rendered again and the extension refitted and scored on it
     (:func:`optim.material.finetune_material`). 150 s for 32 views at 128 px. 0: off."""
-    finetune_effects: tuple[str, ...] = ("exposure",)
+    finetune_effects: tuple[str, ...] = ("exposure", "pose_error")
     """The effects whose verdict is fine-tuned (:attr:`finetune_steps`). Measured on the
     full-mode `knot` 1x captures (docs/benchmarks.md, thirty-second session), 200 steps on
     the corrected photos against the same steps on the raw ones: exposure +0.125 of the
     held-out gap (per-view gains corrupt the material and light the views share), white
     balance +0.029, the tone curve +0.011; the fine-tune and its render took 135-155 s for
-    exposure and white balance."""
+    exposure and white balance. ``pose_error`` is fine-tuned through its cameras instead
+    (:attr:`pose_finetune_steps`)."""
+    pose_finetune_steps: int = 500
+    """Geometry steps of a ``pose_error`` verdict's fine-tune, with the training views' poses
+    refined at :attr:`pose_camera_lr` (:func:`optim.trainer.finetune_poses`); the material
+    and light are then fine-tuned to the photos for :attr:`finetune_steps`, and the model is
+    rendered again and its held-out cameras refined on it. A fit made through mis-posed views
+    is a compromise between them, which a camera refined against the frozen model cannot
+    undo: on the full-mode `knot` pose error 1x the training cameras go from 2.43 to 0.97 px
+    (docs/benchmarks.md, thirty-third session). 0: the verdict is scored frozen."""
+    pose_camera_lr: float = 3e-3
+    """Learning rate of the pose corrections in the ``pose_error`` fine-tune (the fit's own
+    default, 1e-4, is for a whole fit; 3e-3 and 1e-2 reached 1.09 and 1.13 px in 1000 steps,
+    the thirty-second session)."""
 
     @property
     def probe_radii(self) -> tuple[float, ...]:
@@ -602,21 +615,25 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     t0 = time.perf_counter()
     deadline = t0 + cfg.budget_minutes * 60.0
     prep = prepare(run, dataset, cfg, quiet=quiet, buffers=buffers, layers=layers)
-    refit = None
+    refit = refit_poses = None
     if prep.fitted.own_capture and cfg.finetune_steps > 0:
         def refit(photos: np.ndarray, workdir: Path):
             return _material_refit_buffers(run, dataset, photos, cfg, workdir, prep.buffers, quiet)
+
+        def refit_poses(workdir: Path):
+            return _pose_refit_buffers(run, dataset, cfg, workdir, prep.buffers, quiet)
     return analyse(prep.buffers, out, cfg, **prep.context_args(), quiet=quiet, deadline=deadline,
                    info={"run": str(run), "dataset": str(dataset) if dataset is not None else None,
                          "training_poses": prep.fitted.training_poses, "stages": stage_status(run)},
-                   timings=prep.timings, own=prep.own, refit_material=refit)
+                   timings=prep.timings, own=prep.own, refit_material=refit, refit_poses=refit_poses)
 
 
-def _material_refit_buffers(run, dataset, photos: np.ndarray, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool):
+def _material_refit_buffers(run, dataset, photos: np.ndarray, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool,
+                            poses_fitted: bool | None = None):
     """The buffers of *run* with its material and light fine-tuned to *photos* (``[V, H, W,
     3]`` linear, the captures' views) for ``cfg.finetune_steps`` steps, in a copy of the run
     under *workdir* (:func:`optim.material.finetune_material`), rendered as *like* was but
-    without the probes no extension reads."""
+    without the probes no extension reads (*poses_fitted*: the copy's own, not *like*'s)."""
     from ..optim.material import finetune_material
     from .buffers import load_fitted_run, render_buffers
 
@@ -624,19 +641,36 @@ def _material_refit_buffers(run, dataset, photos: np.ndarray, cfg: DiagnoseConfi
     finetune_material(run, copy, photos, cfg.finetune_steps, dataset=dataset, quiet=quiet)
     fitted = load_fitted_run(copy, dataset)
     buf = render_buffers(fitted, quiet=quiet, anisotropy=False, light_probe=False)
-    return dataclasses.replace(buf, independent=like.independent, poses_fitted=like.poses_fitted)
+    return dataclasses.replace(buf, independent=like.independent,
+                               poses_fitted=like.poses_fitted if poses_fitted is None else poses_fitted)
+
+
+def _pose_refit_buffers(run, dataset, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool):
+    """The buffers of *run* with its geometry fine-tuned through refined training poses
+    (``cfg.pose_finetune_steps``, :func:`optim.trainer.finetune_poses`) and then its material
+    and light to the photos (:func:`_material_refit_buffers`), in copies under *workdir*. The
+    training views are rendered through their refined poses, the held-out ones through the
+    written."""
+    from ..optim.trainer import finetune_poses
+
+    geometry = Path(workdir) / "geometry"
+    finetune_poses(run, geometry, cfg.pose_finetune_steps, cfg.pose_camera_lr, quiet=quiet)
+    return _material_refit_buffers(geometry, dataset, like.photo, cfg, workdir, like, quiet, poses_fitted=True)
 
 
 def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
             shadows_modelled: bool = True, quiet: bool = False, deadline: float | None = None,
             info: dict | None = None, timings: dict | None = None, own: OwnCapture | None = None,
-            refit_material=None) -> dict:
+            refit_material=None, refit_poses=None) -> dict:
     """The diagnosis of rendered :class:`ModelBuffers` *buf* (no run or Mitsuba needed for
     the effects that use neither the path-traced *layers* nor *shadow_fn*): writes the maps,
     ``report.json`` and ``report.html`` into *out* and returns the report. *refit_material*
     ``(photos [V, H, W, 3], workdir) -> ModelBuffers``: the model rendered again with its
     material and light fine-tuned to *photos*, for the verdict's fine-tune
-    (:attr:`DiagnoseConfig.finetune_steps`); None: no fine-tune."""
+    (:attr:`DiagnoseConfig.finetune_steps`); *refit_poses* ``(workdir) -> ModelBuffers``: the
+    model rendered again with its geometry fine-tuned through refined training poses and then
+    its material and light, for a ``pose_error`` verdict
+    (:attr:`DiagnoseConfig.pose_finetune_steps`); None: no fine-tune."""
     from .report import write_html
 
     cfg = cfg or DiagnoseConfig()
@@ -664,16 +698,15 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     own_gap = own_capture_gap(ctx, own)
     decision = verdict(rows, cfg, scale_ref, own_gap)
     t_finetune = 0.0
-    if (refit_material is not None and decision["effect"] in cfg.finetune_effects and not decision.get("absorbed")
-            and not split.cross_fitted and cfg.finetune_steps > 0
-            and extensions[decision["effect"]].prediction is not None):  # noise changes no mean to take out
+    fine_tune = _verdict_refit(ctx, decision, extensions, cfg, refit_material, refit_poses)
+    if fine_tune is not None:
+        refit, info, reserve_s = fine_tune
         t1 = time.perf_counter()
         row = next(r for r in rows if r["name"] == decision["effect"])
-        if deadline - t1 < FINETUNE_RESERVE_S:
-            row["fine_tune"] = {"skipped": "budget"}
+        if deadline - t1 < reserve_s:
+            row["fine_tune"] = {"skipped": "budget", **info}
         else:
-            row.update(_fine_tuned_row(ctx, row, extensions[decision["effect"]], refit_material, cfg, gap_region,
-                                       floor_abs, scale_ref, out))
+            row.update(_fine_tuned_row(ctx, row, refit, info, cfg, gap_region, floor_abs, scale_ref, out))
             rows.sort(key=lambda r: -r["shrink"])
             decision = verdict(rows, cfg, scale_ref, own_gap)
         t_finetune = time.perf_counter() - t1
@@ -809,23 +842,49 @@ FINETUNE_RESERVE_S = 240.0
 """The fine-tune of the verdict (:attr:`DiagnoseConfig.finetune_steps`) starts only with this
 much of the budget left: it took 150 s on the full-mode `knot` exposure capture, and larger
 captures take longer."""
+POSE_FINETUNE_RESERVE_S = 420.0
+"""The same for a ``pose_error`` verdict (:attr:`DiagnoseConfig.pose_finetune_steps`): its
+geometry, material and render took 262 s on the full-mode `knot` pose-error capture
+(docs/benchmarks.md, thirty-third session), and larger captures take longer."""
 
 
-def _fine_tuned_row(ctx: Context, row: dict, ext: Extension, refit_material, cfg: DiagnoseConfig, gap_region,
+def _verdict_refit(ctx: Context, decision: dict, extensions: dict, cfg: DiagnoseConfig, refit_material,
+                   refit_poses):
+    """``(refit (workdir) -> ModelBuffers, fine_tune info, budget reserve s)`` of the verdict's
+    fine-tune, or None when it has none: an effect not in ``cfg.finetune_effects``, one the fit
+    absorbed, captures other than the run's own (cross-fitted) or no refit given. A
+    ``pose_error`` verdict refits the geometry through refined poses and then the material to
+    the photos (*refit_poses*); the others refit the material and light to the photos with
+    the extension's change taken out (linear; *refit_material*)."""
+    effect = decision["effect"]
+    if (effect not in cfg.finetune_effects or decision.get("absorbed") or ctx.split.cross_fitted
+            or cfg.finetune_steps <= 0):
+        return None
+    if effect == "pose_error":
+        if refit_poses is None or cfg.pose_finetune_steps <= 0:
+            return None
+        return refit_poses, {"steps": cfg.finetune_steps, "geometry_steps": cfg.pose_finetune_steps}, \
+            POSE_FINETUNE_RESERVE_S
+    ext = extensions[effect]
+    if refit_material is None or ext.prediction is None:  # noise changes no mean to take out
+        return None
+    corrected = np.maximum(ctx.buf.photo - (ext.prediction - ctx.base), 0.0).astype(np.float32)
+    return (lambda workdir: refit_material(corrected, workdir)), {"steps": cfg.finetune_steps}, FINETUNE_RESERVE_S
+
+
+def _fine_tuned_row(ctx: Context, row: dict, refit, info: dict, cfg: DiagnoseConfig, gap_region,
                     floor_abs: float, scale_ref: dict, out: Path) -> dict:
-    """The verdict's *row* after the brief light and material fine-tune through its
-    extension *ext*: the photos with the extension's change taken out (linear) refit the
-    run's material and light (*refit_material*, in a temporary directory under *out*), the
-    extension is fitted again on the model rendered with them, and scored on the held-out
-    pixels against the same photos and base as every row. The frozen model's figures move to
-    ``fine_tune.frozen``; ``fine_tune.model_alone_gap_closed`` is the fine-tuned model's
-    without its extension. The where-map stays the frozen extension's."""
+    """The verdict's *row* after the brief fine-tune through its extension: *refit* (in a
+    temporary directory under *out*; :func:`_verdict_refit`) renders the fine-tuned model, the
+    extension is fitted again on it, and scored on the held-out pixels against the same
+    photos and base as every row. The frozen model's figures move to ``fine_tune.frozen``;
+    ``fine_tune.model_alone_gap_closed`` is the fine-tuned model's without its extension;
+    *info* (the steps) goes into ``fine_tune``. The where-map stays the frozen extension's."""
     import tempfile
 
     t0 = time.perf_counter()
-    corrected = np.maximum(ctx.buf.photo - (ext.prediction - ctx.base), 0.0).astype(np.float32)
     with tempfile.TemporaryDirectory(prefix="fine-tune-", dir=out) as tmp:
-        buf2 = refit_material(corrected, Path(tmp))
+        buf2 = refit(Path(tmp))
     ctx2 = make_context(buf2, cfg, layers=ctx.layers, shadow_fn=ctx.shadow_fn, shadows_modelled=ctx.shadows_modelled)
     ext2 = LIBRARY[row["name"]].extend(ctx2)
     # the scale refit's residual, as run_effects has it (the fine-tune runs on own captures only: no folds)
@@ -835,7 +894,7 @@ def _fine_tuned_row(ctx: Context, row: dict, ext: Extension, refit_material, cfg
     keys = ("l1_after", "heldout_psnr_after", "shrink", "shrink_se", "region_l1_after", "gap_closed",
             "region_gap_closed", "beyond_scale_shrink", "beyond_scale_se", "beyond_scale_gap_closed", "params")
     return {**scores, "params": ext2.params,
-            "fine_tune": {"steps": cfg.finetune_steps, "model_alone_gap_closed": alone["gap_closed"],
+            "fine_tune": {**info, "model_alone_gap_closed": alone["gap_closed"],
                           "seconds": time.perf_counter() - t0, "frozen": {k: row.get(k) for k in keys}}}
 
 

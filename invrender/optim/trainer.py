@@ -520,6 +520,53 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     return metrics
 
 
+def finetune_poses(run: str | Path, out: str | Path, steps: int, camera_lr: float = 3e-3,
+                   corrections: tuple[np.ndarray, np.ndarray] | None = None, quiet: bool = True) -> dict:
+    """A copy of *run* in *out* (which must not exist) whose geometry stage goes on for
+    *steps* more steps with the training views' poses refined (``train_cameras``) at
+    *camera_lr*, from the run's last geometry checkpoint: the corrections start at zero, or
+    at the run's own when it refined them. Its material and light are copied as they were
+    fitted (on the old geometry; :func:`invrender.optim.material.finetune_material` fits
+    them again). This is the diagnosis's fine-tune of a ``pose_error`` verdict: a fit made
+    through mis-posed views is a compromise between them, which a camera refined against it
+    alone cannot undo. 3e-3 and not ``FitConfig.camera_lr`` (1e-4, IDR's rate, for a whole
+    fit): 500 steps take the full-mode ``knot`` pose error's training cameras from 2.43 to
+    0.97 px (docs/benchmarks.md, thirty-third session). *corrections*: ``(omega, tau)``,
+    each ``[n_train, 3]`` (:class:`~invrender.camera.CameraRig`'s convention), to start from
+    instead. Returns the fit's metrics; Ctrl-C stops it as it stops the geometry stage."""
+    import shutil
+
+    run, out = Path(run), Path(out)
+    if out.exists():
+        raise InvRenderError(f"{out} exists: the fine-tuned copy of {run} needs a new directory")
+    if steps < 1:
+        raise InvRenderError(f"the pose fine-tune needs at least one step, not {steps}")
+    ckpts = sorted((run / "checkpoints").glob("ckpt-*.npz"))
+    if not ckpts:
+        raise InvRenderError(f"{run}/checkpoints: no geometry checkpoint to fine-tune; run the geometry stage first "
+                             f"(`invrender fit DATASET --out {run}`)")
+    saved = json.loads((run / "config.json").read_text())
+    last = ckpts[-1].name
+    shutil.copytree(run, out, ignore=lambda d, names: [n for n in names if n == "previews" or (
+        Path(d) == run / "checkpoints" and n.startswith("ckpt-") and n != last)])
+    (out / "previews").mkdir()
+    state = dict(np.load(out / "checkpoints" / last))
+    n_train = len(json.loads((run / "meta.json").read_text())["train_views"])
+    for k, name in enumerate(("camera.omega", "camera.tau")):  # a run fitted without them: zero corrections
+        if f"param/cam/{name}" not in state or corrections is not None:
+            start = np.zeros(3 * n_train) if corrections is None else np.asarray(corrections[k]).reshape(-1)
+            if start.shape != (3 * n_train,):
+                raise InvRenderError(f"{name} corrections of shape {np.shape(corrections[k])} for {n_train} "
+                                     f"training views of {run}: give [{n_train}, 3]")
+            state[f"param/cam/{name}"] = start.astype(np.float32)
+            state[f"adam.m/cam/{name}"] = np.zeros(3 * n_train, np.float32)
+            state[f"adam.v/cam/{name}"] = np.zeros(3 * n_train, np.float32)
+    save_npz(out / "checkpoints" / last, state)
+    saved["config"]["fit"].update(train_cameras=True, camera_lr=camera_lr)
+    (out / "config.json").write_text(json.dumps(saved, indent=1))
+    return fit(None, out, resume=True, iters_override=int(state["iteration"]) + steps, quiet=quiet)
+
+
 def _no_surface_error(e: Exception, it: int, opt, out: Path, stage: str = "geometry") -> InvRenderError:
     """The error for a training batch of *stage* that no ray of hits: why, and how to go on."""
     bad = [k for k, v in opt.params.items() if not np.isfinite(np.array(v)).all()]
