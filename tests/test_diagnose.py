@@ -577,6 +577,17 @@ def test_the_pose_error_verdict_is_fine_tuned_through_the_training_poses(tmp_pat
     assert row["gap_closed"] > before["gap_closed"] + 0.1
     assert rep["verdict"]["gap_closed"] == pytest.approx(row["gap_closed"])
     assert len(asked) == 1 and not asked[0].exists()  # the fine-tuned copies are removed
+    # the cameras written are those refined on the fine-tuned model, as the row gives them
+    from invrender.data.viewset import decompose_projection
+    from invrender.diagnose.effects import LIBRARY
+
+    assert row["params"]["cameras_file"] == "pose_error/cameras.npz"
+    expected = LIBRARY["pose_error"].refined_c2w(refined, row["params"]["cameras"])
+    with np.load(tmp_path / "ft" / "pose_error" / "cameras.npz") as npz:
+        for v in range(fitted.n_views):
+            np.testing.assert_allclose(decompose_projection(npz[f"world_mat_{v}"] @ npz[f"scale_mat_{v}"])[1],
+                                       expected[v], atol=1e-5)
+    assert not np.allclose(row["params"]["cameras"][0]["omega"], before["params"]["cameras"][0]["omega"])
     assert "geometry fine-tuned for 500 steps through refined training poses" in (tmp_path / "ft" / "report.html").read_text()
     off = analyse(fitted, tmp_path / "off", dataclasses.replace(cfg, pose_finetune_steps=0), quiet=True,
                   refit_material=refit_material, refit_poses=refit_poses)

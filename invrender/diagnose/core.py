@@ -698,6 +698,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     own_gap = own_capture_gap(ctx, own)
     decision = verdict(rows, cfg, scale_ref, own_gap)
     t_finetune = 0.0
+    cameras_of = {"pose_error": (buf, extensions.get("pose_error"))}  # the refined cameras: (buffers, extension)
     fine_tune = _verdict_refit(ctx, decision, extensions, cfg, refit_material, refit_poses)
     if fine_tune is not None:
         refit, info, reserve_s = fine_tune
@@ -706,13 +707,15 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         if deadline - t1 < reserve_s:
             row["fine_tune"] = {"skipped": "budget", **info}
         else:
-            row.update(_fine_tuned_row(ctx, row, refit, info, cfg, gap_region, floor_abs, scale_ref, out))
+            scores, ext2, buf2 = _fine_tuned_row(ctx, row, refit, info, cfg, gap_region, floor_abs, scale_ref, out)
+            row.update(scores)
+            cameras_of[row["name"]] = (buf2, ext2)  # a pose_error's cameras: refined on the fine-tuned model
             rows.sort(key=lambda r: -r["shrink"])
             decision = verdict(rows, cfg, scale_ref, own_gap)
         t_finetune = time.perf_counter() - t1
-    pose = extensions.get("pose_error")
+    cam_buf, pose = cameras_of["pose_error"]
     if pose is not None and "cameras" in pose.params:
-        write_refined_cameras(out / REFINED_CAMERAS, buf, pose.params["cameras"])
+        write_refined_cameras(out / REFINED_CAMERAS, cam_buf, pose.params["cameras"])
         pose.params["cameras_file"] = REFINED_CAMERAS  # the row's params are this dict
 
     # ---- where map: the verdict's own map (Extension.where), else its predicted change of the
@@ -879,7 +882,9 @@ def _fine_tuned_row(ctx: Context, row: dict, refit, info: dict, cfg: DiagnoseCon
     extension is fitted again on it, and scored on the held-out pixels against the same
     photos and base as every row. The frozen model's figures move to ``fine_tune.frozen``;
     ``fine_tune.model_alone_gap_closed`` is the fine-tuned model's without its extension;
-    *info* (the steps) goes into ``fine_tune``. The where-map stays the frozen extension's."""
+    *info* (the steps) goes into ``fine_tune``. The where-map stays the frozen extension's.
+    Returns ``(the row's new figures, the refitted extension, the fine-tuned model's
+    buffers)``."""
     import tempfile
 
     t0 = time.perf_counter()
@@ -895,7 +900,7 @@ def _fine_tuned_row(ctx: Context, row: dict, refit, info: dict, cfg: DiagnoseCon
             "region_gap_closed", "beyond_scale_shrink", "beyond_scale_se", "beyond_scale_gap_closed", "params")
     return {**scores, "params": ext2.params,
             "fine_tune": {**info, "model_alone_gap_closed": alone["gap_closed"],
-                          "seconds": time.perf_counter() - t0, "frozen": {k: row.get(k) for k in keys}}}
+                          "seconds": time.perf_counter() - t0, "frozen": {k: row.get(k) for k in keys}}}, ext2, buf2
 
 
 def _row_scores(ctx: Context, pred: np.ndarray | None, noise, gap_region, floor_abs: float, scale_ref: dict,
