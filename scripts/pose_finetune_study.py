@@ -34,7 +34,7 @@ from pathlib import Path
 import numpy as np
 
 import invrender  # noqa: F401  (libLLVM before drjit)
-from invrender.camera.pinhole import apply_pose_corrections, rig_similarity
+from invrender.camera.pinhole import apply_pose_corrections, rig_reprojection_px
 from invrender.data import load_dataset
 from invrender.diagnose import LIBRARY, DiagnoseConfig, prepare
 from invrender.diagnose.core import score
@@ -78,24 +78,11 @@ if args.truth:
     refined = apply_pose_corrections(written.c2w[pos], fitted["param/cam/camera.omega"].reshape(-1, 3),
                                      fitted["param/cam/camera.tau"].reshape(-1, 3))
     initial = apply_pose_corrections(written.c2w[pos], *start)
-    rng = np.random.default_rng(0)
-    pts = rng.normal(size=(512, 3))
-    pts *= 0.5 / np.linalg.norm(pts, axis=1, keepdims=True)  # [512, 3] on the sphere of radius 0.5
 
     def reprojection_px(c2w: np.ndarray) -> float:
-        """Median px between the points imaged by *c2w* [n, 4, 4], aligned to the true rig,
-        and by the true cameras."""
-        true = truth.c2w[pos]
-        s, Q, t_ = rig_similarity(c2w[:, :3, :3], c2w[:, :3, 3], true[:, :3, :3], true[:, :3, 3])
-        errs = []
-        for k, i in enumerate(pos):
-            R_a, c_a = Q @ c2w[k, :3, :3], s * Q @ c2w[k, :3, 3] + t_
-            uv = []
-            for R, c in ((R_a, c_a), (true[k, :3, :3], true[k, :3, 3])):
-                x = (pts - c) @ R @ written.K[i].T
-                uv.append(x[:, :2] / x[:, 2:3])
-            errs.append(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))
-        return round(float(np.median(errs)), 3)
+        """Median over the training views of the px between the points imaged by *c2w* [n, 4,
+        4], aligned to the true rig, and by the true cameras (:func:`rig_reprojection_px`)."""
+        return round(float(np.median(rig_reprojection_px(c2w, truth.c2w[pos], written.K[pos]))), 3)
 
     res["train_reprojection_px"] = {"written": reprojection_px(written.c2w[pos]), "start": reprojection_px(initial),
                                     "fine_tuned": reprojection_px(refined)}

@@ -236,6 +236,37 @@ def test_run_configs_written_before_a_model_field_load_with_the_old_model():
     assert RunConfig.from_dict(old).fit.mask_hit_point == "surface"
 
 
+def test_rig_reprojection_error_ignores_the_whole_rigs_motion_and_reads_a_turned_camera():
+    """The measure of refined cameras against true ones: 0 for the true rig moved as a whole
+    (photos fix no such motion), and f theta px for one camera turned by theta, the others
+    near 0."""
+    from scipy.spatial.transform import Rotation
+
+    from invrender.camera.pinhole import rig_reprojection_px
+
+    n, f = 8, 100.0
+    K = np.tile(np.array([[f, 0, 32.0], [0, f, 32.0], [0, 0, 1]]), (n, 1, 1))
+    true = np.tile(np.eye(4), (n, 1, 1))
+    for k, a in enumerate(np.linspace(0, 2 * np.pi, n, endpoint=False)):
+        c = 3.0 * np.array([np.sin(a), 0.3 * np.cos(3 * a), -np.cos(a)])
+        z = -c / np.linalg.norm(c)
+        x = np.cross([0.0, 1.0, 0.0], z)
+        x /= np.linalg.norm(x)
+        true[k, :3, :3] = np.stack([x, np.cross(z, x), z], 1)
+        true[k, :3, 3] = c
+    Q = Rotation.from_rotvec([0.3, -0.2, 0.5]).as_matrix()
+    moved = true.copy()
+    moved[:, :3, :3] = Q @ true[:, :3, :3]
+    moved[:, :3, 3] = 1.7 * true[:, :3, 3] @ Q.T + np.array([0.4, -1.0, 2.0])
+    assert np.abs(rig_reprojection_px(moved, true, K)).max() < 1e-6
+    theta = 0.01
+    turned = true.copy()
+    turned[2, :3, :3] = true[2, :3, :3] @ Rotation.from_rotvec([0.0, theta, 0.0]).as_matrix()
+    err = rig_reprojection_px(turned, true, K)
+    print(np.round(err, 3), f * theta)
+    assert abs(err[2] - f * theta) < 0.15 * f * theta and np.delete(err, 2).max() < 0.2 * f * theta
+
+
 def test_pose_refinement_gauge_fix_removes_the_rigs_common_motion_and_keeps_each_views_own():
     """A refined rig = the written rig moved as a whole (scaled, rotated, shifted) plus
     small per-view errors: the gauge fix takes away exactly the whole-rig motion."""

@@ -51,6 +51,26 @@ def rig_similarity(R_src: np.ndarray, c_src: np.ndarray, R_dst: np.ndarray, c_ds
     return s, Q, md - s * Q @ ms
 
 
+def rig_reprojection_px(c2w: np.ndarray, true_c2w: np.ndarray, K: np.ndarray, radius: float = 0.5,
+                        n_points: int = 512) -> np.ndarray:
+    """``[n]`` per camera, the median px between where the cameras *c2w* (``[n, 4, 4]``,
+    camera-to-world, OpenCV) and *true_c2w* image the same points: *n_points* on the sphere of
+    *radius* about the origin (normalised frame), with the intrinsics *K* (``[n, 3, 3]``).
+    The rig *c2w* is first mapped onto the true one by :func:`rig_similarity` (photos fix no
+    motion of the whole rig). How far estimated or refined cameras are from the true ones."""
+    s, Q, t = rig_similarity(c2w[:, :3, :3], c2w[:, :3, 3], true_c2w[:, :3, :3], true_c2w[:, :3, 3])
+    pts = np.random.default_rng(0).normal(size=(n_points, 3))
+    pts *= radius / np.linalg.norm(pts, axis=1, keepdims=True)
+    out = []
+    for k in range(len(c2w)):
+        uv = []
+        for R, c in ((Q @ c2w[k, :3, :3], s * Q @ c2w[k, :3, 3] + t), (true_c2w[k, :3, :3], true_c2w[k, :3, 3])):
+            x = (pts - c) @ R @ K[k].T
+            uv.append(x[:, :2] / x[:, 2:3])
+        out.append(np.median(np.linalg.norm(uv[0] - uv[1], axis=1)))
+    return np.array(out)
+
+
 def apply_pose_corrections(c2w: np.ndarray, omega: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """``[n, 4, 4]`` camera-to-world *c2w* with per-view corrections applied, the convention
     of :class:`CameraRig`: rotation ``R @ rotvec(omega)``, centre ``c + tau`` (*omega*,

@@ -847,7 +847,7 @@ much of the budget left: it took 150 s on the full-mode `knot` exposure capture,
 captures take longer."""
 POSE_FINETUNE_RESERVE_S = 420.0
 """The same for a ``pose_error`` verdict (:attr:`DiagnoseConfig.pose_finetune_steps`): its
-geometry, material and render took 262 s on the full-mode `knot` pose-error capture
+geometry, material and render took 262-290 s on the full-mode `knot` pose-error capture
 (docs/benchmarks.md, thirty-third session), and larger captures take longer."""
 
 
