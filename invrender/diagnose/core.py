@@ -698,7 +698,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     own_gap = own_capture_gap(ctx, own)
     decision = verdict(rows, cfg, scale_ref, own_gap)
     t_finetune = 0.0
-    cameras_of = {"pose_error": (buf, extensions.get("pose_error"))}  # the refined cameras: (buffers, extension)
+    pose_cameras = (buf, extensions.get("pose_error"))  # pose_error's refined cameras: (buffers, extension)
     fine_tune = _verdict_refit(ctx, decision, extensions, cfg, refit_material, refit_poses)
     if fine_tune is not None:
         refit, info, reserve_s = fine_tune
@@ -709,11 +709,12 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         else:
             scores, ext2, buf2 = _fine_tuned_row(ctx, row, refit, info, cfg, gap_region, floor_abs, scale_ref, out)
             row.update(scores)
-            cameras_of[row["name"]] = (buf2, ext2)  # a pose_error's cameras: refined on the fine-tuned model
+            if row["name"] == "pose_error":  # its cameras: refined on the fine-tuned model
+                pose_cameras = (buf2, ext2)
             rows.sort(key=lambda r: -r["shrink"])
             decision = verdict(rows, cfg, scale_ref, own_gap)
         t_finetune = time.perf_counter() - t1
-    cam_buf, pose = cameras_of["pose_error"]
+    cam_buf, pose = pose_cameras
     if pose is not None and "cameras" in pose.params:
         write_refined_cameras(out / REFINED_CAMERAS, cam_buf, pose.params["cameras"])
         pose.params["cameras_file"] = REFINED_CAMERAS  # the row's params are this dict
