@@ -410,6 +410,12 @@ def _sphere_view(K, c2w, size, texture_error: float = 0.0):
     return cov.astype(np.float32), hit, np.where(hit, t, 0.0).astype(np.float32), rad.astype(np.float32)
 
 
+def _over_background(view) -> np.ndarray:
+    """``[H, W, 3]`` a :func:`_sphere_view` over the 0.1 background, as a photo shows it."""
+    cov, _, _, rad = view
+    return cov[..., None] * rad + (1 - cov[..., None]) * 0.1
+
+
 def _moved_sphere_capture(texture_error: float = 0.0, size: int = 56, n: int = 6):
     """A context whose model is :func:`_sphere_view` seen by the written cameras (with
     *texture_error*) and whose photos the clean sphere seen by cameras moved (0.06 units at
@@ -433,7 +439,7 @@ def _moved_sphere_capture(texture_error: float = 0.0, size: int = 56, n: int = 6
     shot = [_sphere_view(K, moved_c2w[v], size) for v in range(n)]
     buf, _ = fake_buffers(n_views=n, size=size)
     cov, hit, depth, rad = (np.stack([m[i] for m in model]) for i in range(4))
-    photo = np.stack([s[0][..., None] * s[3] + (1 - s[0][..., None]) * 0.1 for s in shot])
+    photo = np.stack([_over_background(s) for s in shot])
     photo = photo + rng.normal(size=photo.shape) * 0.003
     buf = dataclasses.replace(buf, coverage=cov, hit=hit, depth=depth, radiance=rad, radiance_unshadowed=rad,
                               diffuse=rad, mask=np.stack([s[0] for s in shot]) >= 0.5,
@@ -526,10 +532,8 @@ def test_a_pose_error_is_mapped_where_the_photos_change_not_where_the_model_does
     model_change = change_beyond_gain(ctx, ext.prediction, np.array(ext.params["rgb_gain"]))
     photo_iou, model_iou = [], []
     for v in range(buf.n_views):
-        cov, _, _, rad = _sphere_view(buf.K[v], c2w[v], buf.coverage.shape[1])
-        written = cov[..., None] * rad + (1 - cov[..., None]) * 0.1
-        taken = shot[v][0][..., None] * shot[v][3] + (1 - shot[v][0][..., None]) * 0.1
-        effect = np.abs(taken - written).mean(-1)
+        written = _over_background(_sphere_view(buf.K[v], c2w[v], buf.coverage.shape[1]))
+        effect = np.abs(_over_background(shot[v]) - written).mean(-1)
         photo_iou.append(top_iou(ext.where[v], effect))
         model_iou.append(top_iou(model_change[v], effect))
     assert min(photo_iou) > 0.6 and max(model_iou) < 0.55 and min(np.subtract(photo_iou, model_iou)) > 0.15, \
