@@ -256,11 +256,11 @@ def diagnose_cmd(
                                           "vignetting, defocus, noise, subsurface, anisotropy, near_light, pose_error)"),
     budget_minutes: float = typer.Option(15.0, "--budget-minutes", help="wall-clock budget; effects not reached are skipped"),
     finetune_steps: int = typer.Option(200, "--finetune-steps",
-                                       help="material and light steps of the fine-tune of an exposure or pose_error "
-                                            "verdict (0: off)"),
-    pose_finetune_steps: int = typer.Option(500, "--pose-finetune-steps",
-                                            help="geometry steps, with the training poses refined, of the fine-tune "
-                                                 "of a pose_error verdict (0: scored on the fitted model)"),
+                                       help="material and light steps of the fine-tune of an exposure verdict (0: off)"),
+    pose_refit_steps: Optional[int] = typer.Option(None, "--pose-refit-steps",
+                                                   help="geometry steps of a pose_error verdict's refit, the captures "
+                                                        "fitted again with the training poses refined (default 1500; "
+                                                        "0: scored on the fitted model)"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bars"),
     as_json: bool = typer.Option(False, "--json", help="print the report as JSON"),
 ):
@@ -269,11 +269,12 @@ def diagnose_cmd(
     from .diagnose import DiagnoseConfig, diagnose
 
     _use_variant()
-    for flag, n in (("--finetune-steps", finetune_steps), ("--pose-finetune-steps", pose_finetune_steps)):
-        if n < 0:
+    for flag, n in (("--finetune-steps", finetune_steps), ("--pose-refit-steps", pose_refit_steps)):
+        if n is not None and n < 0:
             raise InvRenderError(f"{flag} {n}: give 0 (off) or a number of steps")
-    cfg = DiagnoseConfig(budget_minutes=budget_minutes, finetune_steps=finetune_steps,
-                         pose_finetune_steps=pose_finetune_steps)
+    cfg = DiagnoseConfig(budget_minutes=budget_minutes, finetune_steps=finetune_steps)
+    if pose_refit_steps is not None:
+        cfg.pose_refit_steps = pose_refit_steps
     if effects:
         cfg.effects = tuple(e.strip() for e in effects.split(",") if e.strip())
     rep = diagnose(run, dataset, out, cfg, quiet=quiet)
@@ -294,7 +295,7 @@ def diagnose_cmd(
             ft = r.get("fine_tune") or {}
             print(f"  {r['name']:16s} gap closed {r['gap_closed']:+.2f}  signature {r['signature']:.3f}"
                   f"{'' if r['supported'] else ' (not supported)'}"
-                  + (f"  (with the {'geometry, cameras and ' if 'geometry_steps' in ft else ''}material fine-tuned; "
+                  + (f"  ({'the captures fitted again with their poses refined' if 'geometry_steps' in ft else 'with the material fine-tuned'}; "
                      f"{ft['frozen']['gap_closed']:+.2f} on the fitted model)" if "frozen" in ft else ""))
     lr = (rep.get("model_limits") or {}).get("light_resolution")
     if lr:

@@ -6,14 +6,16 @@ which refines no camera: its geometry is a compromise between views that disagre
 2.4 px, and the diagnosis's `pose_error` extension (each view's camera refined against the
 frozen model) closes 0.12 of the held-out gap on the `knot` 1x (docs/benchmarks.md). This
 study resumes the run's geometry stage for STEPS more steps with ``train_cameras`` on, as the
-diagnosis's fine-tune of a `pose_error` verdict does (``optim.trainer.finetune_poses``; the
-corrections start at zero, or at the diagnosis's frozen-model refinement with
-``--init-from``), fits the material and light again from scratch (``--material-iters``; the
-diagnosis fine-tunes the fitted ones instead, ``optim.material.finetune_material``), and scores the
-`pose_error` extension on the fine-tuned run's held-out views, whose cameras it refines on
-the frozen fine-tuned model.
+diagnosis's fine-tune of a `pose_error` verdict did in the thirty-third session
+(``optim.trainer.finetune_poses``; the corrections start at zero, or at the diagnosis's
+frozen-model refinement with ``--init-from``), fits the material and light again from
+scratch (``--material-iters``), and scores the `pose_error` extension on the fine-tuned
+run's held-out views, whose cameras it refines on the frozen fine-tuned model. With
+``--refit`` the captures are fitted again from scratch instead, STEPS geometry steps with
+the training poses refined from the written ones and then ``--material-iters`` material
+steps, as the diagnosis does now (``optim.trainer.refit_with_cameras``).
 
-    python scripts/pose_finetune_study.py RUN CAPTURE OUT --report DIAG [--steps 1000]
+    python scripts/pose_finetune_study.py RUN CAPTURE OUT --report DIAG [--steps 1000] [--refit]
         [--camera-lr 3e-3] [--init-from] [--material-iters 500] [--truth CAPTURE_WITH_TRUE_CAMERAS]
 
 ``--report`` is the run's diagnosis (its ``report.json`` gives the held-out base and the
@@ -39,7 +41,7 @@ from invrender.data import load_dataset
 from invrender.diagnose import LIBRARY, DiagnoseConfig, prepare
 from invrender.diagnose.core import score
 from invrender.optim.material import MaterialFitConfig, fit_material
-from invrender.optim.trainer import finetune_poses
+from invrender.optim.trainer import finetune_poses, refit_with_cameras
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
 ap.add_argument("run", type=Path)
@@ -49,6 +51,8 @@ ap.add_argument("--report", type=Path, required=True, help="the run's diagnosis 
 ap.add_argument("--steps", type=int, default=1000)
 ap.add_argument("--camera-lr", type=float, default=3e-3, help="fit.camera_lr of the fine-tune (the schedule scales it)")
 ap.add_argument("--init-from", action="store_true", help="start from the report's frozen-model camera refinement")
+ap.add_argument("--refit", action="store_true", help="fit the captures again from scratch (STEPS geometry steps, "
+                "--material-iters material steps) instead of going on from the run")
 ap.add_argument("--material-iters", type=int, default=500, help="0: geometry and cameras only, no scoring")
 ap.add_argument("--truth", default=None, help="a capture with the true cameras of the same layout")
 args = ap.parse_args()
@@ -65,11 +69,19 @@ if args.init_from:
     start = (np.array([cams[ids.index(v)]["omega"] for v in train_ids]),
              np.array([cams[ids.index(v)]["tau_world"] for v in train_ids]))
 
+if args.refit and (args.init_from or args.material_iters < 1):
+    raise SystemExit("--refit starts from the written cameras and needs --material-iters >= 1")
 res = {"run": str(args.run), "capture": args.capture, "steps": args.steps, "camera_lr": args.camera_lr,
-       "init_from_report": args.init_from, "base": base}
+       "init_from_report": args.init_from, "refit": args.refit, "base": base}
 t = time.perf_counter()
-finetune_poses(args.run, run, args.steps, args.camera_lr, corrections=start)
-res["geometry_seconds"] = round(time.perf_counter() - t, 1)
+if args.refit:
+    m = refit_with_cameras(args.run, run, args.steps, args.camera_lr, args.material_iters, dataset=args.capture,
+                           quiet=True)
+    res["geometry_seconds"] = round(m["geometry"]["fit_seconds"], 1)
+    res["material_seconds"] = round(time.perf_counter() - t - m["geometry"]["fit_seconds"], 1)
+else:
+    finetune_poses(args.run, run, args.steps, args.camera_lr, corrections=start)
+    res["geometry_seconds"] = round(time.perf_counter() - t, 1)
 
 if args.truth:
     written, truth = load_dataset(args.capture), load_dataset(args.truth)
@@ -89,9 +101,10 @@ if args.truth:
     print("training cameras' reprojection error (px):", res["train_reprojection_px"], flush=True)
 
 if args.material_iters > 0:
-    t = time.perf_counter()
-    fit_material(run, mc=MaterialFitConfig(iters=args.material_iters), quiet=True)
-    res["material_seconds"] = round(time.perf_counter() - t, 1)
+    if not args.refit:
+        t = time.perf_counter()
+        fit_material(run, mc=MaterialFitConfig(iters=args.material_iters), quiet=True)
+        res["material_seconds"] = round(time.perf_counter() - t, 1)
     cfg = DiagnoseConfig(effects=("pose_error",), model_limits=False)
     t = time.perf_counter()
     ctx = prepare(run, args.capture, cfg).context(cfg)

@@ -540,13 +540,14 @@ def test_a_pose_error_is_mapped_where_the_photos_change_not_where_the_model_does
         (np.round(photo_iou, 3), np.round(model_iou, 3))
 
 
-def test_the_pose_error_verdict_is_fine_tuned_through_the_training_poses(tmp_path):
+def test_the_pose_error_verdict_is_scored_on_the_captures_fitted_again_with_refined_poses(tmp_path):
     """A fit made through mis-posed views is a compromise between them (here: the model
     carries a fine pattern the photos lack). A ``pose_error`` verdict is scored again on the
-    model fine-tuned through refined training poses (*refit_poses*; here a stand-in that
-    gives the sphere without the pattern, and checks where it is asked to work): its
+    captures fitted again with their training poses refined (*refit_poses*; here a stand-in
+    that gives the sphere without the pattern, and checks where it is asked to work): its
     cameras, refined on that model, close more of the held-out gap; the frozen figures are
-    kept beside, and the material refit of the other verdicts is not asked for."""
+    kept beside, and the material refit of the other verdicts is not asked for, nor needed:
+    the refit runs with the material fine-tune off."""
     import dataclasses
 
     from invrender.diagnose import DiagnoseConfig
@@ -560,11 +561,11 @@ def test_the_pose_error_verdict_is_fine_tuned_through_the_training_poses(tmp_pat
 
     def refit_poses(workdir):
         asked.append(workdir)
-        assert workdir.is_dir() and workdir.parent == tmp_path / "ft"
+        assert workdir.is_dir() and workdir.parent in (tmp_path / "ft", tmp_path / "ft0")
         return refined
 
     def refit_material(photos, workdir):
-        raise AssertionError("a pose_error verdict refits its material after its poses, in refit_poses")
+        raise AssertionError("a pose_error verdict fits its material again after its poses, in refit_poses")
 
     cfg = DiagnoseConfig(effects=("pose_error", "exposure", "defocus"), pixel_filter_sigma=0.0, model_limits=False)
     frozen = analyse(fitted, tmp_path / "frozen", cfg, quiet=True)
@@ -576,7 +577,7 @@ def test_the_pose_error_verdict_is_fine_tuned_through_the_training_poses(tmp_pat
     ft = row["fine_tune"]
     print(f"pose_error: frozen {before['gap_closed']:.3f}, fine-tuned {row['gap_closed']:.3f}, "
           f"the refit model alone {ft['model_alone_gap_closed']:.3f}")
-    assert ft["geometry_steps"] == cfg.pose_finetune_steps and ft["steps"] == cfg.finetune_steps
+    assert ft["geometry_steps"] == cfg.pose_refit_steps and ft["steps"] == cfg.pose_refit_material_steps
     assert ft["frozen"]["gap_closed"] == pytest.approx(before["gap_closed"])
     assert row["gap_closed"] > before["gap_closed"] + 0.1
     assert rep["verdict"]["gap_closed"] == pytest.approx(row["gap_closed"])
@@ -592,10 +593,14 @@ def test_the_pose_error_verdict_is_fine_tuned_through_the_training_poses(tmp_pat
             np.testing.assert_allclose(decompose_projection(npz[f"world_mat_{v}"] @ npz[f"scale_mat_{v}"])[1],
                                        expected[v], atol=1e-5)
     assert not np.allclose(row["params"]["cameras"][0]["omega"], before["params"]["cameras"][0]["omega"])
-    assert "geometry fine-tuned for 500 steps through refined training poses" in (tmp_path / "ft" / "report.html").read_text()
-    off = analyse(fitted, tmp_path / "off", dataclasses.replace(cfg, pose_finetune_steps=0), quiet=True,
+    assert "fitted again from scratch with the training poses refined (1500 geometry and 300 material steps" in \
+        (tmp_path / "ft" / "report.html").read_text()
+    no_material = analyse(fitted, tmp_path / "ft0", dataclasses.replace(cfg, finetune_steps=0), quiet=True,
+                          refit_material=refit_material, refit_poses=refit_poses)
+    assert "fine_tune" in next(r for r in no_material["effects"] if r["name"] == "pose_error") and len(asked) == 2
+    off = analyse(fitted, tmp_path / "off", dataclasses.replace(cfg, pose_refit_steps=0), quiet=True,
                   refit_material=refit_material, refit_poses=refit_poses)
-    assert "fine_tune" not in next(r for r in off["effects"] if r["name"] == "pose_error") and len(asked) == 1
+    assert "fine_tune" not in next(r for r in off["effects"] if r["name"] == "pose_error") and len(asked) == 2
 
 
 def test_vignetting_is_a_falloff_in_the_image_not_on_the_object(tmp_path):

@@ -1,6 +1,7 @@
 """The material-and-light stage on the tiny blob run: it fits, recovers the albedo pattern
 up to scale, writes the light, and runs from the CLI."""
 
+import dataclasses
 import json
 import shutil
 
@@ -322,6 +323,43 @@ def test_finetune_poses_goes_on_from_the_runs_geometry_with_its_cameras_refined(
         finetune_poses(run, copy, 1)
     with pytest.raises(InvRenderError, match="at least one step"):
         finetune_poses(run, tmp_path / "other", 0)
+
+
+def test_refit_with_cameras_fits_the_captures_again_with_the_training_poses_refined(blob_material_run, blob_capture,
+                                                                                  tmp_path):
+    """The diagnosis's refit of a ``pose_error`` verdict: a new run of the captures the run
+    was fitted to, with the run's configuration but the geometry steps and camera rate
+    given and the training poses refined, then its material stage with the run's material
+    configuration for the steps given; the run itself is untouched, and the new one is
+    loaded through its refined poses."""
+    import pytest
+
+    from invrender.diagnose.buffers import load_fitted_run
+    from invrender.errors import InvRenderError
+    from invrender.optim.material import material_config_of
+    from invrender.optim.trainer import refit_with_cameras
+
+    run, _ = blob_material_run
+    before = {p.name: p.read_bytes() for p in (run / "checkpoints").glob("*.npz")}
+    new = tmp_path / "refit"
+    m = refit_with_cameras(run, new, 30, camera_lr=2e-3, material_iters=5, dataset=blob_capture)
+    assert m["geometry"]["iterations"] == 30 and m["material"]["iterations"] == 5
+    saved, fitted_with = (json.loads((r / "config.json").read_text()) for r in (new, run))
+    assert saved["config"]["fit"] == {**fitted_with["config"]["fit"], "iters": 30, "train_cameras": True,
+                                      "camera_lr": 2e-3}
+    assert {k: v for k, v in saved["config"].items() if k != "fit"} == \
+        {k: v for k, v in fitted_with["config"].items() if k != "fit"}
+    mc_new, mc_run = material_config_of(new), material_config_of(run)
+    assert mc_new.iters == 5 and dataclasses.replace(mc_new, iters=mc_run.iters) == mc_run
+    state = np.load(sorted((new / "checkpoints").glob("ckpt-*.npz"))[-1])
+    print(f"after 30 steps: |omega| max {np.abs(state['param/cam/camera.omega']).max():.2e} rad")
+    assert np.abs(state["param/cam/camera.omega"]).max() > 0 and np.abs(state["param/cam/camera.tau"]).max() > 0
+    assert {p.name: p.read_bytes() for p in (run / "checkpoints").glob("*.npz")} == before
+    assert load_fitted_run(new, blob_capture).training_poses == "refined"
+    with pytest.raises(InvRenderError, match="exists"):
+        refit_with_cameras(run, new, 1)
+    with pytest.raises(InvRenderError, match="at least one geometry and one material step"):
+        refit_with_cameras(run, tmp_path / "other", 10, material_iters=0)
 
 
 def test_ctrl_c_cuts_the_shadow_table_short(blob_material_run, blob_capture, monkeypatch):

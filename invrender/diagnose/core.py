@@ -101,20 +101,26 @@ class DiagnoseConfig:
     the corrected photos against the same steps on the raw ones: exposure +0.125 of the
     held-out gap (per-view gains corrupt the material and light the views share), white
     balance +0.029, the tone curve +0.011; the fine-tune and its render took 135-155 s for
-    exposure and white balance. ``pose_error`` is fine-tuned through its cameras instead
-    (:attr:`pose_finetune_steps`)."""
-    pose_finetune_steps: int = 500
-    """Geometry steps of a ``pose_error`` verdict's fine-tune, with the training views' poses
-    refined at :attr:`pose_camera_lr` (:func:`optim.trainer.finetune_poses`); the material
-    and light are then fine-tuned to the photos for :attr:`finetune_steps`, and the model is
-    rendered again and its held-out cameras refined on it. A fit made through mis-posed views
-    is a compromise between them, which a camera refined against the frozen model cannot
-    undo: on the full-mode `knot` pose error 1x the training cameras go from 2.43 to 0.97 px
-    (docs/benchmarks.md, thirty-third session). 0: the verdict is scored frozen."""
-    pose_camera_lr: float = 3e-3
-    """Learning rate of the pose corrections in the ``pose_error`` fine-tune (the fit's own
-    default, 1e-4, is for a whole fit; 3e-3 and 1e-2 reached 1.09 and 1.13 px in 1000 steps,
-    the thirty-second session)."""
+    exposure and white balance. ``pose_error`` is fitted again with its cameras refined
+    instead (:attr:`pose_refit_steps`)."""
+    pose_refit_steps: int = 1500
+    """Geometry steps of a ``pose_error`` verdict's refit: the run's captures are fitted again
+    from scratch with the training views' poses refined at :attr:`pose_camera_lr`
+    (:func:`optim.trainer.refit_with_cameras`), then its material stage for
+    :attr:`pose_refit_material_steps`; the model is rendered again and its held-out cameras
+    refined on it. A fit made through mis-posed views breaks up where they disagree, and going
+    on from it with the cameras refined does not mend it: on the full-mode `knot` pose error 1x,
+    500 more steps closed 0.21-0.34 of the held-out gap, the refit 0.79-0.82 (0.69 at 0.5x),
+    its training cameras 0.30 px from the true ones (docs/benchmarks.md, thirty-fourth
+    session). 0: the verdict is
+    scored on the fitted model."""
+    pose_refit_material_steps: int = 300
+    """Material steps of the ``pose_error`` refit (:attr:`pose_refit_steps`), with the run's
+    material configuration otherwise."""
+    pose_camera_lr: float = 1e-3
+    """Learning rate of the pose corrections in the ``pose_error`` refit (the fit's own
+    default, 1e-4, moves accurately posed cameras least; 1e-3 takes out as much of a synthetic
+    pose error within 400 steps, docs/benchmarks.md, "Camera refinement")."""
 
     @property
     def probe_radii(self) -> tuple[float, ...]:
@@ -616,7 +622,7 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
     deadline = t0 + cfg.budget_minutes * 60.0
     prep = prepare(run, dataset, cfg, quiet=quiet, buffers=buffers, layers=layers)
     refit = refit_poses = None
-    if prep.fitted.own_capture and cfg.finetune_steps > 0:
+    if prep.fitted.own_capture:
         def refit(photos: np.ndarray, workdir: Path):
             return _material_refit_buffers(run, dataset, photos, cfg, workdir, prep.buffers, quiet)
 
@@ -646,16 +652,20 @@ def _material_refit_buffers(run, dataset, photos: np.ndarray, cfg: DiagnoseConfi
 
 
 def _pose_refit_buffers(run, dataset, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool):
-    """The buffers of *run* with its geometry fine-tuned through refined training poses
-    (``cfg.pose_finetune_steps``, :func:`optim.trainer.finetune_poses`) and then its material
-    and light to the photos (:func:`_material_refit_buffers`), in copies under *workdir*. The
-    training views are rendered through their refined poses, the held-out ones through the
-    written."""
-    from ..optim.trainer import finetune_poses
+    """The buffers of *run*'s captures fitted again from scratch with their training poses
+    refined (``cfg.pose_refit_steps``, then ``cfg.pose_refit_material_steps`` of material;
+    :func:`optim.trainer.refit_with_cameras`), in a new run under *workdir*, rendered as
+    *like* was but without the probes no extension reads. The training views are rendered
+    through their refined poses, the held-out ones through the written."""
+    from ..optim.trainer import refit_with_cameras
+    from .buffers import load_fitted_run, render_buffers
 
-    geometry = Path(workdir) / "geometry"
-    finetune_poses(run, geometry, cfg.pose_finetune_steps, cfg.pose_camera_lr, quiet=quiet)
-    return _material_refit_buffers(geometry, dataset, like.photo, cfg, workdir, like, quiet, poses_fitted=True)
+    refit = Path(workdir) / "run"
+    refit_with_cameras(run, refit, cfg.pose_refit_steps, cfg.pose_camera_lr, cfg.pose_refit_material_steps,
+                       dataset=dataset, quiet=quiet)
+    fitted = load_fitted_run(refit, dataset)
+    buf = render_buffers(fitted, quiet=quiet, anisotropy=False, light_probe=False)
+    return dataclasses.replace(buf, independent=like.independent, poses_fitted=True)
 
 
 def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,
@@ -668,9 +678,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     ``(photos [V, H, W, 3], workdir) -> ModelBuffers``: the model rendered again with its
     material and light fine-tuned to *photos*, for the verdict's fine-tune
     (:attr:`DiagnoseConfig.finetune_steps`); *refit_poses* ``(workdir) -> ModelBuffers``: the
-    model rendered again with its geometry fine-tuned through refined training poses and then
-    its material and light, for a ``pose_error`` verdict
-    (:attr:`DiagnoseConfig.pose_finetune_steps`); None: no fine-tune."""
+    captures fitted again with the training poses refined, geometry and material, and
+    rendered, for a ``pose_error`` verdict (:attr:`DiagnoseConfig.pose_refit_steps`); None: no
+    fine-tune."""
     from .report import write_html
 
     cfg = cfg or DiagnoseConfig()
@@ -846,31 +856,32 @@ FINETUNE_RESERVE_S = 240.0
 """The fine-tune of the verdict (:attr:`DiagnoseConfig.finetune_steps`) starts only with this
 much of the budget left: it took 150 s on the full-mode `knot` exposure capture, and larger
 captures take longer."""
-POSE_FINETUNE_RESERVE_S = 420.0
-"""The same for a ``pose_error`` verdict (:attr:`DiagnoseConfig.pose_finetune_steps`): its
-geometry, material and render took 262-290 s on the full-mode `knot` pose-error capture
-(docs/benchmarks.md, thirty-third session), and larger captures take longer."""
+POSE_REFIT_RESERVE_S = 420.0
+"""The same for a ``pose_error`` verdict's refit (:attr:`DiagnoseConfig.pose_refit_steps`):
+its geometry, material and render took 357-398 s on the full-mode `knot` pose-error
+captures (docs/benchmarks.md, thirty-fourth session), and larger captures take longer."""
 
 
 def _verdict_refit(ctx: Context, decision: dict, extensions: dict, cfg: DiagnoseConfig, refit_material,
                    refit_poses):
     """``(refit (workdir) -> ModelBuffers, fine_tune info, budget reserve s)`` of the verdict's
     fine-tune, or None when it has none: an effect not in ``cfg.finetune_effects``, one the fit
-    absorbed, captures other than the run's own (cross-fitted) or no refit given. A
-    ``pose_error`` verdict refits the geometry through refined poses and then the material to
-    the photos (*refit_poses*); the others refit the material and light to the photos with
-    the extension's change taken out (linear; *refit_material*)."""
+    absorbed, captures other than the run's own (cross-fitted), no refit given or its steps 0.
+    A ``pose_error`` verdict fits the captures again with their poses refined (*refit_poses*,
+    :attr:`DiagnoseConfig.pose_refit_steps`); the others refit the material and light to the
+    photos with the extension's change taken out (linear; *refit_material*,
+    :attr:`DiagnoseConfig.finetune_steps`)."""
     effect = decision["effect"]
-    if (effect not in cfg.finetune_effects or decision.get("absorbed") or ctx.split.cross_fitted
-            or cfg.finetune_steps <= 0):
+    if effect not in cfg.finetune_effects or decision.get("absorbed") or ctx.split.cross_fitted:
         return None
     if effect == "pose_error":
-        if refit_poses is None or cfg.pose_finetune_steps <= 0:
+        if refit_poses is None or cfg.pose_refit_steps <= 0:
             return None
-        return refit_poses, {"steps": cfg.finetune_steps, "geometry_steps": cfg.pose_finetune_steps}, \
-            POSE_FINETUNE_RESERVE_S
+        return refit_poses, {"refit": "from scratch, the training poses refined", "geometry_steps": cfg.pose_refit_steps,
+                             "steps": cfg.pose_refit_material_steps, "camera_lr": cfg.pose_camera_lr}, \
+            POSE_REFIT_RESERVE_S
     ext = extensions[effect]
-    if refit_material is None or ext.prediction is None:  # noise changes no mean to take out
+    if refit_material is None or ext.prediction is None or cfg.finetune_steps <= 0:  # noise: no mean to take out
         return None
     corrected = np.maximum(ctx.buf.photo - (ext.prediction - ctx.base), 0.0).astype(np.float32)
     return (lambda workdir: refit_material(corrected, workdir)), {"steps": cfg.finetune_steps}, FINETUNE_RESERVE_S

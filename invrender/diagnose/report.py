@@ -251,12 +251,14 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
     for r in report["effects"]:
         ft = r.get("fine_tune") or {}
         if "frozen" in ft:
-            how = (f"geometry fine-tuned for {ft['geometry_steps']} steps through refined training poses, then its "
-                   f"material and light for {ft['steps']} steps to the photos" if "geometry_steps" in ft else
-                   f"material and light fine-tuned for {ft['steps']} steps to the photos with its change taken out")
-            parts.append(f"<p>{html.escape(r['name'])}: scored with the run's {how} (in a copy of the run); on the "
-                         f"fitted model it closes {_fmt(ft['frozen']['gap_closed'], 3)}, the fine-tuned model "
-                         f"without it {_fmt(ft['model_alone_gap_closed'], 3)}.</p>")
+            how = (f"captures fitted again from scratch with the training poses refined ({ft['geometry_steps']} "
+                   f"geometry and {ft['steps']} material steps, in a new run)" if "geometry_steps" in ft else
+                   f"material and light fine-tuned for {ft['steps']} steps to the photos with its change taken out "
+                   f"(in a copy of the run)")
+            parts.append(f"<p>{html.escape(r['name'])}: scored with the run's {how}; on the "
+                         f"fitted model it closes {_fmt(ft['frozen']['gap_closed'], 3)}, the "
+                         f"{'refitted' if 'geometry_steps' in ft else 'fine-tuned'} model without it "
+                         f"{_fmt(ft['model_alone_gap_closed'], 3)}.</p>")
         elif ft.get("skipped"):
             parts.append(f"<p>{html.escape(r['name'])}: the fine-tune was skipped ({html.escape(ft['skipped'])}).</p>")
     parts.append(_limits_section(report.get("model_limits")))

@@ -129,10 +129,10 @@ def _colour_masks(masks: np.ndarray, boundary_px: int) -> np.ndarray:
                      for m in masks])
 
 
-def load_material(run: str | Path, model, warn: tuple[str, ...] = ("material", "joint")):
-    """The fitted :class:`PhysicalRenderer` of *run* (latest material checkpoint). *warn*: the
-    stages to warn about when they did not run to their end."""
-    from ..render.physical import PhysicalRenderer
+def material_config_of(run: str | Path) -> "MaterialFitConfig":
+    """The :class:`MaterialFitConfig` *run*'s material stage was fitted with
+    (``RUN/material_config.json``)."""
+    from ..render.sg_shading import SPECULAR_MODELS
 
     run = Path(run)
     path = run / "material_config.json"
@@ -145,11 +145,19 @@ def load_material(run: str | Path, model, warn: tuple[str, ...] = ("material", "
     vis = dataclass_from_dict(VisibilityConfig, raw.pop("visibility", {}), f"{path} [visibility]")
     raw.setdefault("specular_model", "sg_product")  # written before the key existed
     mc = dataclass_from_dict(MaterialFitConfig, raw, str(path))
-    from ..render.sg_shading import SPECULAR_MODELS
-
     if mc.specular_model not in SPECULAR_MODELS:
         raise InvRenderError(f"{path}: specular_model {mc.specular_model!r} is not one of {', '.join(SPECULAR_MODELS)}")
     mc.svbrdf, mc.visibility = sv, vis
+    return mc
+
+
+def load_material(run: str | Path, model, warn: tuple[str, ...] = ("material", "joint")):
+    """The fitted :class:`PhysicalRenderer` of *run* (latest material checkpoint). *warn*: the
+    stages to warn about when they did not run to their end."""
+    from ..render.physical import PhysicalRenderer
+
+    run = Path(run)
+    mc = material_config_of(run)
     ckpts = sorted((run / "checkpoints").glob("material-*.npz"))
     if not ckpts:
         raise InvRenderError(f"{run}/checkpoints: no material checkpoint")

@@ -527,13 +527,15 @@ def finetune_poses(run: str | Path, out: str | Path, steps: int, camera_lr: floa
     *camera_lr*, from the run's last geometry checkpoint: the corrections start at zero, or
     at the run's own when it refined them. Its material and light are copied as they were
     fitted (on the old geometry; :func:`invrender.optim.material.finetune_material` fits
-    them again). This is the diagnosis's fine-tune of a ``pose_error`` verdict: a fit made
-    through mis-posed views is a compromise between them, which a camera refined against it
-    alone cannot undo. 3e-3 and not ``FitConfig.camera_lr`` (1e-4, IDR's rate, for a whole
-    fit): 500 steps take the full-mode ``knot`` pose error's training cameras from 2.43 to
-    0.97 px (docs/benchmarks.md, thirty-third session). *corrections*: ``(omega, tau)``,
-    each ``[n_train, 3]`` (:class:`~invrender.camera.CameraRig`'s convention), to start from
-    instead. Returns the fit's metrics; Ctrl-C stops it as it stops the geometry stage."""
+    them again). A fit made through mis-posed views is a compromise between them, which a
+    camera refined against it alone cannot undo. 3e-3 and not ``FitConfig.camera_lr`` (1e-4,
+    IDR's rate, for a whole fit): 500 steps take the full-mode ``knot`` pose error's training
+    cameras from 2.43 to 0.97 px (docs/benchmarks.md, thirty-third session). But the geometry
+    stays broken where the views disagreed: the diagnosis fits a ``pose_error`` verdict's
+    captures again instead (:func:`refit_with_cameras`; held-out gap closed 0.79-0.82 against
+    0.21-0.34 with this, the thirty-fourth session); ``scripts/pose_finetune_study.py`` runs
+    both. *corrections*: ``(omega, tau)``, each ``[n_train, 3]``
+    (:class:`~invrender.camera.CameraRig`'s convention), to start from instead. Returns the fit's metrics; Ctrl-C stops it as it stops the geometry stage."""
     import shutil
 
     run, out = Path(run), Path(out)
@@ -565,6 +567,37 @@ def finetune_poses(run: str | Path, out: str | Path, steps: int, camera_lr: floa
     saved["config"]["fit"].update(train_cameras=True, camera_lr=camera_lr)
     (out / "config.json").write_text(json.dumps(saved, indent=1))
     return fit(None, out, resume=True, iters_override=int(state["iteration"]) + steps, quiet=quiet)
+
+
+def refit_with_cameras(run: str | Path, out: str | Path, iters: int, camera_lr: float = 1e-3,
+                       material_iters: int = 300, dataset=None, quiet: bool = True) -> dict:
+    """A new run in *out* (which must not exist): the captures *run* was fitted to (or
+    *dataset*, the same captures elsewhere) fitted again from scratch with the run's
+    configuration, but *iters* geometry steps with the training views' poses refined
+    (``train_cameras``) at *camera_lr*, and then its material stage with the run's material
+    configuration for *material_iters* steps. This is the diagnosis's refit of a
+    ``pose_error`` verdict. A fit made through mis-posed views breaks up where the views
+    disagree (the full-mode ``knot`` pose error 1x: a surface torn into flakes by step 1000),
+    and going on from it with the cameras refined does not mend it (500 steps: the training
+    cameras 2.43 -> 0.97 px, the held-out gap closed 0.21-0.34); refitted with the poses
+    refined from the start, the training cameras end at 0.19-0.30 px and the extension closes
+    0.79-0.82 of the held-out gap (docs/benchmarks.md, thirty-fourth session). Returns ``{"geometry":
+    fit metrics, "material": material metrics}``; Ctrl-C stops it as it stops a fit."""
+    from .material import fit_material, material_config_of
+
+    run, out = Path(run), Path(out)
+    if out.exists():
+        raise InvRenderError(f"{out} exists: the refit of {run} needs a new directory")
+    if iters < 1 or material_iters < 1:
+        raise InvRenderError(f"the refit needs at least one geometry and one material step, not {iters} and "
+                             f"{material_iters}")
+    saved = json.loads((run / "config.json").read_text())
+    cfg = RunConfig.from_dict(saved["config"], f"{run}/config.json")
+    cfg = dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, iters=iters, train_cameras=True,
+                                                           camera_lr=camera_lr))
+    mc = dataclasses.replace(material_config_of(run), iters=material_iters)
+    geometry = fit(dataset if dataset is not None else saved["dataset"], out, cfg, quiet=quiet)
+    return {"geometry": geometry, "material": fit_material(out, dataset, mc=mc, quiet=quiet)}
 
 
 def _no_surface_error(e: Exception, it: int, opt, out: Path, stage: str = "geometry") -> InvRenderError:
