@@ -540,6 +540,32 @@ def test_a_pose_error_is_mapped_where_the_photos_change_not_where_the_model_does
         (np.round(photo_iou, 3), np.round(model_iou, 3))
 
 
+def test_the_pose_map_can_be_made_from_cameras_refined_elsewhere():
+    """The ``pose_error`` refit refines the cameras on a new model; its map is then made from
+    those cameras (``PoseError.warps_to``, the inverse of ``camera_correction``). Given the
+    true cameras of the moved-sphere capture, the corrections it finds carry each written
+    camera onto them exactly, and the photo's change under them finds the effect at least as
+    well as under the frozen model's own refinement (top-10 % IoU per view)."""
+    from invrender.camera.pinhole import apply_pose_corrections
+    from invrender.diagnose.effects import LIBRARY
+
+    ctx, shot, c2w, moved = _moved_sphere_capture(texture_error=0.06)
+    buf, pose = ctx.buf, LIBRARY["pose_error"]
+    warps = pose.warps_to(ctx, moved)
+    corrections = [pose.camera_correction(ctx, v, warps[v]) for v in range(buf.n_views)]
+    back = apply_pose_corrections(c2w, [om for om, _ in corrections],
+                                  [c2w[v, :3, :3] @ tau for v, (_, tau) in enumerate(corrections)])
+    np.testing.assert_allclose(back, moved, atol=1e-9)
+    true_map, frozen_map = pose.photo_change(ctx, warps=warps), pose.photo_change(ctx)
+    true_iou, frozen_iou = [], []
+    for v in range(buf.n_views):
+        effect = np.abs(_over_background(shot[v]) - _over_background(_sphere_view(buf.K[v], c2w[v], buf.coverage.shape[1]))).mean(-1)
+        true_iou.append(top_iou(true_map[v], effect))
+        frozen_iou.append(top_iou(frozen_map[v], effect))
+    print("IoU under the true cameras", np.round(true_iou, 3), "under the frozen refinement", np.round(frozen_iou, 3))
+    assert min(true_iou) > 0.7 and np.mean(true_iou) >= np.mean(frozen_iou) - 0.01
+
+
 def test_the_pose_error_verdict_is_scored_on_the_captures_fitted_again_with_refined_poses(tmp_path):
     """A fit made through mis-posed views is a compromise between them (here: the model
     carries a fine pattern the photos lack). A ``pose_error`` verdict is scored again on the
@@ -593,6 +619,20 @@ def test_the_pose_error_verdict_is_scored_on_the_captures_fitted_again_with_refi
             np.testing.assert_allclose(decompose_projection(npz[f"world_mat_{v}"] @ npz[f"scale_mat_{v}"])[1],
                                        expected[v], atol=1e-5)
     assert not np.allclose(row["params"]["cameras"][0]["omega"], before["params"]["cameras"][0]["omega"])
+    # the map: the photo's change under the cameras refined on the refit model
+    from invrender.data.image_io import read_exr
+    from invrender.diagnose.core import make_context
+
+    frozen_ctx = make_context(fitted, cfg)
+    expected = LIBRARY["pose_error"].remapped(frozen_ctx, LIBRARY["pose_error"].extend(frozen_ctx), refined,
+                                              LIBRARY["pose_error"].extend(make_context(refined, cfg))).where
+    for v in range(fitted.n_views):
+        got = read_exr(tmp_path / "ft" / "where" / f"{v:04d}.exr", names=("Y",))[..., 0]
+        np.testing.assert_allclose(got, np.where(frozen_ctx.split.domain[v], expected[v], 0.0), atol=1e-6)
+    assert "refined on the refit model" in rep["where"]["map_source"] and \
+        frozen["where"]["map_source"].startswith("pose_error: |the photo as the written camera")
+    assert not np.allclose(read_exr(tmp_path / "frozen" / "where" / "0000.exr", names=("Y",))[..., 0],
+                           read_exr(tmp_path / "ft" / "where" / "0000.exr", names=("Y",))[..., 0], atol=1e-4)
     assert "fitted again from scratch with the training poses refined (1500 geometry and 300 material steps" in \
         (tmp_path / "ft" / "report.html").read_text()
     no_material = analyse(fitted, tmp_path / "ft0", dataclasses.replace(cfg, finetune_steps=0), quiet=True,

@@ -110,7 +110,7 @@ class DiagnoseConfig:
     :attr:`pose_refit_material_steps`; the model is rendered again and its held-out cameras
     refined on it. A fit made through mis-posed views breaks up where they disagree, and going
     on from it with the cameras refined does not mend it: on the full-mode `knot` pose error 1x,
-    500 more steps closed 0.21-0.34 of the held-out gap, the refit 0.79-0.82 (0.69 at 0.5x),
+    500 more steps closed 0.21-0.34 of the held-out gap, the refit 0.79-0.82 (0.67-0.69 at 0.5x),
     its training cameras 0.30 px from the true ones (docs/benchmarks.md, thirty-fourth
     session). 0: the verdict is
     scored on the fitted model."""
@@ -719,8 +719,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         else:
             scores, ext2, buf2 = _fine_tuned_row(ctx, row, refit, info, cfg, gap_region, floor_abs, scale_ref, out)
             row.update(scores)
-            if row["name"] == "pose_error":  # its cameras: refined on the fine-tuned model
+            if row["name"] == "pose_error":  # its cameras and its map: from those refined on the refit model
                 pose_cameras = (buf2, ext2)
+                extensions["pose_error"] = LIBRARY["pose_error"].remapped(ctx, extensions["pose_error"], buf2, ext2)
             rows.sort(key=lambda r: -r["shrink"])
             decision = verdict(rows, cfg, scale_ref, own_gap)
         t_finetune = time.perf_counter() - t1
@@ -742,8 +743,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
                         f"|model with {decision['effect']} - model|")
     elif ext is not None and ext.where is not None:
         where = ext.where
-        where_source = (f"{decision['effect']}: expected |effect| given the residual" if ext.prediction is None
-                        else f"|model with {decision['effect']} - model at the same scale|")
+        where_source = ext.where_source or (f"{decision['effect']}: expected |effect| given the residual"
+                                            if ext.prediction is None
+                                            else f"|model with {decision['effect']} - model at the same scale|")
     elif ext is not None and ext.prediction is not None:
         where = np.abs(ext.prediction - ctx.base).mean(-1)
         where_source = f"|model with {decision['effect']} - model|"
@@ -894,7 +896,9 @@ def _fine_tuned_row(ctx: Context, row: dict, refit, info: dict, cfg: DiagnoseCon
     extension is fitted again on it, and scored on the held-out pixels against the same
     photos and base as every row. The frozen model's figures move to ``fine_tune.frozen``;
     ``fine_tune.model_alone_gap_closed`` is the fine-tuned model's without its extension;
-    *info* (the steps) goes into ``fine_tune``. The where-map stays the frozen extension's.
+    *info* (the steps) goes into ``fine_tune``. The where-map stays the frozen extension's,
+    but for ``pose_error``, whose map :func:`analyse` makes from the refit's cameras
+    (:meth:`PoseError.remapped`).
     Returns ``(the row's new figures, the refitted extension, the fine-tuned model's
     buffers)``."""
     import tempfile

@@ -129,6 +129,9 @@ class Extension:
     the camera correction (:meth:`PoseError.photo_change`); None: the diagnosis maps the
     whole change the extension makes to the image (camera effects, whose scale is part of
     the effect)."""
+    where_source: str | None = None
+    """How :attr:`where` was made, in words (the report's ``where.map_source``); None: the
+    diagnosis says it from the kind of map."""
     absorbed_where: np.ndarray | None = None
     """``[V, H, W]`` where the effect lies when the fit absorbed it (:attr:`Signature.absorbed`):
     the change the model predicts for it (the indirect or near light; a response curve's

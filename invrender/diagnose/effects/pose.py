@@ -391,7 +391,26 @@ class PoseError(Effect):
 
         return apply_pose_corrections(buf.c2w, [c["omega"] for c in per_view], [c["tau_world"] for c in per_view])
 
-    def photo_change(self, ctx) -> np.ndarray:
+    @classmethod
+    def warps_to(cls, ctx, c2w: np.ndarray) -> np.ndarray:
+        """``[V, 6]`` the corrections (:meth:`camera_correction`'s *p*) that carry each camera
+        of ``ctx.buf`` onto *c2w* (``[V, 4, 4]``, normalised frame): the inverse of
+        :meth:`camera_correction`, for cameras refined elsewhere (the ``pose_error`` refit's)."""
+        from scipy.spatial.transform import Rotation
+
+        out = np.zeros((ctx.buf.n_views, 6))
+        for v in range(ctx.buf.n_views):
+            R, c = ctx.buf.c2w[v, :3, :3], ctx.buf.c2w[v, :3, 3]
+            omega = Rotation.from_matrix(R.T @ c2w[v, :3, :3]).as_rotvec()
+            tau = R.T @ (c2w[v, :3, 3] - c)
+            scale = cls._rays(ctx)[2][v]
+            z_ref = scale[2] / scale[5]
+            omega[0] -= tau[1] / z_ref  # the orbit's turn, taken out again
+            omega[1] += tau[0] / z_ref
+            out[v] = np.concatenate([omega, tau]) * scale
+        return out
+
+    def photo_change(self, ctx, warps: np.ndarray | None = None) -> np.ndarray:
         """``[V, H, W]`` where the pose error changes the photos: |the photo as the written
         camera would have taken it - the photo|, channel mean, within the analysis domain
         (elsewhere the model's image is the photo's own background plate). The photo was
@@ -403,9 +422,11 @@ class PoseError(Effect):
         takes their error in as texture and bumps of its own, which move with any motion of
         its image: on the own-fit ``knot`` pose error 1x the model's change under the
         correction finds 0.31 of the effect's top 10 % of pixels (IoU), the photo's change
-        0.54 (docs/benchmarks.md, round of 2026-12-25)."""
-        self.refine_cameras(ctx)
-        warps = ctx.cache["pose_rigid_warps"]
+        0.54 (docs/benchmarks.md, round of 2026-12-25). *warps* (``[V, 6]``): other
+        corrections than :meth:`refine_cameras`'s (:meth:`remapped`)."""
+        if warps is None:
+            self.refine_cameras(ctx)
+            warps = ctx.cache["pose_rigid_warps"]
         photo = ctx.buf.photo
         out = np.zeros(ctx.buf.coverage.shape, np.float32)
         for v in range(ctx.buf.n_views):
@@ -423,4 +444,22 @@ class PoseError(Effect):
         return Extension(pred, {"cameras": per_view, "median_rotation_deg": round(float(np.median(rot)), 4),
                                 "median_translation": round(float(np.median([c["translation"] for c in per_view])), 5),
                                 "per_view_shift_px": shifts.round(3).tolist(),
-                                "rgb_gain": g.round(4).tolist()}, where=self.photo_change(ctx))
+                                "rgb_gain": g.round(4).tolist()}, where=self.photo_change(ctx),
+                         where_source="pose_error: |the photo as the written camera would have taken it - the photo| "
+                                      "(the photo warped by the inverse of each view's refined camera correction)")
+
+    def remapped(self, ctx, ext: Extension, refit: ModelBuffers, refit_ext: Extension) -> Extension:
+        """*ext* (this extension on *ctx*) with its map made from the cameras refined on the
+        ``pose_error`` refit's model (*refit*, its buffers, and *refit_ext*, this extension on
+        them): the photo's change under the correction from each written camera of
+        ``ctx.buf`` to the refit's (:meth:`photo_change`, :meth:`warps_to`). The refit's cameras
+        are nearer the true ones (the full-mode `knot` pose error 1x: 0.3 px against the frozen
+        refinement's 1.3), and the held-out IoU of the map goes from 0.54 to 0.70
+        (docs/benchmarks.md, thirty-fourth session)."""
+        import dataclasses
+
+        target = self.refined_c2w(refit, refit_ext.params["cameras"])
+        return dataclasses.replace(ext, where=self.photo_change(ctx, warps=self.warps_to(ctx, target)),
+                                   where_source="pose_error: |the photo as the written camera would have taken it - "
+                                                "the photo| (the photo warped by the inverse of the correction from "
+                                                "each written camera to the one refined on the refit model)")
