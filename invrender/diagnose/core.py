@@ -112,8 +112,7 @@ class DiagnoseConfig:
     on from it with the cameras refined does not mend it: on the full-mode `knot` pose error 1x,
     500 more steps closed 0.21-0.34 of the held-out gap, the refit 0.79-0.82 (0.67-0.69 at 0.5x),
     its training cameras 0.30 px from the true ones (docs/benchmarks.md, thirty-fourth
-    session). 0: the verdict is
-    scored on the fitted model."""
+    session). 0: the verdict is scored on the fitted model."""
     pose_refit_material_steps: int = 300
     """Material steps of the ``pose_error`` refit (:attr:`pose_refit_steps`), with the run's
     material configuration otherwise."""
@@ -634,38 +633,39 @@ def diagnose(run: str | Path, dataset=None, out: str | Path = "diagnosis", cfg: 
                    timings=prep.timings, own=prep.own, refit_material=refit, refit_poses=refit_poses)
 
 
-def _material_refit_buffers(run, dataset, photos: np.ndarray, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool,
-                            poses_fitted: bool | None = None):
+def _material_refit_buffers(run, dataset, photos: np.ndarray, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool):
     """The buffers of *run* with its material and light fine-tuned to *photos* (``[V, H, W,
     3]`` linear, the captures' views) for ``cfg.finetune_steps`` steps, in a copy of the run
-    under *workdir* (:func:`optim.material.finetune_material`), rendered as *like* was but
-    without the probes no extension reads (*poses_fitted*: the copy's own, not *like*'s)."""
+    under *workdir* (:func:`optim.material.finetune_material`; :func:`_rendered_like`)."""
     from ..optim.material import finetune_material
-    from .buffers import load_fitted_run, render_buffers
 
     copy = Path(workdir) / "run"
     finetune_material(run, copy, photos, cfg.finetune_steps, dataset=dataset, quiet=quiet)
-    fitted = load_fitted_run(copy, dataset)
-    buf = render_buffers(fitted, quiet=quiet, anisotropy=False, light_probe=False)
-    return dataclasses.replace(buf, independent=like.independent,
-                               poses_fitted=like.poses_fitted if poses_fitted is None else poses_fitted)
+    return _rendered_like(copy, dataset, like, like.poses_fitted, quiet)
 
 
 def _pose_refit_buffers(run, dataset, cfg: DiagnoseConfig, workdir: Path, like, quiet: bool):
     """The buffers of *run*'s captures fitted again from scratch with their training poses
     refined (``cfg.pose_refit_steps``, then ``cfg.pose_refit_material_steps`` of material;
-    :func:`optim.trainer.refit_with_cameras`), in a new run under *workdir*, rendered as
-    *like* was but without the probes no extension reads. The training views are rendered
-    through their refined poses, the held-out ones through the written."""
+    :func:`optim.trainer.refit_with_cameras`), in a new run under *workdir*
+    (:func:`_rendered_like`). The training views are rendered through their refined poses,
+    the held-out ones through the written."""
     from ..optim.trainer import refit_with_cameras
-    from .buffers import load_fitted_run, render_buffers
 
     refit = Path(workdir) / "run"
     refit_with_cameras(run, refit, cfg.pose_refit_steps, cfg.pose_camera_lr, cfg.pose_refit_material_steps,
                        dataset=dataset, quiet=quiet)
-    fitted = load_fitted_run(refit, dataset)
-    buf = render_buffers(fitted, quiet=quiet, anisotropy=False, light_probe=False)
-    return dataclasses.replace(buf, independent=like.independent, poses_fitted=True)
+    return _rendered_like(refit, dataset, like, True, quiet)
+
+
+def _rendered_like(run: Path, dataset, like, poses_fitted: bool, quiet: bool):
+    """The buffers of the fine-tuned or refitted *run* against *dataset*, rendered as *like*
+    (the fitted run's buffers) were but without the probes no extension reads; *poses_fitted*:
+    the new run's own."""
+    from .buffers import load_fitted_run, render_buffers
+
+    buf = render_buffers(load_fitted_run(run, dataset), quiet=quiet, anisotropy=False, light_probe=False)
+    return dataclasses.replace(buf, independent=like.independent, poses_fitted=poses_fitted)
 
 
 def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None, shadow_fn=None,

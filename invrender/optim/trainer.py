@@ -535,7 +535,8 @@ def finetune_poses(run: str | Path, out: str | Path, steps: int, camera_lr: floa
     captures again instead (:func:`refit_with_cameras`; held-out gap closed 0.79-0.82 against
     0.21-0.34 with this, the thirty-fourth session); ``scripts/pose_finetune_study.py`` runs
     both. *corrections*: ``(omega, tau)``, each ``[n_train, 3]``
-    (:class:`~invrender.camera.CameraRig`'s convention), to start from instead. Returns the fit's metrics; Ctrl-C stops it as it stops the geometry stage."""
+    (:class:`~invrender.camera.CameraRig`'s convention), to start from instead. Returns the
+    fit's metrics; Ctrl-C stops it as it stops the geometry stage."""
     import shutil
 
     run, out = Path(run), Path(out)
