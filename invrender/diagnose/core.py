@@ -882,8 +882,10 @@ def _verdict_refit(ctx: Context, decision: dict, extensions: dict, cfg: Diagnose
         return refit_poses, {"refit": "from scratch, the training poses refined", "geometry_steps": cfg.pose_refit_steps,
                              "steps": cfg.pose_refit_material_steps, "camera_lr": cfg.pose_camera_lr}, \
             POSE_REFIT_RESERVE_S
+    if refit_material is None or cfg.finetune_steps <= 0:
+        return None
     ext = extensions[effect]
-    if refit_material is None or ext.prediction is None or cfg.finetune_steps <= 0:  # noise: no mean to take out
+    if ext.prediction is None:  # noise changes no mean to take out
         return None
     corrected = np.maximum(ctx.buf.photo - (ext.prediction - ctx.base), 0.0).astype(np.float32)
     return (lambda workdir: refit_material(corrected, workdir)), {"steps": cfg.finetune_steps}, FINETUNE_RESERVE_S
