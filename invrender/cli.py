@@ -110,7 +110,7 @@ def _show_warning(message, category, filename, lineno, file=None, line=None):
 def fit(
     dataset: Optional[Path] = typer.Argument(None, help="dataset directory (omit with --resume to reuse the run's)"),
     out: Path = typer.Option(..., "--out", help="run directory"),
-    preset: str = typer.Option("fast", "--preset", help="fast | quality | idr | tiny"),
+    preset: Optional[str] = typer.Option(None, "--preset", help="fast (the default) | quality | idr | tiny"),
     iters: Optional[int] = typer.Option(None, "--iters", help="optimisation steps (default: the preset's)"),
     minutes: Optional[float] = typer.Option(None, "--minutes", help="stop after this wall time, compile included"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out from its last checkpoint"),
@@ -153,13 +153,19 @@ def fit(
         m = fit_joint(out, dataset, JointFitConfig(iters=iters or joint_iters or JointFitConfig.iters), quiet=quiet)
         print(f"fine-tuned geometry, material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s")
         return
-    cfg = None if resume else apply_overrides(get_preset(preset), iters=iters, minutes=minutes, downscale=downscale,
-                                               res=res, train_cameras=train_cameras, seed=seed,
+    fixed = [flag for flag, v in (("--preset", preset), ("--downscale", downscale), ("--res", res), ("--seed", seed))
+             if v is not None]
+    if resume and fixed:
+        raise InvRenderError(f"--resume goes on with {out}/config.json: {', '.join(fixed)} cannot change a run "
+                             f"midway; drop {'it' if len(fixed) == 1 else 'them'}, or start a new run in another --out")
+    cfg = None if resume else apply_overrides(get_preset(preset or "fast"), iters=iters, minutes=minutes,
+                                               downscale=downscale, res=res, train_cameras=train_cameras, seed=seed,
                                                deterministic=deterministic)
     if not resume and dataset is None:
         raise InvRenderError("give the DATASET to fit (only --resume can omit it)")
     m = run_fit(dataset, out, cfg, resume=resume, quiet=quiet,
-                stop_after_minutes=minutes if resume else None, iters_override=iters if resume else None)
+                stop_after_minutes=minutes if resume else None, iters_override=iters if resume else None,
+                train_cameras=train_cameras, deterministic=deterministic)
     print(f"fitted {m['iterations']} steps in {m['fit_seconds']:.0f} s; mesh: {m['mesh']}")
     if stage == "all" and material_iters > 0:
         mm = fit_material(out, dataset, MaterialFitConfig(iters=material_iters, specular_model=specular_model),
@@ -256,7 +262,8 @@ def diagnose_cmd(
                                           "vignetting, defocus, noise, subsurface, anisotropy, near_light, pose_error)"),
     budget_minutes: float = typer.Option(15.0, "--budget-minutes", help="wall-clock budget; effects not reached are skipped"),
     finetune_steps: int = typer.Option(200, "--finetune-steps",
-                                       help="material and light steps of the fine-tune of an exposure verdict (0: off)"),
+                                       help="material and light steps of the fine-tune of an exposure or subsurface verdict "
+                                            "(0: off)"),
     pose_refit_steps: Optional[int] = typer.Option(None, "--pose-refit-steps",
                                                    help="geometry steps of a pose_error verdict's refit, the captures "
                                                         "fitted again with the training poses refined (default 1500; "

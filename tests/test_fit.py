@@ -78,6 +78,33 @@ def test_resume_continues_bit_for_bit(blob_capture, tmp_path):
     assert json.loads((tmp_path / "short" / "config.json").read_text())["config"]["fit"]["iters"] == 10
 
 
+def test_resume_turns_the_pose_refinement_on_and_refuses_options_that_would_change_the_run(blob_capture, tmp_path,
+                                                                                           capsys):
+    """``fit --resume --train-cameras`` refines the poses from the checkpoint on (it was
+    silently ignored), starting the corrections at zero; ``--seed`` and the other options
+    fixed when the run started are an error with --resume, not ignored."""
+    from invrender.cli import main
+    from invrender.optim.trainer import fit
+
+    cfg = _tiny(20)
+    cfg.fit = dataclasses.replace(cfg.fit, checkpoint_every=10)
+    run = tmp_path / "run"
+    fit(blob_capture, run, cfg, quiet=True, stop_at_iter=10)
+    assert "param/cam/camera.omega" not in np.load(run / "checkpoints" / "ckpt-0000010.npz").files
+    for flags in (["--seed", "3"], ["--preset", "fast"], ["--downscale", "2"]):
+        assert main(["fit", "--out", str(run), "--resume", *flags, "--material-iters", "0", "--quiet"]) == 2
+        assert f"{flags[0]} cannot change a run midway" in capsys.readouterr().err
+    assert main(["fit", "--out", str(run), "--resume", "--train-cameras", "--material-iters", "0", "--quiet"]) == 0
+    assert json.loads((run / "config.json").read_text())["config"]["fit"]["train_cameras"] is True
+    first, last = (np.load(run / "checkpoints" / f"ckpt-00000{k}.npz") for k in (10, 20))
+    n_train = len(json.loads((run / "meta.json").read_text())["train_views"])
+    for name in ("omega", "tau"):
+        moved = last[f"param/cam/camera.{name}"]
+        assert moved.shape == (3 * n_train,) and 0 < np.abs(moved).max() < 0.1, name
+    # it went on from the checkpoint: the networks' Adam moments carry on, they did not restart
+    assert int(last["adam.t"]) == int(first["adam.t"]) + 10
+
+
 def test_ctrl_c_in_the_geometry_stage_is_recorded_and_a_press_in_its_last_step_completes_it(blob_capture, tmp_path,
                                                                                             monkeypatch):
     """Ctrl-C stops the geometry after the step it came in (metrics ``"interrupted": true``,

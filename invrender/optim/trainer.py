@@ -183,6 +183,21 @@ def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None,
                                data=dataclasses.replace(cfg.data, **data_kw))
 
 
+def _with_new_cameras(state: dict, params: dict, path: Path) -> dict:
+    """The checkpoint *state* (read from *path*) with zero pose corrections and moments for
+    the camera parameters among *params* it lacks: a run resumed with ``train_cameras`` that
+    was fitted without. Any other parameter missing is an error."""
+    for k, p in params.items():
+        if f"param/{k}" in state:
+            continue
+        if not k.startswith("cam/"):
+            raise InvRenderError(f"{path} has no parameter {k!r}: the checkpoint is not of the model that "
+                                 f"{path.parent.parent}/config.json describes")
+        zero = np.zeros(np.asarray(p).size, np.float32)
+        state[f"param/{k}"], state[f"adam.m/{k}"], state[f"adam.v/{k}"] = zero, zero.copy(), zero.copy()
+    return state
+
+
 def without_sphere_prefit(cfg: RunConfig) -> RunConfig:
     """*cfg* with the SDF's sphere pre-fit off: for models whose weights come from a checkpoint."""
     return dataclasses.replace(cfg, sdf=dataclasses.replace(cfg.sdf, init_steps=0))
@@ -325,12 +340,16 @@ def model_from_checkpoint(cfg: RunConfig, K: np.ndarray, c2w: np.ndarray, ckpt: 
 
 def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = False,
         quiet: bool = False, stop_after_minutes: float | None = None, iters_override: int | None = None,
-        stop_at_iter: int | None = None) -> dict:
+        stop_at_iter: int | None = None, train_cameras: bool = False, deterministic: bool = False) -> dict:
     """Fit geometry (+ neural appearance) to *dataset* (a path or a ViewSet) into run dir *out*.
 
     ``iters_override`` sets the number of steps (of *cfg*, or of the saved config when
     resuming; the learning-rate and coarse-to-fine schedules follow it). ``stop_at_iter``
     ends this session early at that step (checkpointed, resumable), as a Ctrl-C would.
+    *train_cameras* turns the training poses' refinement on and *deterministic* the one-thread
+    run, on top of *cfg* or, when resuming, of the saved config from the checkpoint onwards
+    (written into the run's ``config.json``; the pose corrections start at zero where the
+    checkpoint has none).
     Returns the final metrics dict (also written to ``metrics.json``)."""
     import drjit as dr
 
@@ -346,14 +365,16 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             raise InvRenderError(f"--resume: {out}/config.json not found; start the run without --resume")
         saved = json.loads((out / "config.json").read_text())
         cfg = RunConfig.from_dict(saved["config"])
-        if iters_override is not None:  # extend (or shorten) a resumed run; the schedule follows
-            cfg = apply_overrides(cfg, iters=iters_override)
+        # extend (or shorten) a resumed run, the schedule following; refine its poses from here on
+        resumed = apply_overrides(cfg, iters=iters_override, train_cameras=train_cameras, deterministic=deterministic)
+        if resumed != cfg:
+            cfg = resumed
             saved["config"] = cfg.to_dict()
             (out / "config.json").write_text(json.dumps(saved, indent=1))
         dataset = dataset if dataset is not None else saved["dataset"]
     cfg = cfg or RunConfig()
-    if not resume and iters_override is not None:  # a new run: the override replaces the config's steps
-        cfg = apply_overrides(cfg, iters=iters_override)
+    if not resume:  # a new run: the overrides replace the config's values
+        cfg = apply_overrides(cfg, iters=iters_override, train_cameras=train_cameras, deterministic=deterministic)
     if not resume and out.exists() and any(out.iterdir()):
         raise InvRenderError(f"{out} exists and is not empty; use --resume to continue it or choose another --out")
     vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
@@ -408,7 +429,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz"))
         if not ckpts:
             raise InvRenderError(f"--resume: no checkpoint in {out}/checkpoints")
-        state = dict(np.load(ckpts[-1]))
+        state = _with_new_cameras(dict(np.load(ckpts[-1])), opt.params, ckpts[-1])
         opt.load_numpy(state)
         start_it = int(state["iteration"])
     model.load_params(opt.params)
@@ -554,20 +575,21 @@ def finetune_poses(run: str | Path, out: str | Path, steps: int, camera_lr: floa
         Path(d) == run / "checkpoints" and n.startswith("ckpt-") and n != last)])
     (out / "previews").mkdir()
     state = dict(np.load(out / "checkpoints" / last))
-    n_train = len(json.loads((run / "meta.json").read_text())["train_views"])
-    for k, name in enumerate(("camera.omega", "camera.tau")):  # a run fitted without them: zero corrections
-        if f"param/cam/{name}" not in state or corrections is not None:
-            start = np.zeros(3 * n_train) if corrections is None else np.asarray(corrections[k]).reshape(-1)
+    if corrections is not None:  # else the run's own, or zero where it had none (fit's resume)
+        n_train = len(json.loads((run / "meta.json").read_text())["train_views"])
+        for k, name in enumerate(("camera.omega", "camera.tau")):
+            start = np.asarray(corrections[k]).reshape(-1)
             if start.shape != (3 * n_train,):
                 raise InvRenderError(f"{name} corrections of shape {np.shape(corrections[k])} for {n_train} "
                                      f"training views of {run}: give [{n_train}, 3]")
             state[f"param/cam/{name}"] = start.astype(np.float32)
             state[f"adam.m/cam/{name}"] = np.zeros(3 * n_train, np.float32)
             state[f"adam.v/cam/{name}"] = np.zeros(3 * n_train, np.float32)
-    save_npz(out / "checkpoints" / last, state)
-    saved["config"]["fit"].update(train_cameras=True, camera_lr=camera_lr)
+        save_npz(out / "checkpoints" / last, state)
+    saved["config"]["fit"].update(camera_lr=camera_lr)
     (out / "config.json").write_text(json.dumps(saved, indent=1))
-    return fit(None, out, resume=True, iters_override=int(state["iteration"]) + steps, quiet=quiet)
+    return fit(None, out, resume=True, iters_override=int(state["iteration"]) + steps, train_cameras=True,
+               quiet=quiet)
 
 
 def refit_with_cameras(run: str | Path, out: str | Path, iters: int, camera_lr: float = 1e-3,
