@@ -258,6 +258,34 @@ def test_the_exposure_verdict_is_fine_tuned_through_its_gains(tmp_path):
     assert "fine_tune" not in next(r for r in off["effects"] if r["name"] == "exposure")
 
 
+def test_a_subsurface_verdict_is_fine_tuned_with_the_diffused_light_taken_out(tmp_path):
+    """A fit to photos of a translucent object takes part of the diffused look into its
+    albedo, and the extension on top counts it twice. A ``subsurface`` verdict on the run's
+    own photos is fine-tuned like an exposure one: the refit is given the photos with the
+    extension's change taken out (here a stand-in refit that returns the model as it was),
+    and the row keeps its frozen figures beside the refitted ones."""
+    from invrender.diagnose.core import analyse
+
+    buf, rng = fake_buffers()
+    photos = inject(buf, rng, "subsurface")
+    given = {}
+
+    def refit(corrected, workdir):
+        given["photos"] = corrected
+        return photos
+
+    rep = analyse(photos, tmp_path, _cfg(), quiet=True, refit_material=refit)
+    assert rep["verdict"]["effect"] == "subsurface", [(r["name"], round(r["gap_closed"], 3)) for r in rep["effects"]]
+    row = next(r for r in rep["effects"] if r["name"] == "subsurface")
+    assert row["fine_tune"]["steps"] == _cfg().finetune_steps
+    assert row["gap_closed"] == pytest.approx(row["fine_tune"]["frozen"]["gap_closed"], abs=1e-6)  # the same model
+    inside = buf.coverage >= 1
+    model = buf.composite()
+    left = np.abs(given["photos"] - model)[inside].mean()
+    print(f"|photo - model| inside the object: {np.abs(photos.photo - model)[inside].mean():.4f}, given to the refit {left:.4f}")
+    assert left < 0.5 * np.abs(photos.photo - model)[inside].mean()
+
+
 def test_defocus_finds_the_focus_plane_behind_the_visible_surface():
     """A thin lens focused on the object's centre blurs by sigma = k |1 - z_f / z|: sharp
     where the surface is at z_f, more blurred in front of it. The camera sees only the near
@@ -1301,45 +1329,83 @@ def test_light_outside_the_silhouette_tells_a_blurred_image_from_diffusion_under
     assert LIBRARY["subsurface"].signature(ctx_of(inject(buf, rng, "subsurface"))).supported
 
 
-def test_light_through_thin_parts_is_the_shading_of_the_opposite_normal():
-    """The diffusion extension's ``through`` layer: the model's diffuse shading as a function
-    of the normal (degree-2 spherical harmonics, fitted on the training views) evaluated at
-    -n. A shading that is exactly degree 2 is recovered at -n; photos with that light added
-    are fitted with the right weight, and the held-out gap is closed."""
+def _degree2_shaded(n_views: int = 16):
+    """Fake buffers whose diffuse shading is a degree-2 function of the normal, positive on
+    the whole sphere, looked at along directions around an orbit (one per view): (buffers,
+    rng, the shading as a function of a direction, the model's radiance)."""
     import dataclasses
 
-    from invrender.diagnose.core import score
-    from invrender.diagnose.effects import LIBRARY, Context, back_shading, diffuse_shading
-    from invrender.diagnose.where import make_split
-
-    buf, rng = fake_buffers()
+    buf, rng = fake_buffers(n_views=n_views)
     a, b = np.array([0.3, -0.5, -0.8]), np.array([0.6, 0.7, 0.2])
     a, b = a / np.linalg.norm(a), b / np.linalg.norm(b)
 
-    def shading_of(n):  # a degree-2 function of the normal, positive on the whole sphere
+    def shading_of(n):
         return 0.5 + 0.3 * (n @ a) + 0.1 * (3 * (n @ b) ** 2 - 1)
 
+    az = np.linspace(0, 2 * np.pi, n_views, endpoint=False)
+    d = np.stack([np.cos(az), np.full(n_views, 0.4), np.sin(az)], -1)
+    d /= np.linalg.norm(d, axis=1, keepdims=True)
     hit = buf.hit[..., None]
     e = np.where(hit, shading_of(buf.normal)[..., None], 0.0) * np.ones(3)
     albedo = np.where(hit, np.array([0.7, 0.45, 0.3]), 0.5)
     radiance = (albedo * e).astype(np.float32)
     buf = dataclasses.replace(buf, radiance=radiance, radiance_unshadowed=radiance, diffuse=radiance,
-                              albedo=albedo.astype(np.float32))
-    ctx = Context(buf, make_split(buf), 0.07, 0.003)
-    np.testing.assert_allclose(diffuse_shading(buf)[buf.hit], e[buf.hit], rtol=1e-5)
-    back = back_shading(ctx, diffuse_shading(buf))
-    np.testing.assert_allclose(back[buf.hit], np.broadcast_to(shading_of(-buf.normal)[buf.hit][:, None], (buf.hit.sum(), 3)),
-                               atol=1e-4)
+                              albedo=albedo.astype(np.float32),
+                              view_dir=np.broadcast_to(d[:, None, None, :], buf.view_dir.shape).astype(np.float32).copy())
+    return buf, rng, shading_of, radiance
 
-    through = np.array([0.25, 0.2, 0.15])
-    e_back = np.where(hit, shading_of(-buf.normal)[..., None], 0.0)
-    img = buf.composite(radiance + through * e_back)
+
+def _fitted_layer(buf, rng, radiance, added, layer: str, weight: np.ndarray) -> None:
+    """Photos of *buf* with *weight* x *added* (``[V, H, W, 1]``) on the object are fitted
+    by the diffusion extension with that weight on *layer* and no other light layer, and
+    the held-out gap is closed."""
+    from invrender.diagnose.core import score
+    from invrender.diagnose.effects import LIBRARY, Context
+    from invrender.diagnose.where import make_split
+
+    img = buf.composite(radiance + weight * np.where(buf.hit[..., None], added, 0.0))
     photos = with_photo(buf, img + rng.normal(size=img.shape) * 0.005 * np.sqrt(np.maximum(img, 0)))
     ctx = Context(photos, make_split(photos), 0.07, 0.003)
     ext = LIBRARY["subsurface"].extend(ctx)
-    np.testing.assert_allclose(ext.params["rgb_weights"]["through"], through, atol=0.01)
+    weights = ext.params["rgb_weights"]
+    np.testing.assert_allclose(weights[layer], weight, atol=0.01)
+    other = {"through": "behind", "behind": "through"}[layer]
+    assert max(weights[other]) < 0.01 and max(weights["medium"]) < 0.01, weights
     sc = score(ctx, ext.prediction)
     assert sc["l1_after"] < 0.15 * sc["l1_before"], sc
+
+
+def test_light_through_thin_parts_is_the_shading_of_the_opposite_normal():
+    """The diffusion extension's ``through`` layer: the model's diffuse shading as a function
+    of the normal (degree-2 spherical harmonics, fitted on the training views) evaluated at
+    -n. A shading that is exactly degree 2 is recovered at -n; photos with that light added
+    are fitted with the right weight, and the held-out gap is closed."""
+    from invrender.diagnose.effects import Context, back_shading, diffuse_shading
+    from invrender.diagnose.where import make_split
+
+    buf, rng, shading_of, radiance = _degree2_shaded()
+    e = np.where(buf.hit[..., None], shading_of(buf.normal)[..., None], 0.0) * np.ones(3)
+    np.testing.assert_allclose(diffuse_shading(buf)[buf.hit], e[buf.hit], rtol=1e-5)
+    back = back_shading(Context(buf, make_split(buf), 0.07, 0.003), diffuse_shading(buf))
+    np.testing.assert_allclose(back[buf.hit], np.broadcast_to(shading_of(-buf.normal)[buf.hit][:, None], (buf.hit.sum(), 3)),
+                               atol=1e-4)
+    _fitted_layer(buf, rng, radiance, shading_of(-buf.normal)[..., None], "through", np.array([0.25, 0.2, 0.15]))
+
+
+def test_light_from_behind_the_object_is_the_shading_of_the_view_direction():
+    """The diffusion extension's ``behind`` layer: the same shading evaluated at the view
+    direction d, the light behind the object as the camera looks through it, which brightens
+    the whole object in the views that face a bright part of the sky (the full-mode `knot`
+    subsurface capture: per-view gains correlate 0.84 with its mean). Photos with that light added
+    are fitted with the right weight on it, not on the opposite normal's."""
+    from invrender.diagnose.effects import Context, behind_shading, diffuse_shading
+    from invrender.diagnose.where import make_split
+
+    buf, rng, shading_of, radiance = _degree2_shaded()
+    behind = behind_shading(Context(buf, make_split(buf), 0.07, 0.003), diffuse_shading(buf))
+    np.testing.assert_allclose(behind[buf.hit], np.broadcast_to(shading_of(buf.view_dir)[buf.hit][:, None],
+                                                                (buf.hit.sum(), 3)), atol=1e-4)
+    _fitted_layer(buf, rng, radiance, shading_of(buf.view_dir)[..., None], "behind", np.array([0.2, 0.15, 0.12]))
 
 
 def test_a_look_that_changes_with_the_viewpoint_supports_diffusion_and_not_exposure():

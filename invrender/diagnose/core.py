@@ -95,14 +95,15 @@ class DiagnoseConfig:
     stage's learning rates, to the training photos with the extension's change taken out;
     the model is rendered again and the extension refitted and scored on it
     (:func:`optim.material.finetune_material`). 150 s for 32 views at 128 px. 0: off."""
-    finetune_effects: tuple[str, ...] = ("exposure", "pose_error")
+    finetune_effects: tuple[str, ...] = ("exposure", "subsurface", "pose_error")
     """The effects whose verdict is fine-tuned (:attr:`finetune_steps`). Measured on the
-    full-mode `knot` 1x captures (docs/benchmarks.md, thirty-second session), 200 steps on
-    the corrected photos against the same steps on the raw ones: exposure +0.125 of the
-    held-out gap (per-view gains corrupt the material and light the views share), white
-    balance +0.029, the tone curve +0.011; the fine-tune and its render took 135-155 s for
-    exposure and white balance. ``pose_error`` is fitted again with its cameras refined
-    instead (:attr:`pose_refit_steps`)."""
+    full-mode `knot` 1x captures (docs/benchmarks.md, thirty-second and thirty-fifth
+    sessions), 200 steps on the corrected photos against the same steps on the raw ones:
+    exposure +0.125 of the held-out gap (per-view gains corrupt the material and light the
+    views share), subsurface +0.043 (0.22 frozen, 0.26 on the raw photos, 0.30 on the
+    corrected: the fit took the translucent look into its albedo), white balance +0.029, the
+    tone curve +0.011; the fine-tune and its render took 100-155 s. ``pose_error`` is fitted
+    again with its cameras refined instead (:attr:`pose_refit_steps`)."""
     pose_refit_steps: int = 1500
     """Geometry steps of a ``pose_error`` verdict's refit: the run's captures are fitted again
     from scratch with the training views' poses refined at :attr:`pose_camera_lr`

@@ -37,7 +37,8 @@ from .noise import (
 from .camera import Exposure, ToneCurve, Vignetting, WhiteBalance, follows_viewpoint
 from .lens import Defocus
 from .pose import PoseError
-from .transport import Anisotropy, Interreflection, NearLight, Shadowing, Subsurface, back_shading, diffuse_shading
+from .transport import (Anisotropy, Interreflection, NearLight, Shadowing, Subsurface, back_shading, behind_shading,
+                        diffuse_shading)
 
 LIBRARY: dict[str, Effect] = {e.name: e for e in [
     Interreflection(), Shadowing(), Exposure(), WhiteBalance(), ToneCurve(), Vignetting(), Defocus(), Noise(),
@@ -49,7 +50,7 @@ __all__ = [
     "CORRELATION_SUPPORT", "EFFECT_NAMES", "LIBRARY", "Context", "Effect", "Extension", "Signature",
     "Anisotropy", "Defocus", "Exposure", "Interreflection", "NearLight", "Noise", "PoseError", "Shadowing",
     "Subsurface", "ToneCurve", "Vignetting", "WhiteBalance",
-    "ColourSplit", "back_shading", "channel_gain", "colour_split", "corr", "diffuse_shading", "extra_noise",
+    "ColourSplit", "back_shading", "behind_shading", "channel_gain", "colour_split", "corr", "diffuse_shading", "extra_noise",
     "floor_l1", "floor_share_along_colour", "floor_variance", "fold_context", "follows_viewpoint", "l1", "l1_lstsq",
     "l1_nnls", "light_outside_silhouette", "measured_noise", "nominal_variance", "refit_gain", "view_direction_r2",
 ]

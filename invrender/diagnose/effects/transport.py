@@ -62,16 +62,20 @@ class Subsurface(Effect):
                           "views_with_light_outside_silhouette": spill["views_positive"],
                           "silhouette_blur_sigma_px": spill["edge_sigma_px"]})
 
-    LAYERS = ("surface", "diffused", "medium", "through", "specular")
+    LAYERS = ("surface", "diffused", "medium", "through", "behind", "specular")
     """The extension's layers, each weighted per channel (``>= 0``): ``surface`` D, the
     model's diffuse part; ``diffused`` G_sigma * D, the light that enters and leaves with the
     surface's colour; ``medium`` G_sigma * E, light diffused deep enough to take the medium's
     colour instead of the surface texture (E = D / (albedo (1 - metallic)), the diffuse
-    shading); ``through`` E(-n), light that entered the far side of a thin part; ``specular``
-    S, the boundary's reflection, kept sharp."""
+    shading); ``through`` E(-n), light that entered the far side of a thin part; ``behind``
+    E(d), with d the view direction, the light behind the object as the camera looks through
+    it, which brightens the whole object in the views that face a bright part of the sky (the
+    full-mode `knot` subsurface capture's per-view gains follow its mean at r = 0.84; it takes the
+    held-out gap closed from 0.06 to 0.22 there, docs/benchmarks.md, thirty-fifth session);
+    ``specular`` S, the boundary's reflection, kept sharp."""
 
     def _fit(self, ctx):
-        """(sigma, weights ``[3, 5]`` per channel and layer, object layer ``[pixels, 3]``):
+        """(sigma, weights ``[3, 6]`` per channel and layer, object layer ``[pixels, 3]``):
         the diffusion extension, computed once (see :meth:`extend`)."""
         if "sss_fit" in ctx.cache:
             return ctx.cache["sss_fit"]
@@ -81,16 +85,17 @@ class Subsurface(Effect):
         shading = diffuse_shading(ctx.buf)
         fixed = {"surface": (ctx.cov * ctx.buf.diffuse).reshape(-1, 3),
                  "through": (ctx.cov * back_shading(ctx, shading)).reshape(-1, 3),
+                 "behind": (ctx.cov * behind_shading(ctx, shading)).reshape(-1, 3),
                  "specular": (ctx.cov * ctx.buf.specular).reshape(-1, 3)}
 
         def layers(sigma, at=slice(None)):
-            """``[5, pixels, 3]`` the layers at diffusion radius *sigma* (px), at pixels *at*."""
+            """``[6, pixels, 3]`` the layers at diffusion radius *sigma* (px), at pixels *at*."""
             return np.stack([fixed["surface"][at], self._blurred_diffuse(ctx, sigma)[at],
                              (ctx.cov * self._smooth_layer(ctx, shading, sigma, "shading")).reshape(-1, 3)[at],
-                             fixed["through"][at], fixed["specular"][at]])
+                             fixed["through"][at], fixed["behind"][at], fixed["specular"][at]])
 
         def solve(L, at):
-            """``[3, 5]`` per-channel non-negative L1 weights of layers *L* (taken at *at*)."""
+            """``[3, 6]`` per-channel non-negative L1 weights of layers *L* (taken at *at*)."""
             return np.stack([l1_nnls(L[:, :, c].T, t[at, c]) for c in range(3)])
 
         best = None
@@ -127,7 +132,8 @@ class Subsurface(Effect):
         the object, radiance = sum over :attr:`LAYERS` of per-channel weights >= 0 times the
         layer: light that enters the surface spreads under it (blurred diffuse part and
         blurred shading), part of it reaches the near side from the far side (the shading
-        of the opposite normal), and the reflection at the boundary stays sharp. sigma by
+        of the opposite normal) or from behind the object along the view (the shading of the
+        view direction), and the reflection at the boundary stays sharp. sigma by
         grid search on a third of the training pixels; the weights by non-negative L1 on the
         training views (the medium's colour, how much of the light diffuses, the
         boundary's reflectance)."""
@@ -156,6 +162,16 @@ def shading_sh(ctx: Context, shading: np.ndarray) -> np.ndarray:
     if m.sum() < 9:
         return np.zeros((9, 3))
     return np.linalg.lstsq(_direction_basis(ctx.buf.normal[m], 2), shading[m], rcond=None)[0]
+
+
+def behind_shading(ctx: Context, shading: np.ndarray) -> np.ndarray:
+    """``[V, H, W, 3]`` the diffuse shading of the view direction, E(d) with d the direction
+    from the camera to the point, from :func:`shading_sh`: the light from behind the object
+    as the camera looks through it (0 off the object)."""
+    coef = shading_sh(ctx, shading)
+    d = ctx.buf.view_dir.reshape(-1, 3)
+    e = np.maximum(_direction_basis(d, 2) @ coef, 0.0).reshape(shading.shape)
+    return np.where(ctx.buf.hit[..., None], e, 0.0)
 
 
 def back_shading(ctx: Context, shading: np.ndarray) -> np.ndarray:
