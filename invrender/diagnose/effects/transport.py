@@ -164,24 +164,25 @@ def shading_sh(ctx: Context, shading: np.ndarray) -> np.ndarray:
     return np.linalg.lstsq(_direction_basis(ctx.buf.normal[m], 2), shading[m], rcond=None)[0]
 
 
+def shading_towards(ctx: Context, shading: np.ndarray, direction: np.ndarray) -> np.ndarray:
+    """``[V, H, W, 3]`` the diffuse shading of :func:`shading_sh` evaluated at *direction*
+    (``[V, H, W, 3]``, unit) in place of each pixel's normal (0 off the object)."""
+    coef = shading_sh(ctx, shading)
+    e = np.maximum(_direction_basis(direction.reshape(-1, 3), 2) @ coef, 0.0).reshape(shading.shape)
+    return np.where(ctx.buf.hit[..., None], e, 0.0)
+
+
 def behind_shading(ctx: Context, shading: np.ndarray) -> np.ndarray:
     """``[V, H, W, 3]`` the diffuse shading of the view direction, E(d) with d the direction
-    from the camera to the point, from :func:`shading_sh`: the light from behind the object
-    as the camera looks through it (0 off the object)."""
-    coef = shading_sh(ctx, shading)
-    d = ctx.buf.view_dir.reshape(-1, 3)
-    e = np.maximum(_direction_basis(d, 2) @ coef, 0.0).reshape(shading.shape)
-    return np.where(ctx.buf.hit[..., None], e, 0.0)
+    from the camera to the point (:func:`shading_towards`): the light from behind the object
+    as the camera looks through it."""
+    return shading_towards(ctx, shading, ctx.buf.view_dir)
 
 
 def back_shading(ctx: Context, shading: np.ndarray) -> np.ndarray:
-    """``[V, H, W, 3]`` the diffuse shading of the opposite normal, E(-n), from
-    :func:`shading_sh`: the light that falls on the far side of the surface (0 off the
-    object)."""
-    coef = shading_sh(ctx, shading)
-    n = ctx.buf.normal.reshape(-1, 3)
-    e = np.maximum(_direction_basis(-n, 2) @ coef, 0.0).reshape(shading.shape)
-    return np.where(ctx.buf.hit[..., None], e, 0.0)
+    """``[V, H, W, 3]`` the diffuse shading of the opposite normal, E(-n)
+    (:func:`shading_towards`): the light that falls on the far side of the surface."""
+    return shading_towards(ctx, shading, -ctx.buf.normal)
 
 
 class Interreflection(Effect):
