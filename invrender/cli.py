@@ -218,7 +218,9 @@ def relight_cmd(
     run: Path = typer.Argument(..., help="run directory with a material stage"),
     envmap: Path = typer.Option(..., "--envmap", help="equirectangular HDR environment (EXR, Mitsuba's convention)"),
     out: Path = typer.Option(..., "--out", help="output directory: NNNN.exr (with AOVs) and NNNN.png per view"),
-    rotate: float = typer.Option(0.0, "--rotate", help="turn the environment about +y (degrees)"),
+    rotate: float = typer.Option(0.0, "--rotate", help="turn the environment about the up axis (degrees)"),
+    up: str = typer.Option("auto", "--up", help="the world direction the map's top points to: auto (the cameras' "
+                           "mean up, snapped to an axis within 15 deg), +y, -y, +x, -x, +z or -z"),
     spp: int = typer.Option(64, "--spp", help="path-tracing samples per pixel"),
     views: Optional[str] = typer.Option(None, "--views", help="comma-separated dataset view indices (default: all)"),
     cameras: Optional[Path] = typer.Option(None, "--cameras", help="dataset whose cameras to use (default: the fitted one)"),
@@ -230,9 +232,10 @@ def relight_cmd(
     from .export.relight import RelightConfig, relight
 
     _use_variant()
-    info = relight(run, envmap, out, RelightConfig(spp=spp, max_depth=max_depth, rotate_deg=rotate,
+    info = relight(run, envmap, out, RelightConfig(spp=spp, max_depth=max_depth, rotate_deg=rotate, up=up,
                                                    mesh_resolution=mesh_resolution),
                    views=views, cameras=cameras, quiet=quiet)
+    print(f"environment up: {info['up']['chosen']}")
     print(f"relit {len(info['views'])} views in {info['render_seconds']:.1f} s (+{info['bake_seconds']:.1f} s baking) -> {out}")
 
 

@@ -90,3 +90,41 @@ def test_transfer_onto_the_same_geometry_is_the_identity(blob_material_run, tmp_
     assert p > 35.0
     assert main(["transfer", str(c), str(run), "--out", str(tmp_path / "d")]) == 2  # no transfer of a transfer
     assert main(["transfer", str(run), str(run), "--out", str(c)]) == 2  # not empty
+
+
+def test_relight_turns_the_sky_up_and_bad_options_fail_before_the_bake(blob_material_run, tmp_path, capsys):
+    """`--up` turns the environment's top to the world's up (a sky over the object lights its
+    top under +y and its bottom under -y), and out-of-range numbers are one-line errors naming
+    the option (they were a Dr.Jit abort, a floating-point exception and an IndexError)."""
+    from invrender.cli import main
+    from invrender.data.image_io import read_exr_channels, write_exr
+
+    run, _ = blob_material_run
+    sky = np.full((16, 32, 3), 0.02, np.float32)
+    sky[:8] = 2.0  # Mitsuba's envmap: the top rows are +y
+    write_exr(tmp_path / "sky.exr", sky)
+    top_minus_bottom = {}
+    for up in ("+y", "-y"):
+        out = tmp_path / f"relit{up}"
+        assert main(["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(out), "--views", "0",
+                     "--spp", "16", "--mesh-resolution", "48", "--up", up, "--quiet"]) == 0
+        ch = read_exr_channels(out / "0000.exr")
+        lum = (ch["R"] + ch["G"] + ch["B"]) / 3
+        n_y = ch["normal.Y"]
+        inside = ch["A"] > 0.99
+        top_minus_bottom[up] = float(lum[inside & (n_y > 0.5)].mean() - lum[inside & (n_y < -0.5)].mean())
+        assert json.loads((out / "relight.json").read_text())["up"]["chosen"] == up
+    assert top_minus_bottom["+y"] > 0.05 and top_minus_bottom["-y"] < -0.05, top_minus_bottom
+    capsys.readouterr()
+    for argv, option in (
+            (["export", str(run), "--format", "obj", "--out", str(tmp_path / "x.obj"), "--texture-size", "0"],
+             "--texture-size"),
+            (["export", str(run), "--format", "ply", "--out", str(tmp_path / "x.ply"), "--mesh-resolution", "1"],
+             "--mesh-resolution"),
+            (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--spp", "0"],
+             "--spp"),
+            (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--up", "up"],
+             "--up")):
+        assert main(argv) == 2
+        err = capsys.readouterr().err
+        assert err.startswith("invrender: error: ") and option in err, err

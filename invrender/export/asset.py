@@ -32,12 +32,19 @@ class BakedAsset:
     """Mitsuba principled's ``specular`` of the whole object."""
 
 
+MIN_MESH_RESOLUTION = 16
+"""The coarsest marching-cubes grid :func:`bake_asset` accepts (cells per side of the unit box)."""
+
+
 def bake_asset(model, phys, vs, resolution: int = 256, chunk: int = 1 << 16) -> BakedAsset:
     """Marching cubes of the SDF, then the SVBRDF network and the SDF normal at every vertex."""
     import drjit as dr
 
     from ..geometry.mesh import extract_mesh, network_numpy_sdf
 
+    if int(resolution) < MIN_MESH_RESOLUTION:
+        raise InvRenderError(f"mesh resolution {resolution} (--mesh-resolution): the marching-cubes grid needs at "
+                             f"least {MIN_MESH_RESOLUTION} cells a side (default 256)")
     ns = jit()
     try:
         verts, faces = extract_mesh(network_numpy_sdf(model.sdf), resolution, bound=1.0, lipschitz=2.0)

@@ -20,6 +20,7 @@ nearest chart texel (no seams under bilinear filtering).
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -53,6 +54,18 @@ class TexturedAsset:
     specular: float = 0.5
 
 
+MIN_TEXTURE_SIZE, MAX_TEXTURE_SIZE = 16, 16384
+"""The texture sizes :func:`unwrap_and_bake` accepts (texels per side)."""
+
+
+def check_texture_size(size: int) -> None:
+    """An :class:`InvRenderError` naming ``--texture-size`` unless *size* is one that
+    :func:`unwrap_and_bake` can bake."""
+    if not MIN_TEXTURE_SIZE <= int(size) <= MAX_TEXTURE_SIZE:
+        raise InvRenderError(f"texture size {size} (--texture-size): use {MIN_TEXTURE_SIZE} to {MAX_TEXTURE_SIZE} "
+                             f"texels a side (default 1024)")
+
+
 def unwrap_and_bake(asset: BakedAsset, model, phys, vs, size: int = 1024) -> TexturedAsset:
     """UV-unwrap *asset* with xatlas and bake the SVBRDF of *phys* into ``size^2`` textures."""
     import drjit as dr
@@ -60,6 +73,7 @@ def unwrap_and_bake(asset: BakedAsset, model, phys, vs, size: int = 1024) -> Tex
     import xatlas
     from scipy import ndimage
 
+    check_texture_size(size)
     ns = jit()
     vmap, faces, uv = xatlas.parametrize(asset.vertices.astype(np.float32), asset.faces.astype(np.uint32))
     verts = asset.vertices[vmap]
@@ -229,13 +243,13 @@ def write_mitsuba(t: TexturedAsset, light_exr: Path | None, out_dir: Path, camer
 
 def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024, mesh_resolution: int = 256) -> dict:
     """Export the fitted asset of *run* as *fmt* (one of :data:`FORMATS`) to *out*."""
-    import math
-
-    from ..render.scene import MI_TO_CV, world_c2w
+    from ..render.scene import MI_TO_CV, mitsuba_intrinsics, world_c2w
     from .asset import bake_asset, load_fitted
 
     if fmt not in FORMATS:
         raise InvRenderError(f"--format {fmt}: choose one of {', '.join(FORMATS)}")
+    if fmt != "ply":
+        check_texture_size(texture_size)  # before the bake, not after it
     out = Path(out)
     cfg, model, phys, vs = load_fitted(run)
     asset = bake_asset(model, phys, vs, mesh_resolution)
@@ -246,7 +260,8 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         info["files"] = [str(out)]
         return info
     tex = unwrap_and_bake(asset, model, phys, vs, texture_size)
-    info["texture_size"] = texture_size
+    # the UV seams split vertices: count the ones written
+    info.update(vertices=int(len(tex.vertices)), mesh_vertices=int(len(asset.vertices)), texture_size=texture_size)
     if fmt == "obj":
         out.parent.mkdir(parents=True, exist_ok=True)
         info["files"] = [str(p) for p in write_obj(tex, out)]
@@ -256,11 +271,15 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         info["files"] = [str(out)]
     else:
         h, w = vs.resolution
-        K = vs.K[0]
-        cam = {"to_world": world_c2w(vs, 0) @ MI_TO_CV, "fov": math.degrees(2 * math.atan(0.5 * w / K[0, 0])),
-               "ppx": (K[0, 2] + 0.5) / w - 0.5, "ppy": (K[1, 2] + 0.5) / h - 0.5, "width": w, "height": h}
+        intr = mitsuba_intrinsics(vs.K[0], w, h, view=f"{int(vs.view_ids[0]):04d}")
+        cam = {"to_world": world_c2w(vs, 0) @ MI_TO_CV, "fov": intr["fov"],
+               "ppx": intr["principal_point_offset_x"], "ppy": intr["principal_point_offset_y"], "width": w, "height": h}
         light = Path(run) / "envmap.exr"
         path = write_mitsuba(tex, light if light.exists() else None, out, cam)
         info["files"] = [str(path)]
-    (Path(run) / f"export-{fmt}.json").write_text(json.dumps(info, indent=1))
+    record = Path(run) / f"export-{fmt}.json"
+    try:
+        record.write_text(json.dumps(info, indent=1))
+    except OSError as e:  # a read-only run: the export itself is done
+        warnings.warn(f"{record}: not written ({e.strerror}); the export is complete")
     return info

@@ -30,7 +30,11 @@ class RelightConfig:
     max_depth: int = 8
     """Path length (2: direct light only)."""
     rotate_deg: float = 0.0
-    """Rotation of the environment about the world up axis (+y), degrees."""
+    """Rotation of the environment about the world up axis (:attr:`up`), degrees."""
+    up: str = "auto"
+    """Where the environment map's up points in the world: ``auto`` (the cameras' mean up, see
+    :func:`invrender.render.scene.world_up`; the run's own fitted light, ``RUN/envmap.exr``, is
+    already in the world frame and stays as it is), or ``+y``, ``-y``, ``+x``, ``-x``, ``+z``, ``-z``."""
     mesh_resolution: int = 256
     """Marching-cubes grid of the baked mesh."""
     aov_spp: int = 16
@@ -59,12 +63,16 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
     from tqdm import tqdm
 
     from ..data.image_io import read_exr, write_exr, write_png
-    from ..render.scene import (attributed_mesh, perspective_sensor, principled_attribute_bsdf,
-                                roughness_metallic_aov_bsdf, world_c2w)
+    from ..render.scene import (attributed_mesh, envmap_to_world, mitsuba_intrinsics, perspective_sensor,
+                                principled_attribute_bsdf, roughness_metallic_aov_bsdf, world_c2w, world_up)
     from ..variant import set_variant
     from .asset import bake_asset, load_fitted
 
     cfg = cfg or RelightConfig()
+    for name, option, value in (("spp", "--spp", cfg.spp), ("aov_spp", None, cfg.aov_spp),
+                                ("max_depth", "--max-depth", cfg.max_depth)):
+        if int(value) < 1:
+            raise InvRenderError(f"{name} {value}{f' ({option})' if option else ''}: use 1 or more")
     envmap, out = Path(envmap), Path(out)
     if not envmap.exists():
         raise InvRenderError(f"--envmap {envmap}: no such file")
@@ -74,18 +82,25 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
     mi = set_variant()
     t0 = time.perf_counter()
     run_cfg, model, phys, vs = load_fitted(run, cameras)
+    positions = parse_views(views, vs.n_views, vs.view_ids)
+    h, w = vs.resolution
+    for pos in positions:  # cameras Mitsuba cannot render fail before the bake, not after it
+        mitsuba_intrinsics(vs.K[pos], w, h, view=f"{int(vs.view_ids[pos]):04d}")
+    own_light = Path(run) / "envmap.exr"
+    if cfg.up == "auto" and own_light.exists() and own_light.read_bytes() == envmap.read_bytes():
+        up, up_how = np.array([0.0, 1.0, 0.0]), "+y (the run's own fitted light, already in the world frame)"
+    else:  # the rotation is the dataset's: scale_mat only scales and shifts
+        up, up_how = world_up(cfg.up, vs.c2w)
     asset = bake_asset(model, phys, vs, cfg.mesh_resolution)
     t_bake = time.perf_counter() - t0
-    positions = parse_views(views, vs.n_views, vs.view_ids)
     out.mkdir(parents=True, exist_ok=True)
     emitter = {"type": "envmap", "bitmap": mi.Bitmap(np.ascontiguousarray(env, np.float32)),
-               "to_world": mi.ScalarTransform4f().rotate([0, 1, 0], cfg.rotate_deg)}
+               "to_world": mi.ScalarTransform4f(envmap_to_world(up, cfg.rotate_deg))}
 
     def mesh(bsdf):
         return attributed_mesh(mi, "object", asset.vertices, asset.faces, asset.normals, asset.albedo,
                                asset.roughness, asset.metallic, bsdf)
 
-    h, w = vs.resolution
     obj = mesh(principled_attribute_bsdf(asset.specular))
     obj_rm = mesh(roughness_metallic_aov_bsdf())
     integ = mi.load_dict({"type": "path", "max_depth": cfg.max_depth, "hide_emitters": True})
@@ -95,7 +110,8 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
                                                                            "hide_emitters": True}})
     written, t_render = [], time.perf_counter()
     for pos in tqdm(positions, desc="relight", disable=quiet, dynamic_ncols=True):
-        sensor = perspective_sensor(mi, vs.K[pos], world_c2w(vs, pos), w, h, cfg.spp)
+        sensor = perspective_sensor(mi, vs.K[pos], world_c2w(vs, pos), w, h, cfg.spp,
+                                    view=f"{int(vs.view_ids[pos]):04d}")
         scene = mi.load_dict({"type": "scene", "sensor": sensor, "object": obj, "env": emitter})
         scene_rm = mi.load_dict({"type": "scene", "sensor": sensor, "object": obj_rm, "env": emitter})
         seed = cfg.seed + int(vs.view_ids[pos])
@@ -118,6 +134,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
         write_png(out / f"{name}.png", rgb[..., :3])
         written.append(name)
     info = {"run": str(run), "envmap": str(envmap), "views": written, "config": asdict(cfg),
+            "up": {"world": [round(float(x), 6) for x in up], "chosen": up_how},
             "vertices": int(len(asset.vertices)), "bake_seconds": t_bake,
             "render_seconds": time.perf_counter() - t_render}
     (out / "relight.json").write_text(json.dumps(info, indent=1))
