@@ -246,12 +246,16 @@ def export_cmd(
     out: Path = typer.Option(..., "--out", help="output file (ply, obj, glb) or directory (mitsuba)"),
     texture_size: int = typer.Option(1024, "--texture-size", help="baked texture width = height"),
     mesh_resolution: int = typer.Option(256, "--mesh-resolution", help="marching-cubes grid"),
+    up: str = typer.Option("auto", "--up", help="obj, glb: the world direction written as +Y: auto (the cameras' "
+                           "up), +y, -y, +x, -x, +z or -z (ply and mitsuba keep the dataset frame)"),
 ):
     """Export the fitted mesh with its baked material (and, for mitsuba, the fitted light)."""
     from .export.files import export
 
     _use_variant()
-    info = export(run, fmt, out, texture_size=texture_size, mesh_resolution=mesh_resolution)
+    info = export(run, fmt, out, texture_size=texture_size, mesh_resolution=mesh_resolution, up=up)
+    if "up" in info:
+        print(f"+Y is the world's up: {info['up']['chosen']}")
     print(f"exported {info['vertices']} vertices, {info['faces']} faces -> {', '.join(info['files'])}")
 
 

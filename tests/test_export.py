@@ -92,10 +92,13 @@ def test_transfer_onto_the_same_geometry_is_the_identity(blob_material_run, tmp_
     assert main(["transfer", str(run), str(run), "--out", str(c)]) == 2  # not empty
 
 
-def test_relight_turns_the_sky_up_and_bad_options_fail_before_the_bake(blob_material_run, tmp_path, capsys):
-    """`--up` turns the environment's top to the world's up (a sky over the object lights its
-    top under +y and its bottom under -y), and out-of-range numbers are one-line errors naming
+def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_the_bake(blob_material_run, tmp_path, capsys):
+    """`relight --up` turns the environment's top to the world's up (a sky over the object
+    lights its top under +y and its bottom under -y), `export --up` writes that up as +Y, and
+    out-of-range numbers are one-line errors naming
     the option (they were a Dr.Jit abort, a floating-point exception and an IndexError)."""
+    import trimesh
+
     from invrender.cli import main
     from invrender.data.image_io import read_exr_channels, write_exr
 
@@ -115,6 +118,17 @@ def test_relight_turns_the_sky_up_and_bad_options_fail_before_the_bake(blob_mate
         top_minus_bottom[up] = float(lum[inside & (n_y > 0.5)].mean() - lum[inside & (n_y < -0.5)].mean())
         assert json.loads((out / "relight.json").read_text())["up"]["chosen"] == up
     assert top_minus_bottom["+y"] > 0.05 and top_minus_bottom["-y"] < -0.05, top_minus_bottom
+    # the OBJ for other tools is written with the world's up as +Y: a world that is -y up is
+    # turned over (half a turn about +x), and export.json says how to go back
+    verts = {}
+    for up in ("+y", "-y"):
+        path = tmp_path / f"up{up}.obj"
+        assert main(["export", str(run), "--format", "obj", "--out", str(path), "--mesh-resolution", "32",
+                     "--texture-size", "16", "--up", up]) == 0
+        verts[up] = trimesh.load(path, process=False, force="mesh").vertices
+        back = np.array(json.loads((run / "export-obj.json").read_text())["up"]["to_dataset_frame"])
+        np.testing.assert_allclose(back, np.eye(3) if up == "+y" else np.diag([1.0, -1.0, -1.0]), atol=1e-9)
+    np.testing.assert_allclose(verts["-y"], verts["+y"] * [1.0, -1.0, -1.0], atol=1e-5)
     capsys.readouterr()
     for argv, option in (
             (["export", str(run), "--format", "obj", "--out", str(tmp_path / "x.obj"), "--texture-size", "0"],

@@ -241,9 +241,28 @@ def write_mitsuba(t: TexturedAsset, light_exr: Path | None, out_dir: Path, camer
     return path
 
 
-def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024, mesh_resolution: int = 256) -> dict:
-    """Export the fitted asset of *run* as *fmt* (one of :data:`FORMATS`) to *out*."""
-    from ..render.scene import MI_TO_CV, mitsuba_intrinsics, world_c2w
+UPRIGHT_FORMATS = ("obj", "glb")
+"""Formats for other tools (glTF is +Y up; Blender's OBJ import takes +Y up): written turned so
+that the world's up (``up``) is +Y. ``ply`` (for comparison with the dataset, e.g. DTU's
+evaluation) and ``mitsuba`` (whose camera and light are the dataset's) keep the dataset frame."""
+
+
+def upright_rotation(up: np.ndarray) -> np.ndarray:
+    """``[3, 3]`` the rotation that turns the unit world direction *up* to +Y (the inverse of
+    :func:`invrender.render.scene.envmap_to_world`'s turn, without its spin)."""
+    from ..render.scene import envmap_to_world
+
+    return envmap_to_world(up)[:3, :3].T
+
+
+def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024, mesh_resolution: int = 256,
+           up: str = "auto") -> dict:
+    """Export the fitted asset of *run* as *fmt* (one of :data:`FORMATS`) to *out*; ``obj`` and
+    ``glb`` turned so that the world's *up* (``auto``: the cameras' up, see
+    :func:`invrender.render.scene.world_up`; or an axis like ``+y``) is +Y."""
+    import dataclasses
+
+    from ..render.scene import MI_TO_CV, mitsuba_intrinsics, world_c2w, world_up
     from .asset import bake_asset, load_fitted
 
     if fmt not in FORMATS:
@@ -252,6 +271,8 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         check_texture_size(texture_size)  # before the bake, not after it
     out = Path(out)
     cfg, model, phys, vs = load_fitted(run)
+    if fmt in UPRIGHT_FORMATS:
+        up_world, up_how = world_up(up, vs.c2w)
     asset = bake_asset(model, phys, vs, mesh_resolution)
     info = {"run": str(run), "format": fmt, "vertices": int(len(asset.vertices)), "faces": int(len(asset.faces))}
     if fmt == "ply":
@@ -262,6 +283,11 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
     tex = unwrap_and_bake(asset, model, phys, vs, texture_size)
     # the UV seams split vertices: count the ones written
     info.update(vertices=int(len(tex.vertices)), mesh_vertices=int(len(asset.vertices)), texture_size=texture_size)
+    if fmt in UPRIGHT_FORMATS:
+        turn = upright_rotation(up_world)
+        tex = dataclasses.replace(tex, vertices=tex.vertices @ turn.T, normals=tex.normals @ turn.T)
+        info["up"] = {"world": [round(float(x), 6) for x in up_world], "chosen": up_how,
+                      "to_dataset_frame": turn.T.round(9).tolist()}  # x_dataset = M x_file
     if fmt == "obj":
         out.parent.mkdir(parents=True, exist_ok=True)
         info["files"] = [str(p) for p in write_obj(tex, out)]
