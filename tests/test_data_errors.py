@@ -184,6 +184,31 @@ def test_nerf_empty_alpha(tmp_path, scene):
     fails(root, "r_3.png", "empty")
 
 
+def test_nerf_lens_distortion_and_fisheye_are_refused(tmp_path, scene):
+    """instant-ngp / nerfstudio distortion keys were dropped, and distorted photos fitted as
+    pinholes; zero coefficients and pinhole-like models still load."""
+    root = write_nerf(tmp_path, scene)
+    meta = json.loads((root / "transforms_train.json").read_text())
+    (root / "transforms_train.json").write_text(json.dumps({**meta, "camera_model": "OPENCV", "k1": 0.0, "p2": 0.0}))
+    assert load_dataset(root).n_views == scene.n
+    (root / "transforms_train.json").write_text(json.dumps({**meta, "camera_model": "OPENCV", "k1": -0.3}))
+    fails(root, "transforms_train.json", "lens distortion", "'k1': -0.3", "undistort")
+    meta["frames"][2]["camera_model"] = "OPENCV_FISHEYE"
+    (root / "transforms_train.json").write_text(json.dumps(meta))
+    fails(root, "frames[2]", "OPENCV_FISHEYE", "pinhole")
+
+
+def test_nerf_images_of_one_name_cannot_share_an_hdr_file(tmp_path, scene):
+    root = write_nerf(tmp_path, scene, split="train")
+    write_nerf(tmp_path, scene, split="test")
+    from invrender.data.image_io import write_exr
+
+    for i in range(scene.n):
+        write_exr(root / "image_hdr" / f"r_{i}.exr", scene.images[i])
+    assert load_dataset(root, split="train").n_views == scene.n
+    fails(root, "image_hdr", "r_0.exr", "train", "test", "one split at a time", split="all")
+
+
 # ---- LLFF ----------------------------------------------------------------------------------
 
 def test_llff_pose_image_count_mismatch(tmp_path, scene):

@@ -147,6 +147,23 @@ def test_llff_without_masks_warns(tmp_path, scene):
     np.testing.assert_allclose(vs.scale_mat[:3, 3], scene.centre, atol=1e-6)  # cameras aim at the centre
 
 
+def test_llff_picks_the_factor_that_has_masks(tmp_path, scene):
+    """Full-size photos in images/ beside images_2/ and masks_2/: the default factor is 2, the
+    one with masks (it was 1, which loaded the photos without their masks)."""
+    from PIL import Image
+
+    root = write_llff(tmp_path, scene, factor=2)
+    (root / "images").mkdir()
+    for p in sorted((root / "images_2").iterdir()):
+        im = Image.open(p)
+        im.resize((2 * im.width, 2 * im.height)).save(root / "images" / p.name)
+    vs = load_dataset(root)
+    assert vs.resolution == scene.hw and not vs.masks.all()
+    np.testing.assert_array_equal(vs.masks, scene.masks)
+    with pytest.warns(UserWarning, match="no masks"):
+        assert load_dataset(root, factor=1).resolution == (2 * scene.hw[0], 2 * scene.hw[1])
+
+
 def test_detect_format(tmp_path, scene):
     assert detect_format(write_idr(tmp_path / "a", scene)) == "idr"
     assert detect_format(write_nerf(tmp_path / "b", scene)) == "nerf"

@@ -55,3 +55,54 @@ def test_truncated_png_is_reported(tmp_path):
 
     with pytest.raises(DatasetError, match="t.png"):
         read_ldr(tmp_path / "t.png")
+
+
+@pytest.mark.parametrize("planes, greyscale, alpha", [(1, True, False), (2, True, True), (3, False, False),
+                                                      (4, False, True)])
+def test_16_bit_pngs_keep_their_16_bits(tmp_path, planes, greyscale, alpha):
+    """Every 16-bit PNG is read at 16 bits (Pillow cut RGB and RGBA to their high byte:
+    100/65535 read as 0), and a truncated one is still a DatasetError naming it."""
+    import png
+
+    from invrender.errors import DatasetError
+
+    rng = np.random.default_rng(planes)
+    codes = rng.integers(0, 65536, (5, 7, planes)).astype(np.uint16)
+    codes[0, 0] = 100  # under one 8-bit step
+    with open(tmp_path / "a.png", "wb") as f:
+        png.Writer(7, 5, greyscale=greyscale, alpha=alpha, bitdepth=16).write(f, codes.reshape(5, 7 * planes))
+    back = read_ldr(tmp_path / "a.png")
+    assert back.shape == (5, 7, planes) and back.dtype == np.float32
+    np.testing.assert_allclose(back, codes / 65535.0, rtol=0, atol=1e-7)
+    rgb, a = read_image_linear(tmp_path / "a.png")  # sRGB-decoded from the 16-bit codes
+    np.testing.assert_allclose(linear_to_srgb(rgb), np.broadcast_to(codes[..., : planes - alpha] / 65535.0, rgb.shape),
+                               atol=1e-5)
+    assert (a is not None) == alpha
+    data = (tmp_path / "a.png").read_bytes()
+    (tmp_path / "t.png").write_bytes(data[: len(data) // 2])
+    with pytest.raises(DatasetError, match="t.png"):
+        read_ldr(tmp_path / "t.png")
+
+
+def test_a_mask_with_an_opaque_alpha_channel_is_read_from_its_colour(tmp_path):
+    """Tools that save masks as RGBA with alpha 255 everywhere keep the mask in the colour: the
+    constant alpha is not the mask (it made the whole image object); a varying alpha is."""
+    from PIL import Image
+
+    from invrender.data.image_io import read_mask
+
+    mask = np.zeros((8, 8), bool)
+    mask[2:4, 3:5] = True
+    rgba = np.zeros((8, 8, 4), np.uint8)
+    rgba[..., :3] = mask[..., None] * 255
+    rgba[..., 3] = 255
+    Image.fromarray(rgba).save(tmp_path / "opaque.png")
+    got, soft = read_mask(tmp_path / "opaque.png")
+    assert np.array_equal(got, mask) and not soft
+    rgba[..., :3] = 255  # white colour, the mask in the alpha
+    rgba[..., 3] = mask * 255
+    Image.fromarray(rgba).save(tmp_path / "alpha.png")
+    assert np.array_equal(read_mask(tmp_path / "alpha.png")[0], mask)
+    la = np.stack([mask * 255, np.full((8, 8), 255)], -1).astype(np.uint8)
+    Image.fromarray(la, "LA").save(tmp_path / "la.png")
+    assert np.array_equal(read_mask(tmp_path / "la.png")[0], mask)

@@ -59,8 +59,8 @@ def load_dataset(path: str | Path, images: str = "auto", mask_threshold: float =
     photos), ``"ldr"`` or ``"hdr"``. *mask_threshold*: masks (or alpha) >= it are object; soft
     masks are thresholded with a warning. *format*: force a layout instead of detecting it.
     *split*: NeRF split (``train``, ``val``, ``test``, ``all``). *factor*: LLFF downsample
-    factor (``None``: the smallest one with images). Every problem raises :class:`DatasetError`
-    naming the file.
+    factor (``None``: the smallest one with images and masks, else the smallest with images).
+    Every problem raises :class:`DatasetError` naming the file.
     """
     root = _root(path)
     fmt = format or detect_format(root)

@@ -153,10 +153,16 @@ def check_rotation(R: np.ndarray, what: str) -> np.ndarray:
 
 
 def hdr_paths_for(root: Path, ldr_paths: Sequence[Path]) -> list[Path]:
-    """``image_hdr/<stem>.exr`` for each LDR image (used by the NeRF and LLFF layouts)."""
-    out = []
+    """``image_hdr/<stem>.exr`` for each LDR image (used by the NeRF and LLFF layouts). Two
+    images with one stem (``train/r_0.png`` and ``test/r_0.png`` of a NeRF dataset loaded with
+    ``split="all"``) would share one HDR file: that is an error."""
+    out, seen = [], {}
     for p in ldr_paths:
         q = root / HDR_DIR / (p.stem + ".exr")
+        if q in seen:
+            raise DatasetError(f"{q}: the HDR image of both {seen[q]} and {p}, which share the name {p.stem!r}; "
+                               f"load one split at a time, or use images='ldr'")
+        seen[q] = p
         if not q.is_file():
             raise DatasetError(f"{q}: missing HDR image for {p.name}; add it or use images='ldr'")
         out.append(q)

@@ -90,6 +90,8 @@ def read_ldr(path: str | os.PathLike) -> np.ndarray:
 
     ImageFile.LOAD_TRUNCATED_IMAGES = False
     path = Path(path)
+    if _png_bit_depth(path) == 16:
+        return _read_png16(path)
     try:
         with Image.open(path) as im:
             im.load()
@@ -107,6 +109,33 @@ def read_ldr(path: str | os.PathLike) -> np.ndarray:
     if arr.ndim == 2:
         arr = arr[..., None]
     return arr
+
+
+def _png_bit_depth(path: Path) -> int | None:
+    """The bit depth in a PNG's header (IHDR), None for other files and unreadable ones."""
+    try:
+        with open(path, "rb") as f:
+            head = f.read(25)
+    except OSError:
+        return None
+    if len(head) < 25 or head[:8] != b"\x89PNG\r\n\x1a\n" or head[12:16] != b"IHDR":
+        return None
+    return head[24]
+
+
+def _read_png16(path: Path) -> np.ndarray:
+    """A 16-bit PNG (grey, grey + alpha, RGB, RGBA) as float in [0, 1], ``[H, W, C]``, by pypng:
+    Pillow keeps 16 bits for greyscale only and cuts 16-bit colour to its high byte."""
+    import png
+
+    try:
+        width, height, rows, info = png.Reader(filename=str(path)).asDirect()
+        arr = np.vstack([np.asarray(r, np.uint16) for r in rows])
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: file not found") from None
+    except (png.Error, OSError, ValueError) as e:
+        raise DatasetError(f"{path}: unreadable or truncated image ({e})") from None
+    return arr.reshape(height, width, info["planes"]).astype(np.float32) / float(2 ** info["bitdepth"] - 1)
 
 
 def write_png(path: str | os.PathLike, linear: np.ndarray | None = None, *, encoded: np.ndarray | None = None) -> None:
@@ -130,12 +159,13 @@ def write_mask(path: str | os.PathLike, mask: np.ndarray) -> None:
 
 def read_mask(path: str | os.PathLike, threshold: float = 0.5) -> tuple[np.ndarray, bool]:
     """Read a mask PNG -> (bool ``[H, W]``, was_soft). Colour masks use their mean; an alpha
-    channel, if present, is the mask."""
+    channel, if present and not the same everywhere, is the mask (a mask saved as RGBA with
+    alpha 255 throughout holds the mask in its colour)."""
     arr = read_ldr(path)
-    if arr.shape[2] in (2, 4):
+    if arr.shape[2] in (2, 4) and np.ptp(arr[..., -1]) > 0:
         m = arr[..., -1]
     else:
-        m = arr.mean(axis=2)
+        m = arr[..., : (1 if arr.shape[2] in (1, 2) else 3)].mean(axis=2)
     soft = bool(np.any((m > 1.5 / 255.0) & (m < 253.5 / 255.0)))
     return m >= threshold, soft
 

@@ -59,7 +59,7 @@ def load_llff(root: str | Path, images: str = "auto", mask_threshold: float = 0.
     """Load an LLFF dataset (module docstring) as a normalised :class:`ViewSet`.
 
     *factor*: use ``images_<factor>/`` (1: ``images/``); ``None`` picks the smallest factor
-    with images.
+    with images and masks (``masks_<factor>/``), else the smallest with images.
     """
     root = Path(root)
     pb_path = root / POSES
@@ -68,8 +68,8 @@ def load_llff(root: str | Path, images: str = "auto", mask_threshold: float = 0.
     folders = image_folders(root)
     if not folders:
         raise DatasetError(f"{root}: no images/ or images_<f>/ folder with images; add the photos")
-    if factor is None:
-        factor = next(iter(folders))
+    if factor is None:  # the usual layout has images/, images_4/, images_8/ and masks at one factor
+        factor = next((f for f in folders if _mask_folder(root, f) is not None), next(iter(folders)))
     if factor not in folders:
         raise DatasetError(f"{root / f'images_{factor}'}: no such image folder (factor={factor}); "
                            f"available factors: {', '.join(map(str, folders))}")

@@ -11,6 +11,8 @@ A plain ``transforms.json`` (instant-ngp) is read as the train split. ``cx``/``c
 use the continuous convention of COLMAP / instant-ngp (image spans ``[0, W]``); they are moved
 by -0.5 to invrender's pixel-centre convention. Without them the principal point is the image
 centre ``((W-1)/2, (H-1)/2)``. The data has no scale_mat: it is computed from the masks.
+The cameras must be pinholes: a non-zero distortion coefficient (``k1 k2 k3 k4 p1 p2``) or a
+``camera_model`` such as ``OPENCV_FISHEYE`` is an error that asks for undistorted images.
 """
 
 from __future__ import annotations
@@ -72,6 +74,13 @@ def _image_file(json_path: Path, i: int, frame: dict) -> Path:
                        f"fix file_path or add the image")
 
 
+DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
+"""Distortion coefficients of instant-ngp / nerfstudio ``transforms.json``: any non-zero one
+is refused (the model is a pinhole)."""
+PINHOLE_MODELS = ("PINHOLE", "SIMPLE_PINHOLE", "OPENCV", "SIMPLE_RADIAL", "RADIAL")
+"""``camera_model`` values that are a pinhole when their distortion coefficients are 0."""
+
+
 def _intrinsics(meta: dict, frame: dict, hw: tuple[int, int], where: str) -> np.ndarray:
     """``K`` ``[3, 3]`` from frame-level keys, falling back to file-level ones."""
     get = lambda k: frame.get(k, meta.get(k))  # noqa: E731
@@ -96,6 +105,18 @@ def _intrinsics(meta: dict, frame: dict, hw: tuple[int, int], where: str) -> np.
         cy = float(get("cy")) - 0.5 if get("cy") is not None else (H - 1) / 2
     except (TypeError, ValueError) as e:
         raise DatasetError(f"{where}: bad intrinsics value ({e}); fix it") from None
+    model = get("camera_model")
+    if model is not None and str(model).upper() not in PINHOLE_MODELS:
+        raise DatasetError(f"{where}: camera_model {model!r}: invrender models pinhole cameras only; undistort "
+                           f"the images (e.g. COLMAP's image_undistorter) and write camera_model 'PINHOLE'")
+    try:
+        distortion = {k: float(get(k)) for k in DISTORTION_KEYS if get(k) is not None}
+    except (TypeError, ValueError) as e:
+        raise DatasetError(f"{where}: bad distortion value ({e}); fix it") from None
+    if any(v != 0.0 for v in distortion.values()):
+        raise DatasetError(f"{where}: lens distortion {distortion}: invrender models pinhole cameras only, and "
+                           f"fitting distorted photos as pinholes misplaces their pixels; undistort the images "
+                           f"(e.g. COLMAP's image_undistorter) and set the coefficients to 0")
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], np.float64)
     if not np.all(np.isfinite(K)) or fx <= 0 or fy <= 0:
         raise DatasetError(f"{where}: intrinsics are not finite and positive (fx={fx}, fy={fy}); "
