@@ -111,23 +111,26 @@ def fit(
     dataset: Optional[Path] = typer.Argument(None, help="dataset directory (omit with --resume to reuse the run's)"),
     out: Path = typer.Option(..., "--out", help="run directory"),
     preset: Optional[str] = typer.Option(None, "--preset", help="fast (the default) | quality | idr | tiny"),
-    iters: Optional[int] = typer.Option(None, "--iters", help="optimisation steps (default: the preset's)"),
+    iters: Optional[int] = typer.Option(None, "--iters", min=1, help="optimisation steps (default: the preset's)"),
     minutes: Optional[float] = typer.Option(None, "--minutes", help="stop after this wall time, compile included"),
     resume: bool = typer.Option(False, "--resume", help="continue the run in --out from its last checkpoint"),
-    downscale: Optional[int] = typer.Option(None, "--downscale", help="integer downscale of images, masks, intrinsics"),
-    res: Optional[int] = typer.Option(None, "--res", help="resample images to this width instead"),
+    downscale: Optional[int] = typer.Option(None, "--downscale", min=1,
+                                            help="integer downscale of images, masks, intrinsics"),
+    res: Optional[int] = typer.Option(None, "--res", min=8, help="resample images to this width instead"),
     train_cameras: bool = typer.Option(False, "--train-cameras", help="refine per-view poses (IDR's --train_cameras)"),
-    seed: Optional[int] = typer.Option(None, "--seed", help="batch seed"),
+    seed: Optional[int] = typer.Option(None, "--seed", min=0, help="batch seed"),
     deterministic: bool = typer.Option(False, "--deterministic",
                                        help="one Dr.Jit thread: bit-for-bit reproducible runs and resumes (slower)"),
     stage: str = typer.Option("all", "--stage",
-                              help="all (geometry, material and light, [joint]) | geometry | material | joint "
-                                   "(material and joint run on the run in --out)"),
-    material_iters: int = typer.Option(1000, "--material-iters", help="steps of the material-and-light stage"),
+                              help="all (geometry, material and light, then the joint fine-tune when "
+                                   "--joint-iters > 0) | geometry | material | joint (material and joint run on "
+                                   "the run in --out)"),
+    material_iters: int = typer.Option(1000, "--material-iters", min=0,
+                                       help="steps of the material-and-light stage (0: none)"),
     specular_model: str = typer.Option("sg_product", "--specular-model",
                                        help="SG shading of the specular lobe: sg_product (PhySG's) | split_sum "
                                             "(the lobe's exact energy)"),
-    joint_iters: int = typer.Option(0, "--joint-iters",
+    joint_iters: int = typer.Option(0, "--joint-iters", min=0,
                                     help="steps of the optional joint fine-tune of geometry, material and light"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ):
@@ -144,13 +147,17 @@ def fit(
         raise InvRenderError(f"--stage {stage}: use all, geometry, material or joint")
     if specular_model not in SPECULAR_MODELS:
         raise InvRenderError(f"--specular-model {specular_model}: use {' or '.join(SPECULAR_MODELS)}")
+    if minutes is not None and not minutes > 0:
+        raise InvRenderError(f"--minutes {minutes}: give a positive wall time")
     if stage == "material":
-        m = fit_material(out, dataset, MaterialFitConfig(iters=iters or material_iters, specular_model=specular_model),
+        m = fit_material(out, dataset, MaterialFitConfig(iters=iters if iters is not None else material_iters,
+                                                         specular_model=specular_model),
                          quiet=quiet)
         print(f"fitted material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s; light: {out}/envmap.exr")
         return
     if stage == "joint":
-        m = fit_joint(out, dataset, JointFitConfig(iters=iters or joint_iters or JointFitConfig.iters), quiet=quiet)
+        steps = iters if iters is not None else (joint_iters or JointFitConfig.iters)
+        m = fit_joint(out, dataset, JointFitConfig(iters=steps), quiet=quiet)
         print(f"fine-tuned geometry, material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s")
         return
     fixed = [flag for flag, v in (("--preset", preset), ("--downscale", downscale), ("--res", res), ("--seed", seed))
@@ -344,6 +351,8 @@ def main(argv: list[str] | None = None) -> int:
     try:
         rv = app(args=argv, standalone_mode=False)
         if isinstance(rv, int):  # click returns typer.Exit's code in non-standalone mode
+            if rv == 130:  # typer turns Ctrl-C (KeyboardInterrupt) into Exit(130) itself
+                print("invrender: interrupted", file=sys.stderr)
             return rv
     except InvRenderError as e:
         print(f"invrender: error: {e}", file=sys.stderr)

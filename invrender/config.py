@@ -4,10 +4,40 @@
 from __future__ import annotations
 
 import dataclasses
+import json
+import os
 import subprocess
+import tempfile
 from pathlib import Path
 
 from .errors import InvRenderError
+
+
+def write_json(path: str | os.PathLike, obj, **kwargs) -> None:
+    """Write *obj* as JSON (``indent=1`` unless given) to *path* atomically: to a temporary file
+    beside it, renamed onto it, so that an interrupted write leaves the old file or none."""
+    path = Path(path)
+    text = json.dumps(obj, **{"indent": 1, **kwargs})
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.json", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def read_json(path: str | os.PathLike) -> dict:
+    """The JSON in *path*; a missing or unreadable file is an :class:`InvRenderError` naming it."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text())
+    except FileNotFoundError:
+        raise InvRenderError(f"{path}: not found") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise InvRenderError(f"{path}: unreadable JSON ({e}); the write was cut short or the file was edited: "
+                             f"restore it, or start the run again in a new --out") from None
 
 
 def dataclass_from_dict(cls, data: dict, where: str, error: type[InvRenderError] = InvRenderError):

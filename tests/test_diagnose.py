@@ -789,6 +789,26 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
     assert all(set(r) >= {"name", "residual_share", "area_share"} for r in on_disk["where"]["regions"])
     shares = {r["name"]: r for r in on_disk["where"]["regions"]}
     assert shares["silhouette_band"]["area_share"] + shares["interior"]["area_share"] <= 1.0 + 1e-6
+    # per view and per channel too, as shares of the residual against shares of the pixels:
+    # the views partition the analysed pixels, and they are ranked by concentration
+    views = on_disk["where"]["views"]
+    assert sorted(r["view_id"] for r in views) == list(buf.view_ids)
+    assert sum(r["residual_share"] for r in views) == pytest.approx(1.0)
+    assert sum(r["area_share"] for r in views) == pytest.approx(1.0)
+    conc = [r["concentration"] for r in views]
+    assert conc == sorted(conc, reverse=True) and conc[0] > conc[-1]
+    per_view = on_disk["gap"]["per_view_l1"]
+    top = views[0]["view_id"]  # the most concentrated view has the largest mean residual
+    assert per_view[list(buf.view_ids).index(top)] == pytest.approx(max(per_view))
+    assert sum(r["residual_share"] for r in on_disk["where"]["channels"]) == pytest.approx(1.0)
+    # strict JSON (no NaN / Infinity tokens), and each heatmap on its own scale
+    json.loads((tmp_path / "report.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in report.json"))
+    from invrender.diagnose.core import _finite_or_none
+
+    assert _finite_or_none({"a": [float("nan"), 1.5], "b": float("-inf"), "c": "x"}) == {"a": [None, 1.5], "b": None,
+                                                                                          "c": "x"}
+    scales = on_disk["where"]["heatmap_scale"]
+    assert scales["where"] > 0 and scales["residual"] > 0
     for r in on_disk["effects"]:
         if not r.get("skipped"):
             assert set(r) >= {"name", "signature", "l1_before", "l1_after", "heldout_psnr_before",
@@ -796,6 +816,7 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
     assert [r["name"] for r in on_disk["effects"] if r.get("skipped")] == []  # pathtraced ones not requested
     html = (tmp_path / "report.html").read_text()
     assert "data:image/png;base64," in html and "<table>" in html
+    assert "view_" in html and "channel_R" in html and "99th percentile" in html
     for v in range(buf.n_views):
         w = read_exr(tmp_path / "where" / f"{v:04d}.exr", names=("Y",))
         assert w.shape == (48, 48, 1) and (w >= 0).all()
@@ -811,6 +832,27 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
         tot += float(np.abs(np.stack([ch["R"], ch["G"], ch["B"]], -1)).mean(-1)[scored].sum())
         n += float(scored.sum())
     assert tot / n == pytest.approx(on_disk["gap"]["heldout_l1"], rel=1e-4)
+
+
+def test_effects_past_the_budget_are_skipped_rows_with_the_schemas_fields(tmp_path):
+    """A budget spent before an effect is reached skips it: its row keeps every field of the
+    schema (unmeasured ones null), it comes after every measured row, and the verdict is none."""
+    import dataclasses
+
+    from invrender.diagnose.core import analyse
+
+    buf, _ = fake_buffers()
+    rep = analyse(buf, tmp_path, dataclasses.replace(_cfg(), budget_minutes=0.0), quiet=True)
+    assert rep["effects"] and all(r["skipped"] == "budget" for r in rep["effects"])
+    for r in rep["effects"]:
+        assert set(r) >= {"name", "signature", "l1_before", "l1_after", "heldout_psnr_before", "heldout_psnr_after",
+                          "gap_closed", "params"}
+        assert r["l1_after"] is None and r["l1_before"] == pytest.approx(rep["scale_refit"]["l1_before"])
+    assert rep["verdict"]["effect"] == "none"
+    from invrender.diagnose.core import _row_order
+
+    rows = [{"name": "a", "shrink": -0.01}, {"name": "b", "skipped": "budget", "shrink": 0.0}, {"name": "c", "shrink": 0.02}]
+    assert [r["name"] for r in sorted(rows, key=_row_order)] == ["c", "a", "b"]
 
 
 class _Memoriser:

@@ -187,6 +187,43 @@ def test_cli_fit_and_eval(blob_capture, tmp_path, capsys):
     assert main(["fit", str(blob_capture), "--out", str(run), "--preset", "tiny", "--quiet"]) == 2
     assert main(["fit", "--out", str(tmp_path / "nothing"), "--resume"]) == 2
     assert "config.json not found" in capsys.readouterr().err
+    # numbers out of range are refused before anything runs (they were tracebacks, or silently
+    # a 0-step fit, a 2 x 2 fit, or ignored)
+    for bad in (["--iters", "0"], ["--res", "2"], ["--seed", "-1"], ["--downscale", "0"], ["--minutes", "0"],
+                ["--material-iters", "-5"]):
+        assert main(["fit", str(blob_capture), "--out", str(tmp_path / "bad"), *bad, "--quiet"]) == 2, bad
+        assert bad[0] in capsys.readouterr().err, bad
+    assert not (tmp_path / "bad").exists()
+    assert main(["eval", str(run), str(blob_capture), "--spp", "4", "--edge-spp", "2"]) == 2
+    assert "--edge-spp 2" in capsys.readouterr().err
+    import shutil
+
+    # eval scores the run's own captures: another dataset (here the same photos with another
+    # bounding sphere) is refused, it was scored silently
+    other = tmp_path / "other"
+    shutil.copytree(blob_capture, other)
+    cams = dict(np.load(other / "cameras.npz"))
+    for k in [k for k in cams if k.startswith("scale_mat")]:
+        cams[k] = cams[k] * np.array([1.3, 1.3, 1.3, 1.0])[:, None]
+    np.savez(other / "cameras.npz", **cams)
+    assert main(["eval", str(run), str(other), "--spp", "1"]) == 2
+    assert "is not the dataset" in capsys.readouterr().err
+    # a cut-off config.json is an error naming it, not a JSONDecodeError
+
+    cut = tmp_path / "cut"
+    shutil.copytree(run, cut)
+    (cut / "config.json").write_text((run / "config.json").read_text()[:40])
+    assert main(["eval", str(cut), str(blob_capture), "--spp", "1"]) == 2
+    assert f"{cut / 'config.json'}: unreadable JSON" in capsys.readouterr().err
+    # a run stopped before its first checkpoint (Ctrl-C in the sphere pre-fit) resumes from step 0
+    # (it was stuck: "not empty, use --resume", then "no checkpoint")
+    early = tmp_path / "early"
+    (early / "checkpoints").mkdir(parents=True)
+    for name in ("config.json", "meta.json"):
+        shutil.copy(run / name, early / name)
+    assert main(["fit", "--out", str(early), "--resume", "--iters", "5", "--material-iters", "0", "--quiet"]) == 0
+    assert "no checkpoint yet; starting the run from step 0" in capsys.readouterr().err
+    assert json.loads((early / "metrics.json").read_text())["iterations"] == 5
 
 
 def test_edge_supersampling_refines_only_silhouette_pixels(blob_capture, blob_run):

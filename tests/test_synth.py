@@ -99,6 +99,29 @@ def test_refuses_to_overwrite(knot_capture):
         synth(tiny_spec("knot"), knot_capture, quiet=True, **TINY)
 
 
+def test_never_replaces_the_working_directory_or_a_folder_that_is_not_a_capture(tmp_path, monkeypatch):
+    """`synth --out .` rendered, then removed everything in the working directory; and
+    --overwrite replaced any non-empty folder. Both are refused before anything renders."""
+    from conftest import TINY, tiny_spec
+
+    from invrender import synth
+    from invrender.errors import InvRenderError
+
+    work = tmp_path / "work"
+    (work / "inner").mkdir(parents=True)
+    (work / "notes.txt").write_text("keep me")
+    monkeypatch.chdir(work / "inner")
+    for out in (".", "..", str(work / "inner")):
+        with pytest.raises(InvRenderError, match="holds the current directory"):
+            synth(tiny_spec("knot"), out, quiet=True, overwrite=True, **TINY)
+    monkeypatch.chdir(tmp_path)
+    with pytest.raises(InvRenderError, match="not a capture synth wrote"):
+        synth(tiny_spec("knot"), work, quiet=True, overwrite=True, **TINY)
+    assert (work / "notes.txt").read_text() == "keep me"
+    with pytest.raises(InvRenderError, match="seed >= 0"):
+        synth(tiny_spec("knot"), tmp_path / "new", quiet=True, seed=-1, **TINY)
+
+
 @pytest.mark.parametrize("scene", ["bowl", "statue"])
 def test_other_scenes_render(scene, effect_capture):
     d = effect_capture(scene, None)

@@ -28,7 +28,8 @@ from ..errors import InvRenderError
 from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_l1, floor_variance, fold_context,
                       measured_noise, refit_gain)
 from .limits import light_parallax, light_resolution
-from .where import abs_residual, breakdown, floor_status, luminance, make_split, per_channel_breakdown, regions
+from .where import (abs_residual, breakdown, floor_status, luminance, make_split, per_channel_breakdown,
+                    per_view_breakdown, regions)
 
 
 @dataclass
@@ -355,16 +356,19 @@ def _verdict(rows: list[dict], cfg: DiagnoseConfig) -> dict:
             "runner_up_gap_closed": float(second)}
 
 
-def _write_maps(out: Path, ctx: Context, where: np.ndarray, quiet: bool) -> None:
+def _write_maps(out: Path, ctx: Context, where: np.ndarray, quiet: bool) -> dict:
+    """Writes ``where/`` and ``residual/`` (EXR and PNG heatmaps) and returns the heatmaps' colour
+    scales, ``{"where": .., "residual": ..}`` (linear units at full colour)."""
     from tqdm import tqdm
 
     from ..data.image_io import linear_to_srgb, write_exr
-    from .report import heatmap_png
+    from .report import heatmap_png, map_scale
 
     for sub in ("where", "residual"):
         (out / sub).mkdir(parents=True, exist_ok=True)
     res = ctx.residual
-    scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
+    abs_res = np.abs(res).mean(-1)
+    where_scale, res_scale = map_scale(where, ctx.split.domain), map_scale(abs_res, ctx.split.domain)
     rs = linear_to_srgb(np.clip(ctx.buf.photo, 0, 1)) - linear_to_srgb(np.clip(ctx.base, 0, 1))
     scored = ctx.split.eval_mask()
     for v in tqdm(range(ctx.buf.n_views), desc="write maps", disable=quiet, dynamic_ncols=True):
@@ -374,8 +378,9 @@ def _write_maps(out: Path, ctx: Context, where: np.ndarray, quiet: bool) -> None
             "R": res[v, ..., 0], "G": res[v, ..., 1], "B": res[v, ..., 2],
             "srgb.R": rs[v, ..., 0], "srgb.G": rs[v, ..., 1], "srgb.B": rs[v, ..., 2],
             "domain": ctx.split.domain[v].astype(np.float32), "scored": scored[v].astype(np.float32)})
-        heatmap_png(out / "where" / f"{name}.png", where[v], ctx.buf.photo[v], scale)
-        heatmap_png(out / "residual" / f"{name}.png", np.abs(res[v]).mean(-1), ctx.buf.photo[v], scale)
+        heatmap_png(out / "where" / f"{name}.png", where[v], ctx.buf.photo[v], where_scale)
+        heatmap_png(out / "residual" / f"{name}.png", abs_res[v], ctx.buf.photo[v], res_scale)
+    return {"where": where_scale, "residual": res_scale}
 
 
 REFINED_CAMERAS = "pose_error/cameras.npz"
@@ -723,7 +728,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
             if row["name"] == "pose_error":  # its cameras and its map: from those refined on the refit model
                 pose_cameras = (buf2, ext2)
                 extensions["pose_error"] = LIBRARY["pose_error"].remapped(ctx, extensions["pose_error"], buf2, ext2)
-            rows.sort(key=lambda r: -r["shrink"])
+            rows.sort(key=_row_order)
             decision = verdict(rows, cfg, scale_ref, own_gap)
         t_finetune = time.perf_counter() - t1
     cam_buf, pose = pose_cameras
@@ -754,7 +759,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         where = err
         where_source = "|photo - model|"
     where = np.where(split.domain, where, 0.0).astype(np.float32)
-    _write_maps(out, ctx, where, quiet)
+    heatmap_scale = _write_maps(out, ctx, where, quiet)
 
     per_view = [float(err[v][split.domain[v]].mean()) for v in range(buf.n_views)]
     dom = split.domain
@@ -768,8 +773,10 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
                 "scoring": ("two-fold cross-fitting over every view (the run was fitted to other photos)"
                             if split.cross_fitted else "the run's held-out views"),
                 "own_capture": own_gap},
-        "where": {"regions": where_rows, "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
-                  "map_source": where_source, "residual_maps": "residual/"},
+        "where": {"regions": where_rows, "views": per_view_breakdown(err, dom, buf.view_ids),
+                  "channels": per_channel_breakdown(buf.photo, ctx.base, dom), "maps": "where/",
+                  "map_source": where_source, "residual_maps": "residual/",
+                  "heatmap_scale": heatmap_scale},
         "noise": noise_summary(ctx),
         "effects": rows,
         "scale_refit": scale_ref,
@@ -779,10 +786,27 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
                     "analysis": time.perf_counter() - t0,
                     "total": sum((timings or {}).values()) + time.perf_counter() - t0},
     }
-    report = json.loads(json.dumps(report, default=_jsonable))
-    (out / "report.json").write_text(json.dumps(report, indent=1))
+    report = _finite_or_none(json.loads(json.dumps(report, default=_jsonable)))
+    (out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=False))
     write_html(out / "report.html", report, ctx, where)
     return report
+
+
+def _row_order(row: dict) -> tuple:
+    """``effects`` order: by held-out shrink, largest first, the skipped (unmeasured) rows last."""
+    return (bool(row.get("skipped")), -row["shrink"])
+
+
+def _finite_or_none(x):
+    """*x* (JSON-like) with every NaN or infinite float replaced by None: ``json`` writes them
+    as ``NaN`` / ``Infinity``, which are not JSON (a browser's ``JSON.parse`` rejects the file)."""
+    if isinstance(x, float):
+        return x if np.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: _finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, list):
+        return [_finite_or_none(v) for v in x]
+    return x
 
 
 def noise_summary(ctx: Context) -> dict:
@@ -831,8 +855,11 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
                    "anisotropic": buf.anisotropic_change is None and "no anisotropic change rendered"}.get(eff.needs)
         if time.perf_counter() > deadline or missing:
             why = "budget" if time.perf_counter() > deadline else missing
+            # the schema's fields, unmeasured ones null; sorted after every measured row
             rows.append({"name": name, "skipped": why, "signature": None, "supported": False,
-                         "gap_closed": 0.0, "shrink": 0.0, "shrink_se": 0.0})
+                         "l1_before": scale_sc["l1_before"], "l1_after": None,
+                         "heldout_psnr_before": scale_sc["heldout_psnr_before"], "heldout_psnr_after": None,
+                         "gap_closed": 0.0, "shrink": 0.0, "shrink_se": 0.0, "params": {}})
             continue
         t1 = time.perf_counter()
         sig = eff.signature(ctx)
@@ -851,7 +878,7 @@ def run_effects(ctx: Context, cfg: DiagnoseConfig, gap_region: np.ndarray, floor
                      **_row_scores(ctx, scored.prediction, scored.noise, gap_region, floor_abs, scale_ref, scale_err),
                      "params": ext.params, "seconds": time.perf_counter() - t1})
         extensions[name] = ext
-    rows.sort(key=lambda r: -r["shrink"])
+    rows.sort(key=_row_order)
     return rows, extensions, scale_ref
 
 

@@ -34,6 +34,14 @@ def heatmap_rgb(values: np.ndarray, photo_linear: np.ndarray, scale: float) -> n
     return (1 - alpha) * grey * 0.8 + alpha * colormap(t[..., 0])
 
 
+def map_scale(values: np.ndarray, domain: np.ndarray) -> float:
+    """The heatmap scale of a ``[V, H, W]`` map: its 99th percentile inside *domain* (each map
+    its own: the residual on the where-map's scale saturated up to 29 % of the pixels)."""
+    inside = values[domain] if domain.any() else values.reshape(-1)
+    q = float(np.quantile(inside, 0.99)) if inside.size else 0.0
+    return q if q > 0 else 1.0
+
+
 def heatmap_png(path: Path, values: np.ndarray, photo_linear: np.ndarray, scale: float) -> None:
     from ..data.image_io import write_png
 
@@ -200,6 +208,14 @@ def _own_capture_note(own: dict | None) -> str:
             f"the model's own error, the most any effect of theirs can close.{held_note}</p>")
 
 
+def _share_row(r: dict, scale: float = 200.0) -> str:
+    """A table row of a region's residual share against its area share, with bars."""
+    return (f"<tr><td>{html.escape(r['name'])}</td><td>{r['residual_share']:.3f}</td><td>{r['area_share']:.3f}</td>"
+            f"<td>{r['concentration']:.2f}</td><td style='text-align:left'>"
+            f"<span class='bar' style='width:{scale * r['residual_share']:.0f}px'></span><br>"
+            f"<span class='bar2' style='width:{scale * r['area_share']:.0f}px'></span></td></tr>")
+
+
 def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
     from ..data.image_io import linear_to_srgb
 
@@ -227,13 +243,19 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
               f"{html.escape(str(report['scale_refit']['rgb_gain']))}) closes {_fmt(report['scale_refit']['gap_closed'], 3)}"
               f" of the gap; every extension includes it.</p>" if report.get("scale_refit") else ""),
              "<h2>Where</h2><p>Share of the residual against share of the pixels (red: residual, grey: area), "
-             "ranked by concentration.</p><table><tr><th>region</th><th>residual share</th><th>area share</th>"
+             "ranked by concentration (residual share / area share; regions under 1 % of the pixels come last, "
+             "their ratio is noise).</p><table><tr><th>region</th><th>residual share</th><th>area share</th>"
              "<th>concentration</th><th></th></tr>"]
-    for r in report["where"]["regions"]:
-        parts.append(f"<tr><td>{html.escape(r['name'])}</td><td>{r['residual_share']:.3f}</td><td>{r['area_share']:.3f}</td>"
-                     f"<td>{r['concentration']:.2f}</td><td style='text-align:left'>"
-                     f"<span class='bar' style='width:{200 * r['residual_share']:.0f}px'></span><br>"
-                     f"<span class='bar2' style='width:{200 * r['area_share']:.0f}px'></span></td></tr>")
+    parts += [_share_row(r) for r in report["where"]["regions"]]
+    views = report["where"].get("views") or []
+    if views:
+        shown = views if len(views) <= 12 else views[:8] + views[-4:]
+        parts.append("</table><p>Per view, ranked the same way" + (f" ({len(shown)} of {len(views)}: the 8 most and "
+                     f"4 least concentrated; all in <code>report.json</code> <code>where.views</code>)"
+                     if len(shown) < len(views) else "") + ", and per colour channel:</p><table><tr><th>view</th>"
+                     "<th>residual share</th><th>area share</th><th>concentration</th><th></th></tr>")
+        parts += [_share_row(r, scale=200 * len(views) / 4) for r in shown]
+    parts += [_share_row(r) for r in report["where"].get("channels") or [] if "concentration" in r]
     parts.append("</table><h2>Which, and how far</h2><p>Sorted by held-out shrink of the L1 residual. "
                  "Gap closed = (L_base - L_with) / (L_base - L_floor). Scored on "
                  + html.escape(str(gap.get("scoring", "the run's held-out views"))) + ".</p><table><tr><th>effect</th><th>signature</th>"
@@ -263,10 +285,12 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
             parts.append(f"<p>{html.escape(r['name'])}: the fine-tune was skipped ({html.escape(ft['skipped'])}).</p>")
     parts.append(_limits_section(report.get("model_limits")))
     parts.append(_noise_section(report.get("noise")))
-    parts.append("<h2>Views</h2><p>photo · model · |residual| · where (same colour scale; where = "
-                 + html.escape(str(report["where"].get("map_source", ""))) + ")</p>")
     err = np.abs(buf.photo - ctx.base).mean(-1)
-    scale = float(np.quantile(where[ctx.split.domain], 0.99)) if ctx.split.domain.any() else 1.0
+    err_scale, where_scale = map_scale(err, ctx.split.domain), map_scale(where, ctx.split.domain)
+    parts.append(f"<h2>Views</h2><p>photo · model · |residual| (colour scale 0 to {err_scale:.4g}, linear "
+                 f"radiance) · where (0 to {where_scale:.4g}; where = "
+                 + html.escape(str(report["where"].get("map_source", ""))) + "); each scale is its map's 99th "
+                 "percentile over the analysed pixels.</p>")
     worst = list(np.argsort([-float(err[v][ctx.split.domain[v]].mean()) for v in range(buf.n_views)])[:2])
     held = list(ctx.split.held)
     shown = held[::max(1, len(held) // 4)][:4]  # cross-fitted: every view is held out; show 4 of them
@@ -275,8 +299,8 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
         parts.append(f"<div><b>view {buf.view_ids[v]}</b> ({tag})<br>")
         parts.append(_img(linear_to_srgb(np.clip(buf.photo[v], 0, 1)), "photo"))
         parts.append(_img(linear_to_srgb(np.clip(ctx.base[v], 0, 1)), "model"))
-        parts.append(_img(heatmap_rgb(err[v], buf.photo[v], scale), "|photo - model|"))
-        parts.append(_img(heatmap_rgb(where[v], buf.photo[v], scale), "where"))
+        parts.append(_img(heatmap_rgb(err[v], buf.photo[v], err_scale), "|photo - model|"))
+        parts.append(_img(heatmap_rgb(where[v], buf.photo[v], where_scale), "where"))
         parts.append("</div>")
     t = report["timings"]
     parts.append("<p>Timings: " + ", ".join(f"{html.escape(k.replace('_', ' '))} {v:.0f} s" for k, v in t.items())

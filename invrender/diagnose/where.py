@@ -196,11 +196,33 @@ def breakdown(err: np.ndarray, domain: np.ndarray, masks: dict[str, np.ndarray])
     return rows
 
 
+def per_view_breakdown(err: np.ndarray, domain: np.ndarray, view_ids) -> list[dict]:
+    """Each view's share of the total residual (*err* ``[V, H, W]`` inside *domain*) against
+    its share of the pixels, ranked by their ratio, as :func:`breakdown`'s regions."""
+    total, n = float(err[domain].sum()), int(domain.sum())
+    rows = []
+    for v, vid in enumerate(view_ids):
+        m = domain[v]
+        area = float(m.sum()) / max(n, 1)
+        share = float(err[v][m].sum()) / max(total, 1e-12)
+        rows.append({"name": f"view_{int(vid):04d}", "view_id": int(vid), "residual_share": share, "area_share": area,
+                     "concentration": share / area if area > 0 else 0.0,
+                     "mean_abs_residual": float(err[v][m].mean()) if m.any() else 0.0})
+    rows.sort(key=lambda r: -r["concentration"])
+    return rows
+
+
 def per_channel_breakdown(photo, pred, domain) -> list[dict]:
+    """Each colour channel's share of the total |photo - model| against its share of the
+    values (a third each)."""
     d = np.abs(photo - pred)[domain]
     tot = d.sum()
-    return [{"name": f"channel_{c}", "residual_share": float(d[:, i].sum() / max(tot, 1e-12)), "area_share": 1 / 3}
-            for i, c in enumerate("RGB")]
+    rows = []
+    for i, c in enumerate("RGB"):
+        share = float(d[:, i].sum() / max(tot, 1e-12))
+        rows.append({"name": f"channel_{c}", "residual_share": share, "area_share": 1 / 3,
+                     "concentration": 3.0 * share, "mean_abs_residual": float(d[:, i].mean()) if len(d) else 0.0})
+    return rows
 
 
 IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)
@@ -280,9 +302,10 @@ class NoiseModel:
 FLOOR_STATUS = {
     "measured": "the pixel-scale white noise of the training residual, capped at a nominal capture's",
     "masked_by_structure": ("no noise measurable: in every intensity bin the residual's structure grows at "
-                            "least as much under 2 x 2 averaging as white noise would shrink (a polished metal "
-                            "whose reflections the model blurs does this), so the floor is taken as 0 and gap "
-                            "closed is a lower bound (its denominator, L_base - L_floor, an upper bound)"),
+                            "least as much under 2 x 2 averaging as white noise would shrink (detail the model blurs, "
+                            "such as a polished metal's reflections, does this), so the floor holds no sensor "
+                            "noise, only the 8-bit quantisation of LDR photos, and gap closed is a lower bound "
+                            "(its denominator, L_base - L_floor, an upper bound)"),
     "not_measured": "too few training pixels to measure noise; the floor is 0 (8-bit quantisation only for LDR photos)",
 }
 """What ``report.json`` ``noise.floor_status`` (and ``gap.floor_status``) can be, and what each means."""

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
+from ..config import read_json
 from ..errors import InvRenderError
 from .trainer import Model, RunConfig, holdout_split, model_from_checkpoint
 
@@ -23,7 +24,29 @@ def read_run_config(run: str | Path) -> RunConfig:
     cfg_path = Path(run) / "config.json"
     if not cfg_path.exists():
         raise InvRenderError(f"{run}: not a run directory (no config.json); run `invrender fit` first")
-    return RunConfig.from_dict(json.loads(cfg_path.read_text())["config"], where=str(cfg_path))
+    return RunConfig.from_dict(read_json(cfg_path)["config"], where=str(cfg_path))
+
+
+def require_fitted_dataset(run: str | Path, vs) -> None:
+    """An :class:`InvRenderError` unless the (resampled) ViewSet *vs* has the views, resolution
+    and normalisation that ``RUN/meta.json`` recorded when the run was fitted: the held-out
+    views eval scores are only held out on those captures (another dataset was scored silently)."""
+    meta = read_json(Path(run) / "meta.json") if (Path(run) / "meta.json").exists() else None
+    if meta is None:
+        return
+    ids = sorted(meta.get("train_views", []) + meta.get("heldout_views", []))
+    what = []
+    if ids and sorted(int(i) for i in vs.view_ids) != ids:
+        what.append(f"views {list(vs.view_ids)[:6]}... ({vs.n_views}) against {ids[:6]}... ({len(ids)})")
+    if meta.get("resolution") and list(vs.resolution) != list(meta["resolution"]):
+        what.append(f"resolution {list(vs.resolution)} against {meta['resolution']}")
+    if meta.get("scale_mat") is not None and not np.allclose(vs.scale_mat, np.asarray(meta["scale_mat"]),
+                                                             rtol=1e-5, atol=1e-6 * abs(vs.scale_mat[0, 0])):
+        what.append("another scale_mat (the object's bounding sphere)")
+    if what:
+        raise InvRenderError(f"{vs.root} is not the dataset {run} was fitted to ({meta.get('dataset')}): "
+                             f"{'; '.join(what)}; eval scores the run's held-out views of its own captures, so "
+                             f"give that dataset")
 
 
 STAGE_FILES = {"geometry": ("config.json", "metrics.json"),
@@ -138,10 +161,14 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
 
     if spp not in (1, 4, 9, 16):
         raise InvRenderError(f"--spp {spp}: use 1 (pixel centres), 4, 9 or 16 (a stratified grid in each pixel)")
+    if edge_spp and (edge_spp <= spp or round(edge_spp ** 0.5) ** 2 != edge_spp):
+        raise InvRenderError(f"--edge-spp {edge_spp}: use 0 (off) or a square number of rays above --spp {spp} "
+                             f"(16, 25, 36, 49, 64, ...), a stratified grid in each silhouette pixel")
     run = Path(run)
     cfg = read_run_config(run)
     vs_full = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
     vs = resample_viewset(vs_full, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    require_fitted_dataset(run, vs)
     cfg, model = load_run(run, vs, cfg)
     _, held = holdout_split(vs.n_views, cfg.data.holdout_every)
     result: dict = {"run": str(run), "dataset": str(vs.root), "heldout_views": [vs.view_ids[i] for i in held],

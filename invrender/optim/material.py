@@ -441,10 +441,12 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4, edge_spp: int
     from ..camera.pinhole import CameraRig
     from ..metrics import channel_scale, psnr
     from ..render.idr import render_rays, scatter_hits
+    from .evaluate import require_fitted_dataset
 
     ns = jit()
     run = Path(run)
     cfg, vs, train, held, model = run_views_and_geometry(run, dataset)
+    require_fitted_dataset(run, vs)
     _, phys = load_material(run, model)
     model.renderer = phys
     h, w = vs.resolution

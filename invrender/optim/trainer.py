@@ -31,7 +31,7 @@ import numpy as np
 
 from ..appearance.neural_renderer import NeuralRenderer, NeuralRendererConfig
 from ..camera.pinhole import CameraRig
-from ..config import dataclass_from_dict, git_hash
+from ..config import dataclass_from_dict, git_hash, read_json, write_json
 from ..data.image_io import linear_to_srgb
 from ..errors import InvRenderError, NoSurfaceHit
 from ..geometry.sdf import SDFConfig, SDFNetwork
@@ -363,14 +363,14 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if resume:
         if not (out / "config.json").exists():
             raise InvRenderError(f"--resume: {out}/config.json not found; start the run without --resume")
-        saved = json.loads((out / "config.json").read_text())
+        saved = read_json(out / "config.json")
         cfg = RunConfig.from_dict(saved["config"])
         # extend (or shorten) a resumed run, the schedule following; refine its poses from here on
         resumed = apply_overrides(cfg, iters=iters_override, train_cameras=train_cameras, deterministic=deterministic)
         if resumed != cfg:
             cfg = resumed
             saved["config"] = cfg.to_dict()
-            (out / "config.json").write_text(json.dumps(saved, indent=1))
+            write_json(out / "config.json", saved)
         dataset = dataset if dataset is not None else saved["dataset"]
     cfg = cfg or RunConfig()
     if not resume:  # a new run: the overrides replace the config's values
@@ -386,17 +386,16 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     (out / "checkpoints").mkdir(exist_ok=True)
     (out / "previews").mkdir(exist_ok=True)
     if not resume:
-        (out / "config.json").write_text(json.dumps({"dataset": str(Path(vs.root).resolve()), "config": cfg.to_dict()},
-                                                    indent=1))
+        write_json(out / "config.json", {"dataset": str(Path(vs.root).resolve()), "config": cfg.to_dict()})
         import mitsuba as mi
 
-        (out / "meta.json").write_text(json.dumps({
+        write_json(out / "meta.json", {
             "git": git_hash(), "mitsuba": mi.__version__, "drjit": dr.__version__, "variant": mi.variant(),
             "dataset": str(vs.root), "format": vs.format, "train_views": [vs.view_ids[i] for i in train],
             "heldout_views": [vs.view_ids[i] for i in held], "resolution": list(vs.resolution),
             "scale_mat": vs.scale_mat.tolist(),
             "started": time.strftime("%Y-%m-%d %H:%M:%S"),
-        }, indent=1))
+        })
 
     # ---------------------------------------------------------------- data pyramid (training views only)
     fc = cfg.fit
@@ -414,6 +413,13 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     threads_before = dr.thread_count()
     if fc.deterministic:  # before the model: its sphere pre-fit accumulates gradients too
         dr.set_thread_count(1)
+    ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz")) if resume else []
+    if resume and not ckpts:  # stopped before its first checkpoint (Ctrl-C in the sphere pre-fit)
+        import warnings
+
+        warnings.warn(f"--resume: {out}/checkpoints has no checkpoint yet; starting the run from step 0 with "
+                      f"its config.json")
+        resume = False
     t_init = time.perf_counter()
     model = Model(without_sphere_prefit(cfg) if resume else cfg, vs.K[train], vs.c2w[train])
     # the sphere pre-fit runs lazily: finish it here, so the first step's time is the step's
@@ -426,9 +432,6 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
             opt.lr_scale[k] = fc.camera_lr / fc.lr
     start_it = 0
     if resume:
-        ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz"))
-        if not ckpts:
-            raise InvRenderError(f"--resume: no checkpoint in {out}/checkpoints")
         state = _with_new_cameras(dict(np.load(ckpts[-1])), opt.params, ckpts[-1])
         opt.load_numpy(state)
         start_it = int(state["iteration"])
@@ -535,7 +538,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         _write_preview(model, vs, train, held[0], out / "previews" / f"iter-{it:07d}.png", write_png)
     metrics = {"iterations": it, "fit_seconds": fit_seconds, "init_seconds": init_s, "first_step_seconds": compile_s,
                "interrupted": interrupted.requested and it < fc.iters, "mesh": str(mesh_path), "history": history}
-    (out / "metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_json(out / "metrics.json", metrics)
     if interrupted.requested:
         raise KeyboardInterrupt
     return metrics
@@ -569,14 +572,14 @@ def finetune_poses(run: str | Path, out: str | Path, steps: int, camera_lr: floa
     if not ckpts:
         raise InvRenderError(f"{run}/checkpoints: no geometry checkpoint to fine-tune; run the geometry stage first "
                              f"(`invrender fit DATASET --out {run}`)")
-    saved = json.loads((run / "config.json").read_text())
+    saved = read_json(run / "config.json")
     last = ckpts[-1].name
     shutil.copytree(run, out, ignore=lambda d, names: [n for n in names if n == "previews" or (
         Path(d) == run / "checkpoints" and n.startswith("ckpt-") and n != last)])
     (out / "previews").mkdir()
     state = dict(np.load(out / "checkpoints" / last))
     if corrections is not None:  # else the run's own, or zero where it had none (fit's resume)
-        n_train = len(json.loads((run / "meta.json").read_text())["train_views"])
+        n_train = len(read_json(run / "meta.json")["train_views"])
         for k, name in enumerate(("camera.omega", "camera.tau")):
             start = np.asarray(corrections[k]).reshape(-1)
             if start.shape != (3 * n_train,):
@@ -587,7 +590,7 @@ def finetune_poses(run: str | Path, out: str | Path, steps: int, camera_lr: floa
             state[f"adam.v/cam/{name}"] = np.zeros(3 * n_train, np.float32)
         save_npz(out / "checkpoints" / last, state)
     saved["config"]["fit"].update(camera_lr=camera_lr)
-    (out / "config.json").write_text(json.dumps(saved, indent=1))
+    write_json(out / "config.json", saved)
     return fit(None, out, resume=True, iters_override=int(state["iteration"]) + steps, train_cameras=True,
                quiet=quiet)
 
@@ -614,7 +617,7 @@ def refit_with_cameras(run: str | Path, out: str | Path, iters: int, camera_lr: 
     if iters < 1 or material_iters < 1:
         raise InvRenderError(f"the refit needs at least one geometry and one material step, not {iters} and "
                              f"{material_iters}")
-    saved = json.loads((run / "config.json").read_text())
+    saved = read_json(run / "config.json")
     cfg = RunConfig.from_dict(saved["config"], f"{run}/config.json")
     cfg = dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, iters=iters, train_cameras=True,
                                                            camera_lr=camera_lr))

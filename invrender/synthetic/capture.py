@@ -320,13 +320,22 @@ def synth(
     res = int(spec.camera.resolution if res is None else res)
     spp = int(spec.render.spp if spp is None else spp)
     seed = int(spec.render.seed if seed is None else seed)
-    if n_views < 1 or res < 8 or spp < 1:
-        raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1 (got {n_views}, {res}, {spp})")
-    out = Path(out)
+    if n_views < 1 or res < 8 or spp < 1 or seed < 0:
+        raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1, seed >= 0 (got {n_views}, {res}, {spp}, {seed})")
+    given, out = out, Path(out).resolve()
     if out.exists() and not out.is_dir():
-        raise InvRenderError(f"--out {out} is a file; give a directory")
-    if out.exists() and any(out.iterdir()) and not overwrite:
-        raise InvRenderError(f"{out} exists and is not empty; choose another --out or pass --overwrite")
+        raise InvRenderError(f"--out {given} is a file; give a directory")
+    # synth replaces its --out whole: never a folder that holds the working directory, nor
+    # one that is not a capture (it removed everything in `--out .`)
+    if out == Path.cwd().resolve() or out in Path.cwd().resolve().parents:
+        raise InvRenderError(f"--out {given} is or holds the current directory, which synth would replace; "
+                             f"give a new folder, e.g. --out captures/{spec.name}")
+    if out.exists() and any(out.iterdir()):
+        if not overwrite:
+            raise InvRenderError(f"{given} exists and is not empty; choose another --out or pass --overwrite")
+        if not (out / "gt" / "scene.json").is_file():
+            raise InvRenderError(f"--overwrite {given}: it is not a capture synth wrote (no gt/scene.json), and "
+                                 f"--overwrite replaces only those; choose another --out")
     timings: dict[str, float] = {}
     rng = np.random.default_rng(seed)
 
