@@ -115,6 +115,19 @@ def test_mask_size_differs(idr):
     fails(idr, "0003.png", "16x12", "resize")
 
 
+def test_cameras_for_images_of_another_size(idr):
+    """Photos halved with the full-size cameras.npz kept: the principal point falls outside
+    the images, which loaded with only a soft-mask warning."""
+    cams = dict(np.load(idr / "cameras.npz"))
+    keys = sorted(k for k in cams if k.startswith("world_mat_"))
+    # K for twice the size: the principal point on the image's edge, a warning
+    edit_cameras(idr, **{k: cams[k] * np.array([2.0, 2.0, 1.0, 1.0])[:, None] for k in keys})
+    with pytest.warns(UserWarning, match="principal point .* from the centre .* cameras for images of another size"):
+        load_dataset(idr)
+    edit_cameras(idr, **{k: cams[k] * np.array([3.0, 3.0, 1.0, 1.0])[:, None] for k in keys})  # outside: an error
+    fails(idr, "cameras.npz", keys[0], "principal point", "outside", "another size")
+
+
 def test_missing_cameras_npz(idr):
     (idr / "cameras.npz").unlink()
     fails(idr, "cameras.npz", "missing")

@@ -143,6 +143,20 @@ def load_idr(root: str | Path, images: str = "auto", mask_threshold: float = 0.5
     masks, soft = read_masks([mask_files[n] for n in views], imgs.shape[1:3], mask_threshold, img_paths)
     if soft:
         warns.append(soft_warning(soft, mask_threshold))
+    H, W = imgs.shape[1:3]
+    outside = [i for i in range(len(views)) if not (-0.5 <= K[i, 0, 2] <= W - 0.5 and -0.5 <= K[i, 1, 2] <= H - 0.5)]
+    if outside:  # images resized without their cameras: the principal point leaves the image
+        i = outside[0]
+        raise DatasetError(f"{cam_path} [{world_keys[views[i]]}]: principal point ({K[i, 0, 2]:.1f}, {K[i, 1, 2]:.1f}) "
+                           f"lies outside the {W}x{H} (WxH) image {img_paths[i].name} ({len(outside)} views); "
+                           f"the cameras are for images of another size: resize the images back, or scale "
+                           f"world_mat_<n> to them")
+    off = np.abs(K[:, :2, 2] - [(W - 1) / 2, (H - 1) / 2]) / [W, H]  # [n_views, 2], fractions of the size
+    if off.max() > 0.3:  # DTU's is 0.03; a camera for twice the size puts it at the image's edge (0.5)
+        i = int(np.argmax(off.max(1)))
+        warns.append(f"{cam_path} [{world_keys[views[i]]}]: principal point ({K[i, 0, 2]:.1f}, {K[i, 1, 2]:.1f}) "
+                     f"is {100 * off[i].max():.0f} % of the image size from the centre of the {W}x{H} image "
+                     f"{img_paths[i].name}: are the cameras for images of another size?")
     if S is None:  # no scale_mat in the data: K and c2w above are in world units
         S, w = compute_scale_mat(K, c2w, masks, source=str(cam_path))
         warns += [f"{cam_path}: no scale_mat_<n>; normalisation computed from the masks"] + w
