@@ -106,6 +106,20 @@ def test_nerf_round_trip(tmp_path, scene, explicit):
     assert np.linalg.norm(vs.camera_centers, axis=1).min() > 1.0     # object inside the unit sphere
 
 
+def test_nerf_rgba_photos_are_composited_over_black(tmp_path, scene):
+    """The RGB under a PNG's alpha 0 is an exporter's leftover (here white): it is composited
+    away, over the black background the model renders; the object keeps its colour."""
+    from invrender.data.image_io import linear_to_srgb, write_png
+
+    root = write_nerf(tmp_path, scene)
+    rgb = np.ones(scene.hw + (3,))
+    rgb[scene.masks[0]] = linear_to_srgb(scene.images[0])[scene.masks[0]]
+    write_png(root / "train" / "r_0.png", encoded=np.concatenate([rgb, scene.masks[0][..., None]], -1))
+    vs = load_dataset(root)
+    assert vs.images[0][~scene.masks[0]].max() == 0.0
+    np.testing.assert_allclose(vs.images[0][scene.masks[0]], scene.images[0][scene.masks[0]], atol=0.01)
+
+
 def test_nerf_splits(tmp_path, scene):
     write_nerf(tmp_path, scene, "train", views=range(4))
     write_nerf(tmp_path, scene, "test", views=[4, 5])

@@ -4,7 +4,8 @@
                                             level), frames[i].file_path (extension optional, .png tried),
                                             frames[i].transform_matrix (camera-to-world, OpenGL/Blender
                                             axes: x right, y up, z backward)
-    root/<file_path>.png                    RGBA: alpha is the mask, RGB is used as stored (sRGB decoded)
+    root/<file_path>.png                    RGBA: alpha is the mask; RGB (sRGB decoded) is composited over
+                                            black with it, the background the model renders
     root/image_hdr/<stem>.exr               optional linear RGB
 
 A plain ``transforms.json`` (instant-ngp) is read as the train split. ``cx``/``cy`` in the file
@@ -174,6 +175,8 @@ def load_nerf(root: str | Path, images: str = "auto", mask_threshold: float = 0.
         masks, soft = alpha_masks(alphas, ldr_paths, mask_threshold)   # [n_views, H, W]
         if soft:
             warns.append(soft_warning(soft, mask_threshold, "alpha"))
+        if not use_hdr:  # PNG alpha is straight: composite over black, the background the model renders
+            imgs = imgs * np.stack(alphas)[..., None].astype(imgs.dtype)
     elif not any(have_alpha):
         masks = np.ones((len(entries),) + hw, bool)
         warns.append(f"{ldr_paths[0].parent}: images have no alpha channel, so no masks: every pixel is "
