@@ -788,7 +788,10 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
     assert set(on_disk["gap"]) >= {"psnr", "l1", "per_view_l1"} and len(on_disk["gap"]["per_view_l1"]) == buf.n_views
     assert all(set(r) >= {"name", "residual_share", "area_share"} for r in on_disk["where"]["regions"])
     shares = {r["name"]: r for r in on_disk["where"]["regions"]}
-    assert shares["silhouette_band"]["area_share"] + shares["interior"]["area_share"] <= 1.0 + 1e-6
+    # the silhouette band, the interior and the pixels off the object partition the analysed ones
+    parts = ("silhouette_band", "interior", "off_object")
+    assert sum(shares[k]["area_share"] for k in parts) == pytest.approx(1.0)
+    assert sum(shares[k]["residual_share"] for k in parts) == pytest.approx(1.0)
     # per view and per channel too, as shares of the residual against shares of the pixels:
     # the views partition the analysed pixels, and they are ranked by concentration
     views = on_disk["where"]["views"]

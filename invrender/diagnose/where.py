@@ -162,6 +162,8 @@ def regions(buf: ModelBuffers, domain: np.ndarray) -> dict[str, np.ndarray]:
     out = {
         "silhouette_band": domain & (sil <= 2.0),
         "interior": hit & (sil > 2.0),
+        # the rest of the analysed pixels: the background beyond the band, and holes in the model
+        "off_object": domain & (sil > 2.0) & ~hit,
         "cavities": hit & (buf.ambient_occlusion < 0.6),
         "grazing": hit & (n_dot_v < 0.3),
         "highlights": hit & (spec_share > 0.3),
