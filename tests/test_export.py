@@ -2,6 +2,7 @@
 renders what relighting renders."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 
@@ -39,6 +40,8 @@ def test_export_formats(blob_material_run, tmp_path):
     # Mitsuba XML: loads unchanged, and renders view 0 like `invrender relight` does
     out = tmp_path / "mi"
     assert main(["export", str(run), "--format", "mitsuba", "--out", str(out), *small]) == 0
+    listed = json.loads((run / "export-mitsuba.json").read_text())["files"]
+    assert {Path(f).name for f in listed} == {p.name for p in out.iterdir()} and len(listed) == 6
     mi = set_variant()
     scene = mi.load_file(str(out / "scene.xml"))
     img = np.array(mi.render(scene, spp=64, seed=1), np.float32)[..., :3]

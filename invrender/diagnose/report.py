@@ -265,6 +265,10 @@ def write_html(path: Path, report: dict, ctx, where: np.ndarray) -> None:
         if r.get("skipped"):
             parts.append(f"<tr><td>{html.escape(r['name'])}</td><td colspan=9>skipped ({html.escape(r['skipped'])})</td></tr>")
             continue
+        if (r.get("params") or {}).get("already_modelled"):  # shadowing: the base model traces shadow rays
+            parts.append(f"<tr><td>{html.escape(r['name'])}</td><td colspan=9 style='text-align:left'>already in the "
+                         f"model (its renders trace shadow rays): nothing to add, gap closed 0</td></tr>")
+            continue
         parts.append("<tr>" + "".join(f"<td>{_fmt(x)}</td>" for x in [
             r["name"], r["signature"], r["supported"], r["l1_before"], r["l1_after"], r["heldout_psnr_before"],
             r["heldout_psnr_after"], r["gap_closed"], r.get("beyond_scale_gap_closed"), r.get("region_gap_closed")])

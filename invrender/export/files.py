@@ -302,7 +302,8 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
                "ppx": intr["principal_point_offset_x"], "ppy": intr["principal_point_offset_y"], "width": w, "height": h}
         light = Path(run) / "envmap.exr"
         path = write_mitsuba(tex, light if light.exists() else None, out, cam)
-        info["files"] = [str(path)]
+        written = ["mesh.ply", "albedo.exr", "roughness.exr", "metallic.exr"] + (["envmap.exr"] if light.exists() else [])
+        info["files"] = [str(path)] + [str(out / name) for name in written]
     record = Path(run) / f"export-{fmt}.json"
     try:
         record.write_text(json.dumps(info, indent=1))
