@@ -22,6 +22,9 @@ def write_json(path: str | os.PathLike, obj, **kwargs) -> None:
     try:
         with os.fdopen(fd, "w") as f:
             f.write(text)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it owner-only; a run's files are as write_text makes them
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

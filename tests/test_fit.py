@@ -207,7 +207,7 @@ def test_cli_fit_and_eval(blob_capture, tmp_path, capsys):
         cams[k] = cams[k] * np.array([1.3, 1.3, 1.3, 1.0])[:, None]
     np.savez(other / "cameras.npz", **cams)
     assert main(["eval", str(run), str(other), "--spp", "1"]) == 2
-    assert "is not the dataset" in capsys.readouterr().err
+    assert "does not load as the dataset" in capsys.readouterr().err
     # a cut-off config.json is an error naming it, not a JSONDecodeError
 
     cut = tmp_path / "cut"

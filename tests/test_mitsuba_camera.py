@@ -115,6 +115,11 @@ def test_the_environment_is_turned_to_the_cameras_up():
             assert np.linalg.det(m[:3, :3]) == pytest.approx(1.0)
 
     root = Path(__file__).resolve().parents[1]
+    # the map's azimuth does not flip between ups just off -y: its +z goes nearly the same way
+    near = [envmap_to_world(np.array([dx, -1.0, dz]) / np.linalg.norm([dx, -1.0, dz]))[:3, 2]
+            for dx, dz in ((0.0, 0.0), (1e-3, 0.0), (0.0, 1e-3), (-1e-3, 1e-3))]
+    assert min(float(np.dot(near[0], z)) for z in near) > 0.999
+
     _, c2w, _ = camera_rig(load_scene_spec(root / "scenes" / "knot.toml"), 16, 32, np.zeros(3), 1.0)
     with warnings.catch_warnings():
         warnings.simplefilter("error")

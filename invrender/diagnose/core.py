@@ -786,8 +786,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
                     "analysis": time.perf_counter() - t0,
                     "total": sum((timings or {}).values()) + time.perf_counter() - t0},
     }
-    report = _finite_or_none(json.loads(json.dumps(report, default=_jsonable)))
-    (out / "report.json").write_text(json.dumps(report, indent=1, allow_nan=False))
+    report = json.loads(json.dumps(report, default=_jsonable))
+    # strict JSON on disk (NaN / inf as null); the report returned and shown keeps them
+    (out / "report.json").write_text(json.dumps(_finite_or_none(report), indent=1, allow_nan=False))
     write_html(out / "report.html", report, ctx, where)
     return report
 

@@ -70,9 +70,10 @@ def bake_asset(model, phys, vs, resolution: int = 256, chunk: int = 1 << 16) -> 
                       float(phys.svbrdf.cfg.specular))
 
 
-def load_fitted(run: str | Path, cameras=None):
+def load_fitted(run: str | Path, cameras=None, fitted_views: bool = False):
     """(run config, geometry model, physical renderer, views) of a run with a material stage;
-    *cameras*: a dataset path or ViewSet for the cameras (default: the fitted dataset)."""
+    *cameras*: a dataset path or ViewSet for the cameras (default: the fitted dataset);
+    *fitted_views*: also return the fitted dataset's views (a fifth item)."""
     from ..data import load_dataset
     from ..optim.material import load_material, run_views_and_geometry
 
@@ -84,4 +85,4 @@ def load_fitted(run: str | Path, cameras=None):
         if not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
             raise InvRenderError(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's "
                                  f"({vs_fit.root}); the cameras must share the fitted world frame")
-    return cfg, model, phys, vs
+    return (cfg, model, phys, vs, vs_fit) if fitted_views else (cfg, model, phys, vs)

@@ -273,6 +273,9 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
     cfg, model, phys, vs = load_fitted(run)
     if fmt in UPRIGHT_FORMATS:
         up_world, up_how = world_up(up, vs.c2w)
+    if fmt == "mitsuba":  # a camera Mitsuba cannot take fails before the bake, not after it
+        h, w = vs.resolution
+        intr = mitsuba_intrinsics(vs.K[0], w, h, view=f"{int(vs.view_ids[0]):04d}")
     asset = bake_asset(model, phys, vs, mesh_resolution)
     info = {"run": str(run), "format": fmt, "vertices": int(len(asset.vertices)), "faces": int(len(asset.faces))}
     if fmt == "ply":
@@ -296,8 +299,6 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         write_glb(tex, out)
         info["files"] = [str(out)]
     else:
-        h, w = vs.resolution
-        intr = mitsuba_intrinsics(vs.K[0], w, h, view=f"{int(vs.view_ids[0]):04d}")
         cam = {"to_world": world_c2w(vs, 0) @ MI_TO_CV, "fov": intr["fov"],
                "ppx": intr["principal_point_offset_x"], "ppy": intr["principal_point_offset_y"], "width": w, "height": h}
         light = Path(run) / "envmap.exr"

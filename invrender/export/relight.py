@@ -81,7 +81,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
         raise InvRenderError(f"--envmap {envmap}: shape {env.shape}; expected an equirectangular map of aspect 2:1")
     mi = set_variant()
     t0 = time.perf_counter()
-    run_cfg, model, phys, vs = load_fitted(run, cameras)
+    run_cfg, model, phys, vs, vs_fit = load_fitted(run, cameras, fitted_views=True)
     positions = parse_views(views, vs.n_views, vs.view_ids)
     h, w = vs.resolution
     for pos in positions:  # cameras Mitsuba cannot render fail before the bake, not after it
@@ -89,8 +89,8 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
     own_light = Path(run) / "envmap.exr"
     if cfg.up == "auto" and own_light.exists() and own_light.read_bytes() == envmap.read_bytes():
         up, up_how = np.array([0.0, 1.0, 0.0]), "+y (the run's own fitted light, already in the world frame)"
-    else:  # the rotation is the dataset's: scale_mat only scales and shifts
-        up, up_how = world_up(cfg.up, vs.c2w)
+    else:  # the fitted cameras' up (not --cameras'): one world, one sky; scale_mat only scales and shifts
+        up, up_how = world_up(cfg.up, vs_fit.c2w)
     asset = bake_asset(model, phys, vs, cfg.mesh_resolution)
     t_bake = time.perf_counter() - t0
     out.mkdir(parents=True, exist_ok=True)

@@ -44,9 +44,9 @@ def require_fitted_dataset(run: str | Path, vs) -> None:
                                                              rtol=1e-5, atol=1e-6 * abs(vs.scale_mat[0, 0])):
         what.append("another scale_mat (the object's bounding sphere)")
     if what:
-        raise InvRenderError(f"{vs.root} is not the dataset {run} was fitted to ({meta.get('dataset')}): "
-                             f"{'; '.join(what)}; eval scores the run's held-out views of its own captures, so "
-                             f"give that dataset")
+        raise InvRenderError(f"{vs.root} does not load as the dataset {run} was fitted to ({meta.get('dataset')}): "
+                             f"{'; '.join(what)}; give the captures the run was fitted to (if they are, a newer "
+                             f"loader reads them differently: fit them again)")
 
 
 STAGE_FILES = {"geometry": ("config.json", "metrics.json"),

@@ -108,11 +108,17 @@ def run_views_and_geometry(run: Path, dataset=None):
 
     from .evaluate import warn_stopped_stages
 
+    from .evaluate import require_fitted_dataset
+
     cfg = read_run_config(run)
     warn_stopped_stages(run, ("geometry",))
-    if dataset is None:
-        dataset = json.loads((run / "config.json").read_text())["dataset"]
+    own = json.loads((run / "config.json").read_text())["dataset"]
+    dataset = own if dataset is None else dataset
     vs = run_viewset(cfg, dataset)
+    if isinstance(dataset, (str, Path)) and Path(dataset).resolve() == Path(own).resolve():
+        # the run's own captures must load as they did when it was fitted (a loader that now
+        # picks other images, masks or normalisation would misplace the geometry silently)
+        require_fitted_dataset(run, vs)
     train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
     cfg, model = _material_model(run, vs, train)
     return cfg, vs, train, held, model

@@ -105,16 +105,21 @@ def world_up(spec: str, c2w: np.ndarray) -> tuple[np.ndarray, str]:
 def envmap_to_world(up: np.ndarray, rotate_deg: float = 0.0) -> np.ndarray:
     """``[4, 4]`` to_world of a Mitsuba ``envmap`` (whose map has +y up) that puts the map's
     up along *up* (unit, world coordinates), turned by *rotate_deg* about it."""
-    y = np.array([0.0, 1.0, 0.0])
     up = np.asarray(up, np.float64) / np.linalg.norm(up)
+    # the least turn from the map's +y to up; for an up in the lower half, a half turn about +x
+    # first (+y to -y) and then the least turn from -y, so that the map's azimuth does not flip
+    # between ups just off -y (a structure-from-motion frame's usual up)
+    flip = np.eye(3) if up[1] >= 0 else np.diag([1.0, -1.0, -1.0])
+    y = flip @ np.array([0.0, 1.0, 0.0])
     axis, c = np.cross(y, up), float(np.dot(y, up))
     s = float(np.linalg.norm(axis))
-    if s < 1e-9:  # up along +y or -y: no turn, or a half turn about +x
-        align = np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    if s < 1e-9:
+        least = np.eye(3)
     else:
         k = axis / s
         kx = np.array([[0.0, -k[2], k[1]], [k[2], 0.0, -k[0]], [-k[1], k[0], 0.0]])
-        align = np.eye(3) + s * kx + (1.0 - c) * kx @ kx
+        least = np.eye(3) + s * kx + (1.0 - c) * kx @ kx
+    align = least @ flip
     t = math.radians(rotate_deg)
     turn = np.array([[math.cos(t), 0.0, math.sin(t)], [0.0, 1.0, 0.0], [-math.sin(t), 0.0, math.cos(t)]])
     out = np.eye(4)
