@@ -34,9 +34,15 @@ def test_inspect_unusable_exits_nonzero(tmp_path, knot_capture, capsys):
 
     d = tmp_path / "bad"
     shutil.copytree(knot_capture, d)
+    from invrender.data.viewset import decompose_projection
+
     cams = dict(np.load(d / "cameras.npz"))
-    flip = np.diag([-1.0, 1.0, -1.0, 1.0])  # rotate camera 0 by 180 degrees about its y axis
-    cams["world_mat_0"] = flip @ cams["world_mat_0"]
+    # rotate camera 0 by 180 degrees about its y axis, keeping its intrinsics (a bare flip of
+    # world_mat's rows would also move its principal point out of the image, a load error)
+    K = np.eye(4)
+    K[:3, :3] = decompose_projection(cams["world_mat_0"])[0]
+    flip = np.diag([-1.0, 1.0, -1.0, 1.0])
+    cams["world_mat_0"] = K @ flip @ np.linalg.inv(K) @ cams["world_mat_0"]
     np.savez(d / "cameras.npz", **cams)
     assert main(["inspect", str(d)]) == 1
     out = capsys.readouterr().out
