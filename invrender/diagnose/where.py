@@ -189,27 +189,26 @@ def breakdown(err: np.ndarray, domain: np.ndarray, masks: dict[str, np.ndarray])
     rows = []
     for name, m in masks.items():
         m = m & domain
-        area = float(m.sum()) / max(n, 1)
-        share = float(err[m].sum()) / max(total, 1e-12)
-        rows.append({"name": name, "residual_share": share, "area_share": area,
-                     "concentration": share / area if area > 0 else 0.0,
-                     "mean_abs_residual": float(err[m].mean()) if m.any() else 0.0})
+        rows.append(_share_row(name, err[m], float(m.sum()) / max(n, 1), total))
     rows.sort(key=lambda r: (r["area_share"] < 0.01, -r["concentration"]))
     return rows
+
+
+def _share_row(name: str, err_in: np.ndarray, area: float, total: float) -> dict:
+    """A breakdown row: the residual values *err_in* of one part, whose share of the pixels is
+    *area*, against the *total* residual."""
+    share = float(err_in.sum()) / max(total, 1e-12)
+    return {"name": name, "residual_share": share, "area_share": area,
+            "concentration": share / area if area > 0 else 0.0,
+            "mean_abs_residual": float(err_in.mean()) if err_in.size else 0.0}
 
 
 def per_view_breakdown(err: np.ndarray, domain: np.ndarray, view_ids) -> list[dict]:
     """Each view's share of the total residual (*err* ``[V, H, W]`` inside *domain*) against
     its share of the pixels, ranked by their ratio, as :func:`breakdown`'s regions."""
     total, n = float(err[domain].sum()), int(domain.sum())
-    rows = []
-    for v, vid in enumerate(view_ids):
-        m = domain[v]
-        area = float(m.sum()) / max(n, 1)
-        share = float(err[v][m].sum()) / max(total, 1e-12)
-        rows.append({"name": f"view_{int(vid):04d}", "view_id": int(vid), "residual_share": share, "area_share": area,
-                     "concentration": share / area if area > 0 else 0.0,
-                     "mean_abs_residual": float(err[v][m].mean()) if m.any() else 0.0})
+    rows = [{**_share_row(f"view_{int(vid):04d}", err[v][domain[v]], float(domain[v].sum()) / max(n, 1), total),
+             "view_id": int(vid)} for v, vid in enumerate(view_ids)]
     rows.sort(key=lambda r: -r["concentration"])
     return rows
 
@@ -218,13 +217,7 @@ def per_channel_breakdown(photo, pred, domain) -> list[dict]:
     """Each colour channel's share of the total |photo - model| against its share of the
     values (a third each)."""
     d = np.abs(photo - pred)[domain]
-    tot = d.sum()
-    rows = []
-    for i, c in enumerate("RGB"):
-        share = float(d[:, i].sum() / max(tot, 1e-12))
-        rows.append({"name": f"channel_{c}", "residual_share": share, "area_share": 1 / 3,
-                     "concentration": 3.0 * share, "mean_abs_residual": float(d[:, i].mean()) if len(d) else 0.0})
-    return rows
+    return [_share_row(f"channel_{c}", d[:, i], 1 / 3, float(d.sum())) for i, c in enumerate("RGB")]
 
 
 IMMERKAER = np.array([[1, -2, 1], [-2, 4, -2], [1, -2, 1]], np.float32)

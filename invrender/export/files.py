@@ -19,13 +19,13 @@ nearest chart texel (no seams under bilinear filtering).
 
 from __future__ import annotations
 
-import json
 import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..config import write_json
 from ..errors import InvRenderError
 from ..variant import jit
 from .asset import BakedAsset
@@ -307,7 +307,7 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         info["files"] = [str(path)] + [str(out / name) for name in written]
     record = Path(run) / f"export-{fmt}.json"
     try:
-        record.write_text(json.dumps(info, indent=1))
+        write_json(record, info)
     except OSError as e:  # a read-only run: the export itself is done
         warnings.warn(f"{record}: not written ({e.strerror}); the export is complete")
     return info
