@@ -88,6 +88,10 @@ def list_effects():
 def inspect(
     dataset: Path = typer.Argument(..., help="dataset directory (IDR/DTU, NeRF-synthetic or LLFF)"),
     images: str = typer.Option("auto", "--images", help="auto | ldr | hdr"),
+    split: str = typer.Option("train", "--split", help="NeRF-synthetic: train | val | test | all"),
+    factor: Optional[int] = typer.Option(None, "--factor", min=1,
+                                         help="LLFF: read images_<factor>/ (1: images/; default: the smallest "
+                                              "factor with masks)"),
     as_json: bool = typer.Option(False, "--json", help="print the summary as JSON"),
 ):
     """Load and validate a dataset and print a summary; exit 0 only when it is usable."""
@@ -95,7 +99,7 @@ def inspect(
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # the summary lists the loader's warnings
-        vs = load_dataset(dataset, images=images)
+        vs = load_dataset(dataset, images=images, split=split, factor=factor)
     summary = summarize(vs)
     print(json.dumps(summary, indent=1, default=str) if as_json else format_summary(summary))
     if not summary["usable"]:
@@ -117,6 +121,11 @@ def fit(
     downscale: Optional[int] = typer.Option(None, "--downscale", min=1,
                                             help="integer downscale of images, masks, intrinsics"),
     res: Optional[int] = typer.Option(None, "--res", min=8, help="resample images to this width instead"),
+    split: Optional[str] = typer.Option(None, "--split", help="NeRF-synthetic: the views of transforms_<split>.json, "
+                                        "train (the default) | val | test | all"),
+    factor: Optional[int] = typer.Option(None, "--factor", min=1,
+                                         help="LLFF: fit images_<factor>/ (1: images/; default: the smallest factor "
+                                              "with masks); recorded in the run"),
     train_cameras: bool = typer.Option(False, "--train-cameras", help="refine per-view poses (IDR's --train_cameras)"),
     seed: Optional[int] = typer.Option(None, "--seed", min=0, help="batch seed"),
     deterministic: bool = typer.Option(False, "--deterministic",
@@ -149,6 +158,9 @@ def fit(
         raise InvRenderError(f"--specular-model {specular_model}: use {' or '.join(SPECULAR_MODELS)}")
     if minutes is not None and not minutes > 0:
         raise InvRenderError(f"--minutes {minutes}: give a positive wall time")
+    if stage in ("material", "joint") and (split is not None or factor is not None):
+        raise InvRenderError(f"--stage {stage} reads the views {out}/config.json names; drop --split and --factor "
+                             f"(they choose the views of a new run)")
     if stage == "material":
         m = fit_material(out, dataset, MaterialFitConfig(iters=iters if iters is not None else material_iters,
                                                          specular_model=specular_model),
@@ -160,14 +172,15 @@ def fit(
         m = fit_joint(out, dataset, JointFitConfig(iters=steps), quiet=quiet)
         print(f"fine-tuned geometry, material and light: {m['iterations']} steps in {m['fit_seconds']:.0f} s")
         return
-    fixed = [flag for flag, v in (("--preset", preset), ("--downscale", downscale), ("--res", res), ("--seed", seed))
+    fixed = [flag for flag, v in (("--preset", preset), ("--downscale", downscale), ("--res", res), ("--seed", seed),
+                                  ("--split", split), ("--factor", factor))
              if v is not None]
     if resume and fixed:
         raise InvRenderError(f"--resume goes on with {out}/config.json: {', '.join(fixed)} cannot change a run "
                              f"midway; drop {'it' if len(fixed) == 1 else 'them'}, or start a new run in another --out")
     cfg = None if resume else apply_overrides(get_preset(preset or "fast"), iters=iters, minutes=minutes,
                                                downscale=downscale, res=res, train_cameras=train_cameras, seed=seed,
-                                               deterministic=deterministic)
+                                               deterministic=deterministic, factor=factor, split=split)
     if not resume and dataset is None:
         raise InvRenderError("give the DATASET to fit (only --resume can omit it)")
     m = run_fit(dataset, out, cfg, resume=resume, quiet=quiet,

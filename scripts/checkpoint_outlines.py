@@ -19,7 +19,6 @@ from pathlib import Path
 import numpy as np
 
 import invrender  # noqa: F401  (before drjit / mitsuba)
-from invrender.data import load_dataset
 from invrender.metrics import iou, outline_offset_px
 from invrender.optim.evaluate import read_run_config
 from invrender.optim.trainer import model_from_checkpoint
@@ -34,7 +33,7 @@ def main() -> None:
     run = args.run
     names = args.ckpts or [p.name for p in sorted((run / "checkpoints").glob("ckpt-*.npz"))]
     cfg = read_run_config(run)
-    vs = load_dataset(json.loads((run / "config.json").read_text())["dataset"], images=cfg.data.images)
+    vs = cfg.data.load(json.loads((run / "config.json").read_text())["dataset"])
     views = list(range(0, vs.n_views, args.every))
     h, w = vs.resolution
     print("| checkpoint | outline offset (px), mean [min, max] | mask IoU |")

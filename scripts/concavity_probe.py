@@ -37,13 +37,12 @@ def first_heights(path: str, origins: np.ndarray) -> np.ndarray:
 
 def checkpoint_mesh(ckpt: Path, out: Path) -> Path:
     """mesh.ply of a fit's checkpoint, in the dataset's world coordinates."""
-    from invrender.data import load_dataset
     from invrender.optim.trainer import RunConfig, export_mesh, model_from_checkpoint
 
     run = ckpt.parent.parent
     saved = json.loads((run / "config.json").read_text())
     cfg = RunConfig.from_dict(saved["config"], where=str(run / "config.json"))
-    vs = load_dataset(saved["dataset"], images=cfg.data.images)
+    vs = cfg.data.load(saved["dataset"])
     return export_mesh(model_from_checkpoint(cfg, vs.K, vs.c2w, ckpt), vs, out, 192)
 
 

@@ -86,3 +86,8 @@ def test_usage_errors_exit_2_without_traceback(capsys):
     assert main(["no-such-command"]) == 2
     err = capsys.readouterr().err
     assert "Missing argument" in err and "No such command" in err and "Traceback" not in err
+    # the views of a run are chosen when it starts; later stages read the ones it recorded
+    assert main(["fit", "--out", "runs/none", "--stage", "material", "--split", "test"]) == 2
+    assert "drop --split and --factor" in capsys.readouterr().err
+    assert main(["fit", "scenes", "--out", "runs/none", "--split", "tset"]) == 2
+    assert "[data] split = 'tset'" in capsys.readouterr().err

@@ -135,6 +135,7 @@ def test_llff_round_trip(tmp_path, scene):
     vs = load_dataset(tmp_path)
     assert vs.format == "llff" and vs.view_ids == list(range(6)) and vs.warnings == []
     assert [p.parent.name for p in vs.image_paths] == ["images_2"] * 6
+    assert vs.factor == 2 and vs.subset([1, 3]).factor == 2 and vs.view_name(3) == "0003"
     assert_cameras_match(vs, scene)
 
 

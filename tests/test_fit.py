@@ -427,3 +427,41 @@ def test_camera_refinement_recovers_perturbed_poses(tmp_path):
     assert reprojection_px(with_fitted_poses(tmp_path / "run", vs, train, model).c2w) == pytest.approx(refined, rel=1e-6)
     other = dataclasses.replace(vs, root=tmp_path / "another-capture")
     assert with_fitted_poses(tmp_path / "run", other, train, model).c2w is other.c2w
+
+
+def test_a_run_records_the_views_it_read_so_every_later_command_reads_them_again(tmp_path, monkeypatch):
+    """LLFF: the factor the loader picked (the smallest with masks) is written into the run's
+    config.json, so a later loader default cannot switch folders under the run; NeRF: the
+    split given is kept. Bad values are errors naming the [data] field."""
+    from data_fixtures import make_scene, write_llff, write_nerf
+    from invrender.errors import InvRenderError
+    from invrender.optim import trainer
+    from invrender.optim.trainer import DataConfig, RunConfig
+
+    scene = make_scene()
+    llff = write_llff(tmp_path / "llff", scene, factor=2)
+    nerf = write_nerf(tmp_path / "nerf", scene, "train", views=[0, 1, 2, 3])
+    write_nerf(nerf, scene, "test", views=[4, 5])
+    assert DataConfig(split="test").load(nerf).view_ids == [4, 5]
+    assert DataConfig().load(nerf).view_ids == [0, 1, 2, 3]
+    with pytest.raises(InvRenderError, match=r"\[data\] split = 'tset'"):
+        DataConfig(split="tset")
+    with pytest.raises(InvRenderError, match=r"\[data\] factor = -1"):
+        RunConfig.from_dict({"data": {"factor": -1}})
+    with pytest.raises(InvRenderError, match="images_8.*available factors: 2"):
+        DataConfig(factor=8).load(llff)
+
+    class Stop(Exception):
+        pass
+
+    def stop(*a, **k):  # the first step after the run files are written: the data pyramid
+        raise Stop
+
+    monkeypatch.setattr(trainer, "_Level", stop)
+    for root, data, want in ((llff, DataConfig(), (2, "train")), (nerf, DataConfig(split="test"), (0, "test"))):
+        run = tmp_path / f"run-{root.name}"
+        with pytest.raises(Stop):
+            trainer.fit(root, run, dataclasses.replace(_tiny(1), data=data), quiet=True)
+        saved = RunConfig.from_dict(json.loads((run / "config.json").read_text())["config"])
+        assert (saved.data.factor, saved.data.split) == want
+        assert saved.data.load(root).n_views == (6 if root == llff else 2)

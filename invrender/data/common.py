@@ -177,12 +177,12 @@ def gt_dir(root: Path) -> Path | None:
 
 def make_viewset(*, images: np.ndarray, masks: np.ndarray, K: np.ndarray, c2w: np.ndarray,
                  scale_mat: np.ndarray, view_ids: Sequence[int], image_paths: Sequence[Path],
-                 format: str, root: Path, warnings: Sequence[str]) -> ViewSet:
+                 format: str, root: Path, warnings: Sequence[str], factor: int | None = None) -> ViewSet:
     """Build the ViewSet and emit its warnings through :func:`warnings.warn`."""
     for w in warnings:
         _warnings.warn(w, stacklevel=3)
     return ViewSet(images=images, masks=masks, K=np.asarray(K, np.float64), c2w=np.asarray(c2w, np.float64),
                    scale_mat=np.asarray(scale_mat, np.float64), view_ids=[int(v) for v in view_ids],
                    image_paths=list(image_paths), format=format, root=root, gt_dir=gt_dir(root),
-                   warnings=list(warnings))
+                   warnings=list(warnings), factor=factor)
 

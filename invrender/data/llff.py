@@ -139,4 +139,4 @@ def load_llff(root: str | Path, images: str = "auto", mask_threshold: float = 0.
                      f"views; the poses or bounds may use another convention")
     return make_viewset(images=imgs, masks=masks, K=K, c2w=normalize_c2w(c2w_world, S), scale_mat=S,
                         view_ids=ids_from_names(ldr_paths), image_paths=img_paths, format="llff",
-                        root=root, warnings=warns)
+                        root=root, warnings=warns, factor=factor)

@@ -49,10 +49,18 @@ class ViewSet:
     K_files: np.ndarray | None = None
     """Intrinsics ``[n_views, 3, 3]`` at the files' own resolution when the views were
     resampled (:func:`invrender.data.resample.resample_viewset`); ``None``: ``K`` is."""
+    factor: int | None = None
+    """LLFF: the downsample factor of the ``images_<factor>/`` folder read (1: ``images/``);
+    ``None`` for the other layouts."""
 
     @property
     def n_views(self) -> int:
         return int(self.images.shape[0])
+
+    def view_name(self, pos: int) -> str:
+        """The file stem of the view at load position *pos*: its dataset number, 4 digits
+        (``0007``), as in ``image/0007.png`` and the maps invrender writes per view."""
+        return f"{int(self.view_ids[pos]):04d}"
 
     @property
     def resolution(self) -> tuple[int, int]:
@@ -90,7 +98,7 @@ class ViewSet:
             scale_mat=self.scale_mat, view_ids=[self.view_ids[i] for i in idx],
             image_paths=[self.image_paths[i] for i in idx], format=self.format, root=self.root,
             gt_dir=self.gt_dir, warnings=list(self.warnings),
-            K_files=None if self.K_files is None else self.K_files[idx],
+            K_files=None if self.K_files is None else self.K_files[idx], factor=self.factor,
         )
 
 

@@ -56,7 +56,7 @@ def render_layers(fitted, positions: list[int], spp: int = 32, bounces: int = 3,
     h, w = vs.resolution
     direct, full = [], []
     for pos in tqdm(positions, desc="path trace", disable=quiet, dynamic_ncols=True):
-        sensor = perspective_sensor(mi, vs.K[pos], world_c2w(vs, pos), w, h, spp, view=f"{int(vs.view_ids[pos]):04d}")
+        sensor = perspective_sensor(mi, vs.K[pos], world_c2w(vs, pos), w, h, spp, view=vs.view_name(pos))
         seed = int(vs.view_ids[pos])
 
         def render(obj, integ):

@@ -275,7 +275,7 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         up_world, up_how = world_up(up, vs.c2w)
     if fmt == "mitsuba":  # a camera Mitsuba cannot take fails before the bake, not after it
         h, w = vs.resolution
-        intr = mitsuba_intrinsics(vs.K[0], w, h, view=f"{int(vs.view_ids[0]):04d}")
+        intr = mitsuba_intrinsics(vs.K[0], w, h, view=vs.view_name(0))
     asset = bake_asset(model, phys, vs, mesh_resolution)
     info = {"run": str(run), "format": fmt, "vertices": int(len(asset.vertices)), "faces": int(len(asset.faces))}
     if fmt == "ply":

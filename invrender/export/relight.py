@@ -85,7 +85,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
     positions = parse_views(views, vs.n_views, vs.view_ids)
     h, w = vs.resolution
     for pos in positions:  # cameras Mitsuba cannot render fail before the bake, not after it
-        mitsuba_intrinsics(vs.K[pos], w, h, view=f"{int(vs.view_ids[pos]):04d}")
+        mitsuba_intrinsics(vs.K[pos], w, h, view=vs.view_name(pos))
     own_light = Path(run) / "envmap.exr"
     if cfg.up == "auto" and own_light.exists() and own_light.read_bytes() == envmap.read_bytes():
         up, up_how = np.array([0.0, 1.0, 0.0]), "+y (the run's own fitted light, already in the world frame)"
@@ -111,7 +111,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
     written, t_render = [], time.perf_counter()
     for pos in tqdm(positions, desc="relight", disable=quiet, dynamic_ncols=True):
         sensor = perspective_sensor(mi, vs.K[pos], world_c2w(vs, pos), w, h, cfg.spp,
-                                    view=f"{int(vs.view_ids[pos]):04d}")
+                                    view=vs.view_name(pos))
         scene = mi.load_dict({"type": "scene", "sensor": sensor, "object": obj, "env": emitter})
         scene_rm = mi.load_dict({"type": "scene", "sensor": sensor, "object": obj_rm, "env": emitter})
         seed = cfg.seed + int(vs.view_ids[pos])
@@ -123,7 +123,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
         albedo, normal, depth = a[..., 4:7] * inv, a[..., 7:10] * inv, a[..., 10] * inv[..., 0]
         rm = r[..., 4:7] * np.where(r[..., 3:4] > 0, 1.0 / np.maximum(r[..., 3:4], 1e-6), 0.0)
         rgb = np.nan_to_num(rgb)
-        name = f"{int(vs.view_ids[pos]):04d}"
+        name = vs.view_name(pos)
         write_exr(out / f"{name}.exr", {
             "R": rgb[..., 0], "G": rgb[..., 1], "B": rgb[..., 2], "A": rgb[..., 3],
             "albedo.R": albedo[..., 0], "albedo.G": albedo[..., 1], "albedo.B": albedo[..., 2],

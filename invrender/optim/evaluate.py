@@ -154,7 +154,6 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
     again with *edge_spp* (0: off), see :meth:`Model.render_view`."""
     import trimesh
 
-    from ..data import load_dataset
     from ..data.image_io import linear_to_srgb, read_exr
     from ..data.resample import resample_viewset
     from ..metrics import chamfer_l1, iou, normal_angle_deg, outline_offset_px, psnr, sample_surface, ssim
@@ -166,7 +165,7 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
                              f"(16, 25, 36, 49, 64, ...), a stratified grid in each silhouette pixel")
     run = Path(run)
     cfg = read_run_config(run)
-    vs_full = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs_full = cfg.data.load(dataset)
     vs = resample_viewset(vs_full, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
     require_fitted_dataset(run, vs)
     cfg, model = load_run(run, vs, cfg)
@@ -200,7 +199,7 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
                "ssim": ssim(pred, photo), "mask_iou": iou(r["hit"] >= 0.5, m),
                "outline_offset_px": outline_offset_px(r["hit"], m)}
         if vs.gt_dir is not None and (vs.gt_dir / "normal").is_dir() and not cfg.data.downscale > 1 and not cfg.data.res:
-            gt_n = read_exr(vs.gt_dir / "normal" / f"{vs.view_ids[pos]:04d}.exr")
+            gt_n = read_exr(vs.gt_dir / "normal" / f"{vs.view_name(pos)}.exr")
             both = m & (r["hit"] >= 0.999)
             if both.any():
                 rec["normal_error_deg"] = float(normal_angle_deg(r["normal"][both], gt_n[both]).mean())

@@ -93,11 +93,10 @@ def _material_model(run: Path, vs, train):
 
 def run_viewset(cfg, dataset):
     """*dataset* (a capture's path, or a loaded ``ViewSet``) resampled as the run of config
-    *cfg* was fitted (its ``[data]`` images, downscale and resolution)."""
-    from ..data import load_dataset
+    *cfg* was fitted (its ``[data]`` images, split, factor, downscale and resolution)."""
     from ..data.resample import resample_viewset
 
-    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs = cfg.data.load(dataset)
     return resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
 
 
@@ -487,7 +486,7 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4, edge_spp: int
             rough = np.array(scatter_hits(ns.Array3f(p.roughness), out.hit_index, h * w))[0]
             met = np.array(scatter_hits(ns.Array3f(p.metallic), out.hit_index, h * w))[0]
         sel = (m & np.array(out.hit, bool).reshape(h, w)).reshape(-1)
-        name = f"{vs.view_ids[pos]:04d}.exr"
+        name = f"{vs.view_name(pos)}.exr"
         alb_p.append(alb[sel]); alb_t.append(read_exr(gt / "albedo" / name).reshape(-1, 3)[sel])
         rough_p.append(rough[sel]); rough_t.append(read_exr(gt / "roughness" / name).reshape(-1, 3)[sel, 0])
         if (gt / "metallic").is_dir():

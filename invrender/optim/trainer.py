@@ -54,6 +54,32 @@ class DataConfig:
     """Target image width instead of ``downscale`` (0: unused)."""
     holdout_every: int = 8
     """Every k-th view (positions 0, k, 2k, ...) is held out from fitting (0: none)."""
+    factor: int = 0
+    """LLFF captures: read ``images_<factor>/`` and ``masks_<factor>/`` (1: ``images/``). 0: the
+    smallest factor with masks, else the smallest with images; a run records the factor it
+    picked here, so every later command reads the same folder."""
+    split: str = "train"
+    """NeRF-synthetic captures: the views of ``transforms_<split>.json``: ``train``, ``val``,
+    ``test``, or ``all`` (every split file, in that order). The other layouts ignore it."""
+
+    def __post_init__(self):
+        from ..data.nerf import SPLITS
+
+        if self.split not in (*SPLITS, "all"):
+            raise InvRenderError(f"[data] split = {self.split!r}: use one of {', '.join(SPLITS)} or 'all'")
+        if self.factor < 0:
+            raise InvRenderError(f"[data] factor = {self.factor}: use an LLFF images_<factor> folder's factor "
+                                 f"(1, 2, 4, 8, ...), or 0 for the smallest one with masks")
+
+    def load(self, dataset):
+        """*dataset* (a capture's path; a loaded ``ViewSet`` is returned as it is) read with
+        these images, split and factor, at the files' resolution (``downscale`` and ``res``
+        are applied by :func:`invrender.data.resample.resample_viewset`)."""
+        if hasattr(dataset, "images"):
+            return dataset
+        from ..data import load_dataset
+
+        return load_dataset(dataset, images=self.images, split=self.split, factor=self.factor or None)
 
 
 @dataclass
@@ -161,7 +187,8 @@ _LEGACY_DEFAULTS = (("renderer", "reflection_frequencies", 0), ("fit", "mask_hit
 
 
 def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None, res=None,
-                    train_cameras: bool = False, seed=None, deterministic: bool = False) -> RunConfig:
+                    train_cameras: bool = False, seed=None, deterministic: bool = False,
+                    factor=None, split=None) -> RunConfig:
     """A copy of *cfg* with the command-line overrides applied."""
     fit_kw = {}
     if iters is not None:
@@ -179,6 +206,10 @@ def apply_overrides(cfg: RunConfig, *, iters=None, minutes=None, downscale=None,
         data_kw["downscale"] = int(downscale)
     if res is not None:
         data_kw["res"] = int(res)
+    if factor is not None:
+        data_kw["factor"] = int(factor)
+    if split is not None:
+        data_kw["split"] = str(split)
     return dataclasses.replace(cfg, fit=dataclasses.replace(cfg.fit, **fit_kw),
                                data=dataclasses.replace(cfg.data, **data_kw))
 
@@ -353,7 +384,6 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     Returns the final metrics dict (also written to ``metrics.json``)."""
     import drjit as dr
 
-    from ..data import load_dataset
     from ..data.image_io import write_png
     from ..data.resample import block_mean, resample_viewset
 
@@ -377,7 +407,9 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         cfg = apply_overrides(cfg, iters=iters_override, train_cameras=train_cameras, deterministic=deterministic)
     if not resume and out.exists() and any(out.iterdir()):
         raise InvRenderError(f"{out} exists and is not empty; use --resume to continue it or choose another --out")
-    vs = load_dataset(dataset, images=cfg.data.images) if not hasattr(dataset, "images") else dataset
+    vs = cfg.data.load(dataset)
+    if vs.factor is not None and cfg.data.factor != vs.factor:  # the LLFF folder picked: every reload reads it
+        cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, factor=vs.factor))
     vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
     train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
     if not train:
