@@ -777,7 +777,7 @@ def test_vignetting_against_own_captures_reads_the_slope_the_captures_add(tmp_pa
 
 
 def test_clean_capture_answers_none_and_report_schema(tmp_path):
-    from invrender.data.image_io import read_exr
+    from invrender.data.image_io import read_exr, read_exr_channels
     from invrender.diagnose.core import analyse
 
     buf, _ = fake_buffers()
@@ -820,12 +820,20 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
     html = (tmp_path / "report.html").read_text()
     assert "data:image/png;base64," in html and "<table>" in html
     assert "view_" in html and "channel_R" in html and "99th percentile" in html
+    # with no verdict the where-map is the residual's local mean (where.local_mean) inside the domain
+    from invrender.diagnose.where import abs_residual, local_mean
+
+    assert on_disk["where"]["map_source"].startswith("|photo - model|, its local mean")
     for v in range(buf.n_views):
         w = read_exr(tmp_path / "where" / f"{v:04d}.exr", names=("Y",))
         assert w.shape == (48, 48, 1) and (w >= 0).all()
         assert (tmp_path / "residual" / f"{v:04d}.png").exists()
+        ch = read_exr_channels(tmp_path / "residual" / f"{v:04d}.exr")
+        domain = ch["domain"][None] > 0.5
+        res = np.stack([ch["R"], ch["G"], ch["B"]], -1)[None]
+        np.testing.assert_allclose(w[None, ..., 0], local_mean(abs_residual(res, 0 * res), domain)[0:1],
+                                   rtol=1e-4, atol=1e-7)
     # the residual maps re-measure the report's held-out gap on the pixels they mark as scored
-    from invrender.data.image_io import read_exr_channels
 
     tot = n = 0.0
     for vid in on_disk["gap"]["heldout_views"]:
@@ -1120,6 +1128,31 @@ def test_where_ranks_the_region_that_holds_the_gap(tmp_path):
     band = rep["where"]["regions"][ranked.index("silhouette_band")]
     assert band["residual_share"] > 2 * band["area_share"]
     assert ranked.index("silhouette_band") < ranked.index("interior") and ranked.index("silhouette_band") <= 1
+
+
+def test_the_residual_where_map_is_its_local_mean_which_finds_a_faint_patch_in_noise():
+    """The ``none`` verdict's map: the per-pixel |residual| is mostly independent noise; its
+    local mean inside the analysed pixels finds a faint patch the raw map scatters, keeps a
+    constant residual constant up to the domain's edge, and is 0 outside it."""
+    import sys
+
+    from conftest import REPO
+    from invrender.diagnose.where import local_mean
+
+    sys.path.insert(0, str(REPO / "scripts"))
+    from validate_diagnosis import top_iou
+
+    rng = np.random.default_rng(3)
+    domain = np.zeros((4, 64, 64), bool)
+    domain[:, 8:56, 8:56] = True
+    yy, xx = np.mgrid[:64, :64]
+    patch = np.broadcast_to(np.exp(-((yy - 27) ** 2 + (xx - 31) ** 2) / (2 * 8.0 ** 2)), (4, 64, 64))
+    err = np.where(domain, np.abs(1.5 * patch + rng.normal(0, 1, patch.shape)), 0.0)
+    raw = np.mean([top_iou(err[v], patch[v]) for v in range(4)])
+    smooth = local_mean(err, domain)
+    assert np.mean([top_iou(smooth[v], patch[v]) for v in range(4)]) > raw + 0.2
+    np.testing.assert_allclose(local_mean(np.full(domain.shape, 0.3), domain)[domain], 0.3, rtol=1e-6)
+    assert (smooth[~domain] == 0).all()
 
 
 def _exposed_copy(capture, dest, seed: int):

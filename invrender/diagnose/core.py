@@ -28,8 +28,8 @@ from ..errors import InvRenderError
 from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_l1, floor_variance, fold_context,
                       measured_noise, refit_gain)
 from .limits import light_parallax, light_resolution
-from .where import (abs_residual, breakdown, floor_status, luminance, make_split, per_channel_breakdown,
-                    per_view_breakdown, regions)
+from .where import (RESIDUAL_MAP_SIGMA_PX, abs_residual, breakdown, floor_status, local_mean, luminance, make_split,
+                    per_channel_breakdown, per_view_breakdown, regions)
 
 
 @dataclass
@@ -755,9 +755,9 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     elif ext is not None and ext.prediction is not None:
         where = np.abs(ext.prediction - ctx.base).mean(-1)
         where_source = f"|model with {decision['effect']} - model|"
-    else:
-        where = err
-        where_source = "|photo - model|"
+    else:  # the residual, less its pixel-to-pixel noise
+        where = local_mean(err, split.domain)
+        where_source = f"|photo - model|, its local mean (Gaussian sigma {RESIDUAL_MAP_SIGMA_PX:g} px)"
     where = np.where(split.domain, where, 0.0).astype(np.float32)
     heatmap_scale = _write_maps(out, ctx, where, quiet)
 

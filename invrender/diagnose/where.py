@@ -101,6 +101,27 @@ def abs_residual(photo: np.ndarray, pred: np.ndarray) -> np.ndarray:
     return np.abs(photo - pred).mean(-1)
 
 
+RESIDUAL_MAP_SIGMA_PX = 1.5
+"""Gaussian width of the local mean that turns the residual into the ``none`` verdict's
+where-map (:func:`local_mean`): the per-pixel residual is mostly the photos' and the model's
+own noise, independent from pixel to pixel, while an effect's change spans many pixels."""
+
+
+def local_mean(x: np.ndarray, domain: np.ndarray, sigma_px: float = RESIDUAL_MAP_SIGMA_PX) -> np.ndarray:
+    """``[V, H, W]`` Gaussian-weighted mean of *x* over the *domain* pixels about each pixel
+    (normalised convolution: pixels outside the domain neither count nor dilute the edge);
+    0 outside the domain."""
+    from scipy import ndimage
+
+    out = np.zeros(x.shape, np.float32)
+    for v in range(len(x)):
+        inside = domain[v].astype(np.float64)
+        num = ndimage.gaussian_filter(np.where(domain[v], x[v], 0.0).astype(np.float64), sigma_px)
+        den = ndimage.gaussian_filter(inside, sigma_px)
+        out[v] = np.where(domain[v], num / np.maximum(den, 1e-12), 0.0)
+    return out
+
+
 def silhouette_distance(mask: np.ndarray) -> np.ndarray:
     """``[V, H, W]`` distance in pixels to the nearest mask edge (both sides)."""
     from scipy import ndimage
