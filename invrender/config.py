@@ -8,27 +8,39 @@ import json
 import os
 import subprocess
 import tempfile
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Iterator
 
 from .errors import InvRenderError
 
 
-def write_json(path: str | os.PathLike, obj, **kwargs) -> None:
-    """Write *obj* as JSON (``indent=1`` unless given) to *path* atomically: to a temporary file
-    beside it, renamed onto it, so that an interrupted write leaves the old file or none."""
+@contextmanager
+def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
+    """Yield a temporary path beside *path*; rename it onto *path* only on success, so that an
+    interrupted write leaves the old file or none. The file gets the mode a plain ``open``
+    would give it (``0o666`` less the umask), not ``mkstemp``'s owner-only one."""
     path = Path(path)
-    text = json.dumps(obj, **{"indent": 1, **kwargs})
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=".tmp.json", dir=path.parent)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
+    os.close(fd)
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    tmp_path = Path(tmp)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp makes it owner-only; a run's files are as write_text makes them
-        os.replace(tmp, path)
+        yield tmp_path
+        os.replace(tmp_path, path)
     finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+        if tmp_path.exists():
+            tmp_path.unlink()
+
+
+def write_json(path: str | os.PathLike, obj, **kwargs) -> None:
+    """Write *obj* as JSON (``indent=1`` unless given) to *path* atomically (:func:`atomic_path`)."""
+    text = json.dumps(obj, **{"indent": 1, **kwargs})
+    with atomic_path(path) as tmp:
+        tmp.write_text(text)
 
 
 def read_json(path: str | os.PathLike) -> dict:

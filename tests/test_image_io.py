@@ -106,3 +106,29 @@ def test_a_mask_with_an_opaque_alpha_channel_is_read_from_its_colour(tmp_path):
     la = np.stack([mask * 255, np.full((8, 8), 255)], -1).astype(np.uint8)
     Image.fromarray(la, "LA").save(tmp_path / "la.png")
     assert np.array_equal(read_mask(tmp_path / "la.png")[0], mask)
+
+
+def test_written_files_are_readable_as_plain_files_are_and_a_failed_write_keeps_the_old_one(tmp_path):
+    """PNG, EXR and JSON go through a temporary file renamed into place (atomic); the file
+    keeps the mode ``open`` gives (0o666 less the umask), not mkstemp's owner-only 0o600, so
+    a run's envmap.exr, mesh.ply and maps can be shared like its other files."""
+    import os
+
+    from invrender.config import atomic_path, write_json
+
+    old = os.umask(0o022)
+    try:
+        write_png(tmp_path / "a.png", linear=np.full((4, 4, 3), 0.5, np.float32))
+        write_exr(tmp_path / "a.exr", {"Y": np.ones((4, 4), np.float32)})
+        write_json(tmp_path / "sub" / "a.json", {"x": 1})
+        (tmp_path / "plain.txt").write_text("x")
+    finally:
+        os.umask(old)
+    modes = {p.name: p.stat().st_mode & 0o777 for p in tmp_path.rglob("*.*")}
+    assert modes == {"a.png": 0o644, "a.exr": 0o644, "a.json": 0o644, "plain.txt": 0o644}, modes
+    with pytest.raises(RuntimeError):
+        with atomic_path(tmp_path / "a.exr") as tmp:
+            tmp.write_bytes(b"half")
+            raise RuntimeError
+    assert read_exr(tmp_path / "a.exr", names=("Y",)).shape == (4, 4, 1)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.png", "plain.txt", "sub"]  # no leftovers

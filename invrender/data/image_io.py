@@ -9,15 +9,14 @@ never leaves a half-written image behind.
 from __future__ import annotations
 
 import os
-import tempfile
 import warnings
-from contextlib import contextmanager
 from functools import lru_cache
 from pathlib import Path
-from typing import Iterator, Mapping
+from typing import Mapping
 
 import numpy as np
 
+from ..config import atomic_path
 from ..errors import DatasetError
 
 LDR_SUFFIXES = (".png", ".jpg", ".jpeg")
@@ -63,22 +62,6 @@ def linear_to_srgb(x: np.ndarray) -> np.ndarray:
 def quantize_u8(x_encoded: np.ndarray) -> np.ndarray:
     """Encoded values in [0, 1] -> uint8 with rounding."""
     return np.clip(np.rint(np.asarray(x_encoded) * 255.0), 0, 255).astype(np.uint8)
-
-
-@contextmanager
-def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
-    """Yield a temporary path beside *path*; rename it onto *path* only on success."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=f".tmp{path.suffix}", dir=path.parent)
-    os.close(fd)
-    tmp_path = Path(tmp)
-    try:
-        yield tmp_path
-        os.replace(tmp_path, path)
-    finally:
-        if tmp_path.exists():
-            tmp_path.unlink()
 
 
 def read_ldr(path: str | os.PathLike) -> np.ndarray:

@@ -675,7 +675,7 @@ def _no_surface_error(e: Exception, it: int, opt, out: Path, stage: str = "geome
 
 def save_npz(path: Path, arrays: dict) -> None:
     """Write a checkpoint atomically (a crash never leaves a truncated newest file)."""
-    from ..data.image_io import atomic_path
+    from ..config import atomic_path
 
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
@@ -800,7 +800,7 @@ def export_mesh(model: Model, vs, path: Path, resolution: int) -> Path:
         verts, faces = extract_mesh(network_numpy_sdf(model.sdf), resolution, bound=1.0, lipschitz=2.0)
     except ValueError as e:
         raise InvRenderError(f"cannot extract a mesh from the fitted SDF: {e}") from None
-    from ..data.image_io import atomic_path
+    from ..config import atomic_path
 
     verts_world = vs.to_world(verts)
     with atomic_path(path) as tmp:
