@@ -26,10 +26,12 @@ def test_export_formats(blob_material_run, tmp_path):
         assert f" {prop}" in header, header
     ply = trimesh.load(tmp_path / "a.ply", process=False)
     assert len(ply.vertices) > 100
+    assert json.loads((run / "export-ply.json").read_text())["files"] == [str(tmp_path / "a.ply")]
     # OBJ with textures and the PBR extension
     assert main(["export", str(run), "--format", "obj", "--out", str(tmp_path / "b.obj"), *small]) == 0
     mtl = (tmp_path / "b.mtl").read_text()
     assert "map_Kd b_albedo.png" in mtl and "map_Pr" in mtl and "map_Pm" in mtl
+    assert "\nKs 0.5000 0.5000 0.5000\n" in mtl  # the dielectric specular (Blender reads its mean)
     obj = trimesh.load(tmp_path / "b.obj", process=False, force="mesh")
     assert obj.visual.uv is not None and obj.visual.uv.min() >= 0 and obj.visual.uv.max() <= 1
     # glTF binary with a metallic-roughness material
@@ -93,6 +95,12 @@ def test_transfer_onto_the_same_geometry_is_the_identity(blob_material_run, tmp_
     assert p > 35.0
     assert main(["transfer", str(c), str(run), "--out", str(tmp_path / "d")]) == 2  # no transfer of a transfer
     assert main(["transfer", str(run), str(run), "--out", str(c)]) == 2  # not empty
+    # a refused transfer writes nothing: B without a geometry checkpoint leaves no RUN_C behind
+    no_ckpt = tmp_path / "no-ckpt"
+    no_ckpt.mkdir()
+    (no_ckpt / "config.json").write_text((run / "config.json").read_text())
+    assert main(["transfer", str(run), str(no_ckpt), "--out", str(tmp_path / "e")]) == 2
+    assert not (tmp_path / "e").exists()
 
 
 def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_the_bake(blob_material_run, tmp_path, capsys):
@@ -125,9 +133,11 @@ def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_th
     # turned over (half a turn about +x), and export.json says how to go back
     verts = {}
     for up in ("+y", "-y"):
-        path = tmp_path / f"up{up}.obj"
+        path = tmp_path / f"up {up}.obj"  # a space: mtllib and map_* name files without quoting
         assert main(["export", str(run), "--format", "obj", "--out", str(path), "--mesh-resolution", "32",
                      "--texture-size", "16", "--up", up]) == 0
+        assert path.read_text().startswith(f"mtllib up_{up}.mtl\n")
+        assert f"map_Kd up_{up}_albedo.png" in (tmp_path / f"up_{up}.mtl").read_text()
         verts[up] = trimesh.load(path, process=False, force="mesh").vertices
         back = np.array(json.loads((run / "export-obj.json").read_text())["up"]["to_dataset_frame"])
         np.testing.assert_allclose(back, np.eye(3) if up == "+y" else np.diag([1.0, -1.0, -1.0]), atol=1e-9)
@@ -141,7 +151,15 @@ def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_th
             (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--spp", "0"],
              "--spp"),
             (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--up", "up"],
-             "--up")):
+             "--up"),
+            (["export", str(run), "--format", "obj", "--out", str(tmp_path / "x.obj"), "--texture-size", "16384"],
+             "--texture-size"),
+            # an --out the writer cannot take fails before the bake (it was a traceback after it)
+            (["export", str(run), "--format", "glb", "--out", str(tmp_path)], "is a folder"),
+            (["export", str(run), "--format", "obj", "--out", str(tmp_path / "x.glb")], "end in .obj"),
+            (["export", str(run), "--format", "mitsuba", "--out", str(tmp_path / "sky.exr")], "is a file"),
+            (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "sky.exr")],
+             "is a file")):
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("invrender: error: ") and option in err, err

@@ -38,6 +38,18 @@ def test_material_stage_fits_and_recovers_albedo(blob_material_run, blob_capture
     assert 0.0 <= ev["roughness_mae"] < 0.6
     saved = json.loads((run / "material_eval.json").read_text())
     assert saved["albedo_psnr_aligned"] == ev["albedo_psnr_aligned"]
+    # ground truth without roughness maps, and a uniform true albedo (no pattern to correlate):
+    # those metrics are left out or None, not a missing-file error after the renders or a NaN
+    from invrender.data.image_io import write_exr
+
+    partial = tmp_path / "partial-gt"
+    shutil.copytree(blob_capture, partial)
+    shutil.rmtree(partial / "gt" / "roughness")
+    for f in (partial / "gt" / "albedo").glob("*.exr"):
+        write_exr(f, np.full(read_exr(f).shape, 0.5, np.float32))
+    ev2 = evaluate_material(run, partial, spp=1)
+    assert "roughness_mae" not in ev2 and ev2["albedo_correlation"] is None and np.isfinite(ev2["albedo_psnr_raw"])
+    assert json.loads((run / "material_eval.json").read_text())["albedo_correlation"] is None
     # the CLI resumes at the stage
     assert main(["fit", str(blob_capture), "--out", str(run), "--stage", "material", "--iters", "5", "--quiet"]) == 0
     # ... and the rerun replaces the stage: its checkpoint is the one the loaders see

@@ -251,6 +251,26 @@ def test_envmap_to_lobes_recovers_an_sg_map():
     assert abs(full["energy_ratio"] - 1.0) < 0.05
 
 
+def test_the_fit_grid_keeps_a_small_suns_energy_wherever_it_falls():
+    """The map is area-averaged onto the fit grid by solid angle: a 2 x 2 texel sun keeps its
+    radiance x solid angle at any position, poles and the wrap column included (a bilinear
+    zoom dropped it between grid points and inflated it on the pole row), and a smooth map
+    keeps its values."""
+    from invrender.light.sg import _downsample_env
+
+    H, W = 512, 1024
+    for row, col in ((150, 350), (153, 353), (160, 320), (0, 0), (510, 5), (255, 1022)):
+        env = np.zeros((H, W, 3))
+        env[row:row + 2, col:col + 2] = 1e4
+        small = _downsample_env(env, 48)
+        assert small.shape == (48, 96, 3)
+        kept = (small * pixel_solid_angles(48, 96)[..., None]).sum() / (env * pixel_solid_angles(H, W)[..., None]).sum()
+        assert kept == pytest.approx(1.0, abs=1e-9), (row, col)
+    broad = _random_lobes(3, 4, sharp_range=(1.0, 5.0))
+    np.testing.assert_allclose(_downsample_env(lobes_to_envmap(broad, H, W), 48), lobes_to_envmap(broad, 48, 96),
+                               rtol=0.03, atol=0.01)  # texel means against point values
+
+
 @pytest.mark.skipif(not __import__("pathlib").Path(__file__).parents[2].joinpath("shared/data/envmaps").is_dir(),
                     reason="../shared/data/envmaps absent")
 def test_physg_fit_convention_matches_its_map():

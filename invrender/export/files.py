@@ -54,8 +54,26 @@ class TexturedAsset:
     specular: float = 0.5
 
 
-MIN_TEXTURE_SIZE, MAX_TEXTURE_SIZE = 16, 16384
-"""The texture sizes :func:`unwrap_and_bake` accepts (texels per side)."""
+MIN_TEXTURE_SIZE, MAX_TEXTURE_SIZE = 16, 8192
+"""The texture sizes :func:`unwrap_and_bake` accepts (texels per side). The bake holds about
+175 bytes per texel at its peak (0.76 GB at 1024, 1.3 GB at 2048; about 12 GB at 8192)."""
+
+
+FORMAT_SUFFIX = {"ply": ".ply", "obj": ".obj", "glb": ".glb"}
+"""The file name ending each single-file format is read by (``mitsuba`` writes a folder)."""
+
+
+def check_out_path(out: Path, directory: bool, suffix: str | None = None, option: str = "--out") -> None:
+    """An :class:`InvRenderError` naming *option* unless *out* can be written: a file (not an
+    existing folder) ending in *suffix*, or with *directory* a folder (not an existing file).
+    Checked before the bake, which takes minutes."""
+    if directory and out.exists() and not out.is_dir():
+        raise InvRenderError(f"{option} {out}: is a file; give a folder (it is made if missing)")
+    if not directory and out.is_dir():
+        name = f"{out.name or 'out'}{suffix or ''}"
+        raise InvRenderError(f"{option} {out}: is a folder; give a file name, e.g. {out / name}")
+    if suffix and out.suffix.lower() != suffix:
+        raise InvRenderError(f"{option} {out}: this format's files end in {suffix}; name it {out.with_suffix(suffix)}")
 
 
 def check_texture_size(size: int) -> None:
@@ -149,15 +167,19 @@ def write_ply(asset: BakedAsset, path: Path) -> None:
 def write_obj(t: TexturedAsset, path: Path) -> list[Path]:
     from PIL import Image
 
-    stem = path.with_suffix("")
+    # mtllib and map_* name files without quoting: the names written beside the OBJ have no spaces
+    stem = path.parent / path.stem.replace(" ", "_")
     files = {"albedo": Path(f"{stem}_albedo.png"), "roughness": Path(f"{stem}_roughness.png"),
              "metallic": Path(f"{stem}_metallic.png")}
     Image.fromarray(_srgb_u8(t.albedo)).save(files["albedo"])
     Image.fromarray(_u8(t.roughness)).save(files["roughness"])
     Image.fromarray(_u8(t.metallic)).save(files["metallic"])
-    mtl = path.with_suffix(".mtl")
-    mtl.write_text("# invrender: baked SVBRDF (PBR extension: Pr roughness, Pm metallic)\n"
-                   "newmtl invrender\nKd 1 1 1\nKs 0 0 0\nPr 1\nPm 1\n"
+    mtl = Path(f"{stem}.mtl")
+    # Ks: the dielectric specular level (Blender's importer reads its mean as the Principled
+    # BSDF's "Specular IOR Level", 0.5 = 4 % reflectance); Pr and Pm scale the PBR maps
+    ks = f"{t.specular:.4f}"
+    mtl.write_text("# invrender: baked SVBRDF (PBR extension: Pr roughness, Pm metallic; linear maps)\n"
+                   f"newmtl invrender\nKd 1 1 1\nKs {ks} {ks} {ks}\nPr 1\nPm 1\n"
                    f"map_Kd {files['albedo'].name}\nmap_Pr {files['roughness'].name}\nmap_Pm {files['metallic'].name}\n")
     lines = [f"mtllib {mtl.name}", "o invrender"]
     lines += [f"v {x:.6f} {y:.6f} {z:.6f}" for x, y, z in t.vertices]
@@ -270,6 +292,7 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
     if fmt != "ply":
         check_texture_size(texture_size)  # before the bake, not after it
     out = Path(out)
+    check_out_path(out, directory=fmt == "mitsuba", suffix=FORMAT_SUFFIX.get(fmt))
     cfg, model, phys, vs = load_fitted(run)
     if fmt in UPRIGHT_FORMATS:
         up_world, up_how = world_up(up, vs.c2w)
@@ -282,7 +305,7 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         out.parent.mkdir(parents=True, exist_ok=True)
         write_ply(asset, out)
         info["files"] = [str(out)]
-        return info
+        return _record(run, fmt, info)
     tex = unwrap_and_bake(asset, model, phys, vs, texture_size)
     # the UV seams split vertices: count the ones written
     info.update(vertices=int(len(tex.vertices)), mesh_vertices=int(len(asset.vertices)), texture_size=texture_size)
@@ -305,6 +328,11 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
         path = write_mitsuba(tex, light if light.exists() else None, out, cam)
         written = ["mesh.ply", "albedo.exr", "roughness.exr", "metallic.exr"] + (["envmap.exr"] if light.exists() else [])
         info["files"] = [str(path)] + [str(out / name) for name in written]
+    return _record(run, fmt, info)
+
+
+def _record(run, fmt: str, info: dict) -> dict:
+    """Writes *info* (what was exported where) to ``RUN/export-FMT.json`` and returns it."""
     record = Path(run) / f"export-{fmt}.json"
     try:
         write_json(record, info)

@@ -67,6 +67,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
                                 principled_attribute_bsdf, roughness_metallic_aov_bsdf, world_c2w, world_up)
     from ..variant import set_variant
     from .asset import bake_asset, load_fitted
+    from .files import check_out_path
 
     cfg = cfg or RelightConfig()
     for name, option, value in (("spp", "--spp", cfg.spp), ("aov_spp", None, cfg.aov_spp),
@@ -74,6 +75,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
         if int(value) < 1:
             raise InvRenderError(f"{name} {value}{f' ({option})' if option else ''}: use 1 or more")
     envmap, out = Path(envmap), Path(out)
+    check_out_path(out, directory=True)
     if not envmap.exists():
         raise InvRenderError(f"--envmap {envmap}: no such file")
     env = read_exr(envmap)[..., :3]

@@ -40,19 +40,23 @@ def transfer(run_a: str | Path, run_b: str | Path, out: str | Path) -> dict:
         raise InvRenderError(f"{run_a}: is itself a transfer; transfer from the original run")
     if out.exists() and any(out.iterdir()):
         raise InvRenderError(f"{out} exists and is not empty; choose another --out")
-    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
-    for name in ("config.json", "meta.json", "mesh.ply"):
-        if (run_b / name).exists():
-            shutil.copy2(run_b / name, out / name)
-    shutil.copy2(_latest(run_b, "ckpt-*.npz"), out / "checkpoints" / "ckpt-0000000.npz")
-    shutil.copy2(run_a / "material_config.json", out / "material_config.json")
-    shutil.copy2(_latest(run_a, "material-*.npz"), out / "checkpoints" / "material-0000000.npz")
-    shutil.copy2(_latest(run_a, "ckpt-*.npz"), out / "checkpoints" / "source-geometry.npz")
-    shutil.copy2(run_a / "config.json", out / "source_config.json")
     light_run = run_b if (run_b / "light_sg.npy").exists() else run_a
-    shutil.copy2(light_run / "light_sg.npy", out / "light_sg.npy")
+    if not (light_run / "light_sg.npy").exists():
+        raise InvRenderError(f"{run_a}/light_sg.npy: missing; fit its material stage again")
+    # every source is found before anything is written, so a refused transfer leaves no RUN_C
+    copies = [(run_b / name, out / name) for name in ("config.json", "meta.json", "mesh.ply")
+              if (run_b / name).exists()]
+    copies += [(_latest(run_b, "ckpt-*.npz"), out / "checkpoints" / "ckpt-0000000.npz"),
+               (run_a / "material_config.json", out / "material_config.json"),
+               (_latest(run_a, "material-*.npz"), out / "checkpoints" / "material-0000000.npz"),
+               (_latest(run_a, "ckpt-*.npz"), out / "checkpoints" / "source-geometry.npz"),
+               (run_a / "config.json", out / "source_config.json"),
+               (light_run / "light_sg.npy", out / "light_sg.npy")]
     if (light_run / "envmap.exr").exists():
-        shutil.copy2(light_run / "envmap.exr", out / "envmap.exr")
+        copies.append((light_run / "envmap.exr", out / "envmap.exr"))
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    for src, dst in copies:
+        shutil.copy2(src, dst)
     from ..optim.evaluate import warn_stopped_stages
 
     stages_a = warn_stopped_stages(run_a, ("material", "joint"))

@@ -304,18 +304,34 @@ class SGFitConfig:
     """Seed of the axis jitter of the initialisation."""
 
 
-def _downsample_env(env: np.ndarray, height: int) -> np.ndarray:
-    """Area-average an equirect map to ``[height, 2 height, 3]`` (by solid angle)."""
-    from scipy import ndimage
+def _overlap_weights(edges_in: np.ndarray, edges_out: np.ndarray) -> np.ndarray:
+    """``[n_out, n_in]``: the share of input cell *i* (between ``edges_in[i]`` and
+    ``edges_in[i + 1]``, increasing) that lies in output cell *j* (exact, any ratio)."""
+    lo = np.maximum(edges_in[None, :-1], edges_out[:-1, None])
+    hi = np.minimum(edges_in[None, 1:], edges_out[1:, None])
+    return np.clip(hi - lo, 0.0, None) / np.maximum(np.diff(edges_in)[None, :], 1e-300)
 
+
+def _row_edges(height: int) -> np.ndarray:
+    """``[height + 1]`` -cos(polar angle) at the row edges of an equirect map whose first and
+    last rows sit on the poles (:mod:`invrender.light.envmap`): increasing, and a row's share
+    of solid angle is its share of this interval."""
+    return -np.cos(np.clip((np.arange(height + 1) - 0.5) / (height - 1), 0, 1) * np.pi)
+
+
+def _downsample_env(env: np.ndarray, height: int) -> np.ndarray:
+    """Area-average an equirect map to ``[height, 2 height, 3]``, weighted by solid angle: each
+    output texel is the mean radiance over the solid angle it covers, so the map's energy
+    (radiance x solid angle) is kept wherever a small bright source falls."""
     H, W = env.shape[:2]
     if H <= height:
         return env.astype(np.float64)
-    w_sa = pixel_solid_angles(H, W)[..., None]
-    zoom = (height / H, 2 * height / W, 1)
-    num = ndimage.zoom(env * w_sa, zoom, order=1)
-    den = ndimage.zoom(np.repeat(w_sa, 1, -1), zoom, order=1)
-    return num / np.maximum(den, 1e-12)
+    Ry = _overlap_weights(_row_edges(H), _row_edges(height))  # [h, H]
+    Rx = _overlap_weights(np.arange(W + 1) / W, np.arange(2 * height + 1) / (2 * height))  # [w, W]
+    w_sa = pixel_solid_angles(H, W)  # [H, W]
+    energy = env * w_sa[..., None]  # [H, W, 3] radiance x solid angle
+    num = np.einsum("xj,yjc->yxc", Rx, np.einsum("yi,ijc->yjc", Ry, energy))  # per output texel
+    return num / pixel_solid_angles(height, 2 * height)[..., None]
 
 
 def envmap_to_lobes(env: np.ndarray, cfg: SGFitConfig | None = None) -> tuple[SGLobes, dict]:

@@ -488,7 +488,8 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4, edge_spp: int
         sel = (m & np.array(out.hit, bool).reshape(h, w)).reshape(-1)
         name = f"{vs.view_name(pos)}.exr"
         alb_p.append(alb[sel]); alb_t.append(read_exr(gt / "albedo" / name).reshape(-1, 3)[sel])
-        rough_p.append(rough[sel]); rough_t.append(read_exr(gt / "roughness" / name).reshape(-1, 3)[sel, 0])
+        if (gt / "roughness").is_dir():
+            rough_p.append(rough[sel]); rough_t.append(read_exr(gt / "roughness" / name).reshape(-1, 3)[sel, 0])
         if (gt / "metallic").is_dir():
             met_p.append(met[sel]); met_t.append(read_exr(gt / "metallic" / name).reshape(-1, 3)[sel, 0])
     result = {"run": str(run), "heldout_views": [vs.view_ids[i] for i in held], "spp": spp, "edge_spp": edge_spp,
@@ -501,9 +502,13 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4, edge_spp: int
         result["albedo_scale"] = s.tolist()
         result["albedo_psnr_aligned"] = psnr(np.clip(ap * s, 0, 1), at)
         result["albedo_psnr_raw"] = psnr(np.clip(ap, 0, 1), at)
-        # scale-free agreement of the pattern: mean per-channel Pearson correlation
-        result["albedo_correlation"] = float(np.mean([np.corrcoef(ap[:, c], at[:, c])[0, 1] for c in range(3)]))
-        result["roughness_mae"] = float(np.mean(np.abs(np.concatenate(rough_p) - np.concatenate(rough_t))))
+        # scale-free agreement of the pattern: mean per-channel Pearson correlation, over the
+        # channels the true albedo varies in (a uniform albedo has no pattern: None)
+        varied = [c for c in range(3) if at[:, c].std() > 1e-6 * max(abs(at[:, c]).mean(), 1e-12)]
+        result["albedo_correlation"] = (float(np.mean([np.corrcoef(ap[:, c], at[:, c])[0, 1] for c in varied]))
+                                        if varied and ap.std(0)[varied].min() > 0 else None)
+        if rough_p:
+            result["roughness_mae"] = float(np.mean(np.abs(np.concatenate(rough_p) - np.concatenate(rough_t))))
         if met_p:
             result["metallic_mae"] = float(np.mean(np.abs(np.concatenate(met_p) - np.concatenate(met_t))))
     (run / "material_eval.json").write_text(json.dumps(result, indent=1))
