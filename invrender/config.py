@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import math
 import os
 import subprocess
 import tempfile
@@ -36,9 +37,22 @@ def atomic_path(path: str | os.PathLike) -> Iterator[Path]:
             tmp_path.unlink()
 
 
+def finite_or_none(x):
+    """*x* (JSON-like) with every NaN or infinite float replaced by None: ``json`` writes them
+    as ``NaN`` / ``Infinity``, which are not JSON (a browser's ``JSON.parse`` rejects the file)."""
+    if isinstance(x, float):
+        return x if math.isfinite(x) else None
+    if isinstance(x, dict):
+        return {k: finite_or_none(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+        return [finite_or_none(v) for v in x]
+    return x
+
+
 def write_json(path: str | os.PathLike, obj, **kwargs) -> None:
-    """Write *obj* as JSON (``indent=1`` unless given) to *path* atomically (:func:`atomic_path`)."""
-    text = json.dumps(obj, **{"indent": 1, **kwargs})
+    """Write *obj* as strict JSON (NaN and infinities as null; ``indent=1`` unless given) to
+    *path* atomically (:func:`atomic_path`)."""
+    text = json.dumps(finite_or_none(obj), **{"indent": 1, **kwargs, "allow_nan": False})
     with atomic_path(path) as tmp:
         tmp.write_text(text)
 
@@ -70,6 +84,8 @@ def dataclass_from_dict(cls, data: dict, where: str, error: type[InvRenderError]
         if isinstance(default, (int, float)) and not isinstance(default, bool):
             if not isinstance(value, (int, float)) or isinstance(value, bool):
                 raise error(f"{where}.{key}: expected a number, got {value!r}")
+            if not math.isfinite(value):
+                raise error(f"{where}.{key}: expected a finite number, got {value!r}")
             if isinstance(default, int):
                 if value != int(value):
                     raise error(f"{where}.{key}: expected an integer, got {value!r}")

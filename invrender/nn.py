@@ -351,6 +351,12 @@ class Adam:
 
             def conv(a):
                 a = np.asarray(a, np.float32)
+                if a.size != int(np.prod(shape)):  # another model's (or view count's) state
+                    from .errors import InvRenderError
+
+                    raise InvRenderError(f"checkpoint parameter {k!r} has {a.size} values, the model's "
+                                         f"{int(np.prod(shape))}: the checkpoint is of another model or "
+                                         f"another set of views")
                 return cls(a.reshape(shape)) if len(shape) > 1 else cls(a.ravel())
 
             new = conv(state[f"param/{k}"])

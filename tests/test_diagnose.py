@@ -806,9 +806,9 @@ def test_clean_capture_answers_none_and_report_schema(tmp_path):
     assert sum(r["residual_share"] for r in on_disk["where"]["channels"]) == pytest.approx(1.0)
     # strict JSON (no NaN / Infinity tokens), and each heatmap on its own scale
     json.loads((tmp_path / "report.json").read_text(), parse_constant=lambda c: pytest.fail(f"{c} in report.json"))
-    from invrender.diagnose.core import _finite_or_none
+    from invrender.config import finite_or_none
 
-    assert _finite_or_none({"a": [float("nan"), 1.5], "b": float("-inf"), "c": "x"}) == {"a": [None, 1.5], "b": None,
+    assert finite_or_none({"a": [float("nan"), 1.5], "b": float("-inf"), "c": "x"}) == {"a": [None, 1.5], "b": None,
                                                                                           "c": "x"}
     scales = on_disk["where"]["heatmap_scale"]
     assert scales["where"] > 0 and scales["residual"] > 0

@@ -136,6 +136,35 @@ def test_parse_effects():
         parse_effects(["noise=lots"])
     with pytest.raises(SceneSpecError, match="must be > 0"):
         parse_effects(["noise=-1"])
+    # given twice, an empty value, a strength of the wrong type: errors, not a silent choice
+    with pytest.raises(SceneSpecError, match="noise given twice"):
+        parse_effects(["noise=0.5", "noise=2"])
+    with pytest.raises(SceneSpecError, match="give a strength after '='"):
+        parse_effects(["noise="])
+    for bad in ("lots", True, None):
+        with pytest.raises(SceneSpecError, match="strength must be a number"):
+            parse_effects({"noise": bad})
+    assert parse_effects({"noise": "0.5"}) == {"noise": 0.5}
+    # the meanings printed by `invrender effects` and written into gt/scene.json say what the code does
+    assert "min(1, s)" in EFFECTS["anisotropy"].meaning and "round(s)" in EFFECTS["interreflection"].meaning
+    assert "object.scale" in EFFECTS["subsurface"].meaning
+
+
+def test_scene_files_with_values_no_capture_can_take_are_errors_naming_the_key():
+    """They were NaN cameras, cameras inside the object, inward normals, a raw OverflowError or
+    Mitsuba's error after the scene was built; each is now a one-line SceneSpecError."""
+    from invrender.errors import SceneSpecError
+    from invrender.synthetic.spec import scene_spec_from_dict
+
+    assert scene_spec_from_dict({}).camera.fov_deg == 40.0  # the defaults pass
+    for table, key, value, message in (
+            ("camera", "views", float("inf"), "finite"), ("camera", "fov_deg", float("nan"), "finite"),
+            ("camera", "fov_deg", 200.0, "in \\(0, 180\\)"), ("camera", "distance_factor", 0.3, "sin\\(fov_deg / 2\\)"),
+            ("camera", "elevation_min_deg", 90.0, "elevation_max_deg"), ("object", "scale", -1.0, "> 0"),
+            ("light", "intensity", -2.0, ">= 0"), ("render", "aov_spp", 0, ">= 1"), ("render", "seed", 50000, "32 bits"),
+            ("material", "albedo_a", [0.5, 0.5], "three linear RGB")):
+        with pytest.raises(SceneSpecError, match=f"\\[{table}\\]\\.?{key}.*{message}"):
+            scene_spec_from_dict({table: {key: value}}, where="s.toml")
 
 
 def test_near_light_adds_no_render_noise(tmp_path):

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -94,6 +95,16 @@ def test_resume_turns_the_pose_refinement_on_and_refuses_options_that_would_chan
     for flags in (["--seed", "3"], ["--preset", "fast"], ["--downscale", "2"]):
         assert main(["fit", "--out", str(run), "--resume", *flags, "--material-iters", "0", "--quiet"]) == 2
         assert f"{flags[0]} cannot change a run midway" in capsys.readouterr().err
+    # another capture cannot go on with the run (its views would be split by position anew)
+    other = tmp_path / "fewer-views"
+    shutil.copytree(blob_capture, other)
+    cams = dict(np.load(other / "cameras.npz"))
+    np.savez(other / "cameras.npz", **{k: v for k, v in cams.items() if not k.endswith("_15")})
+    for sub in ("image", "mask", "image_hdr"):
+        for f in (other / sub).glob("0015.*"):
+            f.unlink()
+    assert main(["fit", str(other), "--out", str(run), "--resume", "--material-iters", "0", "--quiet"]) == 2
+    assert "does not load as the dataset" in capsys.readouterr().err
     assert main(["fit", "--out", str(run), "--resume", "--train-cameras", "--material-iters", "0", "--quiet"]) == 0
     assert json.loads((run / "config.json").read_text())["config"]["fit"]["train_cameras"] is True
     first, last = (np.load(run / "checkpoints" / f"ckpt-00000{k}.npz") for k in (10, 20))

@@ -23,7 +23,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import git_hash
+from ..config import git_hash, write_json
 from ..errors import InvRenderError
 from .effects import (EFFECT_NAMES, LIBRARY, Context, Extension, floor_l1, floor_variance, fold_context,
                       measured_noise, refit_gain)
@@ -788,7 +788,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
     }
     report = json.loads(json.dumps(report, default=_jsonable))
     # strict JSON on disk (NaN / inf as null); the report returned and shown keeps them
-    (out / "report.json").write_text(json.dumps(_finite_or_none(report), indent=1, allow_nan=False))
+    write_json(out / "report.json", report)
     write_html(out / "report.html", report, ctx, where)
     return report
 
@@ -796,18 +796,6 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
 def _row_order(row: dict) -> tuple:
     """``effects`` order: by held-out shrink, largest first, the skipped (unmeasured) rows last."""
     return (bool(row.get("skipped")), -row["shrink"])
-
-
-def _finite_or_none(x):
-    """*x* (JSON-like) with every NaN or infinite float replaced by None: ``json`` writes them
-    as ``NaN`` / ``Infinity``, which are not JSON (a browser's ``JSON.parse`` rejects the file)."""
-    if isinstance(x, float):
-        return x if np.isfinite(x) else None
-    if isinstance(x, dict):
-        return {k: _finite_or_none(v) for k, v in x.items()}
-    if isinstance(x, list):
-        return [_finite_or_none(v) for v in x]
-    return x
 
 
 def noise_summary(ctx: Context) -> dict:

@@ -11,13 +11,14 @@ and ``DIR/NNNN.png`` (sRGB preview), named by the dataset's view index.
 
 from __future__ import annotations
 
-import json
+
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
 import numpy as np
 
+from ..config import write_json
 from ..errors import InvRenderError
 
 
@@ -139,5 +140,5 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
             "up": {"world": [round(float(x), 6) for x in up], "chosen": up_how},
             "vertices": int(len(asset.vertices)), "bake_seconds": t_bake,
             "render_seconds": time.perf_counter() - t_render}
-    (out / "relight.json").write_text(json.dumps(info, indent=1))
+    write_json(out / "relight.json", info)
     return info

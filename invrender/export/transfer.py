@@ -11,10 +11,11 @@ A's SVBRDF is evaluated there with A's own geometry feature. ``relight``, ``expo
 
 from __future__ import annotations
 
-import json
+
 import shutil
 from pathlib import Path
 
+from ..config import write_json
 from ..errors import InvRenderError
 
 TRANSFER_FILE = "transfer.json"
@@ -68,5 +69,5 @@ def transfer(run_a: str | Path, run_b: str | Path, out: str | Path) -> dict:
     info = {"material_run": str(run_a.resolve()), "geometry_run": str(run_b.resolve()),
             "light_run": str(light_run.resolve()),
             "source_stages": {k: v for k, v in source_stages.items() if v is not None}}
-    (out / TRANSFER_FILE).write_text(json.dumps(info, indent=1))
+    write_json(out / TRANSFER_FILE, info)
     return info

@@ -7,7 +7,9 @@ import numpy as np
 
 def chamfer_l1(points_a: np.ndarray, points_b: np.ndarray) -> dict:
     """Symmetric Chamfer-L1 between point sets ``[Na, 3]`` and ``[Nb, 3]``: the mean of the two
-    mean nearest-neighbour distances (accuracy a->b, completeness b->a), as DTU/IDR report."""
+    mean nearest-neighbour distances (accuracy a->b, completeness b->a), the quantity DTU and
+    IDR report, without DTU's evaluation protocol (its observation-mask crop, 20 mm outlier cap
+    and point-density downsampling): figures are not comparable to published DTU tables."""
     from scipy.spatial import cKDTree
 
     d_ab, _ = cKDTree(points_b).query(points_a, workers=-1)

@@ -14,7 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from ..config import read_json
+from ..config import read_json, write_json
 from ..errors import InvRenderError
 from .trainer import Model, RunConfig, holdout_split, model_from_checkpoint
 
@@ -201,8 +201,10 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
         if vs.gt_dir is not None and (vs.gt_dir / "normal").is_dir() and not cfg.data.downscale > 1 and not cfg.data.res:
             gt_n = read_exr(vs.gt_dir / "normal" / f"{vs.view_name(pos)}.exr")
             both = m & (r["hit"] >= 0.999)
-            if both.any():
-                rec["normal_error_deg"] = float(normal_angle_deg(r["normal"][both], gt_n[both]).mean())
+            if both.any():  # gt/normal is in the dataset's world frame, the model's normals in the normalised one
+                n_world = r["normal"][both] @ np.linalg.inv(vs.scale_mat[:3, :3])  # (S^-T n) as rows
+                n_world /= np.maximum(np.linalg.norm(n_world, axis=-1, keepdims=True), 1e-12)
+                rec["normal_error_deg"] = float(normal_angle_deg(n_world, gt_n[both]).mean())
         per_view.append(rec)
     if per_view:
         for key in ("psnr", "psnr_masked", "ssim", "mask_iou", "outline_offset_px", "normal_error_deg"):
@@ -210,5 +212,5 @@ def evaluate(run: str | Path, dataset, spp: int = 4, quiet: bool = False, edge_s
             if vals:
                 result[key] = float(np.mean(vals))
     result["per_view"] = per_view
-    (run / "eval.json").write_text(json.dumps(result, indent=1))
+    write_json(run / "eval.json", result)
     return result

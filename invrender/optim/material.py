@@ -27,7 +27,7 @@ from pathlib import Path
 import numpy as np
 
 from ..appearance.svbrdf import SVBRDFConfig, SVBRDFNetwork
-from ..config import dataclass_from_dict, git_hash
+from ..config import dataclass_from_dict, git_hash, write_json
 from ..errors import InvRenderError
 from ..light.sg import TrainableSGLight, initial_lobes, lobes_to_envmap
 from ..nn import Adam, array3f
@@ -376,7 +376,7 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
     metrics = {"iterations": done, "fit_seconds": time.perf_counter() - t0, "first_step_seconds": compile_s,
                "visibility_seconds": vis_seconds, "interrupted": stop.requested and done < mc.iters,
                "history": history}
-    (run / "material_metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_json(run / "material_metrics.json", metrics)
     if stop.requested:
         raise KeyboardInterrupt
     return metrics
@@ -511,7 +511,7 @@ def evaluate_material(run: str | Path, dataset=None, spp: int = 4, edge_spp: int
             result["roughness_mae"] = float(np.mean(np.abs(np.concatenate(rough_p) - np.concatenate(rough_t))))
         if met_p:
             result["metallic_mae"] = float(np.mean(np.abs(np.concatenate(met_p) - np.concatenate(met_t))))
-    (run / "material_eval.json").write_text(json.dumps(result, indent=1))
+    write_json(run / "material_eval.json", result)
     return result
 
 
@@ -677,7 +677,7 @@ def _fit_joint(run: Path, dataset, jc: JointFitConfig, stop, quiet: bool) -> dic
     export_mesh(model, vs, run / "mesh.ply", fc.mesh_resolution)
     metrics = {"iterations": done, "iters_planned": jc.iters, "fit_seconds": time.perf_counter() - t0,
                "interrupted": stop.requested and done < jc.iters, "history": history}
-    (run / "joint_metrics.json").write_text(json.dumps(metrics, indent=1))
+    write_json(run / "joint_metrics.json", metrics)
     if stop.requested:
         raise KeyboardInterrupt
     return metrics

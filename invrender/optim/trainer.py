@@ -411,6 +411,10 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if vs.factor is not None and cfg.data.factor != vs.factor:  # the LLFF folder picked: every reload reads it
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, factor=vs.factor))
     vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
+    if resume:  # the views go on being split by position: another capture would mix them up
+        from .evaluate import require_fitted_dataset
+
+        require_fitted_dataset(out, vs)
     train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
     if not train:
         raise InvRenderError(f"{vs.root}: no training views left after holding out every {cfg.data.holdout_every}th")
@@ -445,29 +449,33 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     threads_before = dr.thread_count()
     if fc.deterministic:  # before the model: its sphere pre-fit accumulates gradients too
         dr.set_thread_count(1)
-    ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz")) if resume else []
-    if resume and not ckpts:  # stopped before its first checkpoint (Ctrl-C in the sphere pre-fit)
-        import warnings
+    try:  # a failure before the loop (a bad checkpoint) must not leave Dr.Jit on one thread
+        ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz")) if resume else []
+        if resume and not ckpts:  # stopped before its first checkpoint (Ctrl-C in the sphere pre-fit)
+            import warnings
 
-        warnings.warn(f"--resume: {out}/checkpoints has no checkpoint yet; starting the run from step 0 with "
-                      f"its config.json")
-        resume = False
-    t_init = time.perf_counter()
-    model = Model(without_sphere_prefit(cfg) if resume else cfg, vs.K[train], vs.c2w[train])
-    # the sphere pre-fit runs lazily: finish it here, so the first step's time is the step's
-    dr.eval(*model.params().values())
-    dr.sync_thread()
-    init_s = time.perf_counter() - t_init
-    opt = Adam(model.params(), lr=fc.lr, eps=1e-12)
-    for k in opt.params:
-        if k.startswith("cam/"):
-            opt.lr_scale[k] = fc.camera_lr / fc.lr
-    start_it = 0
-    if resume:
-        state = _with_new_cameras(dict(np.load(ckpts[-1])), opt.params, ckpts[-1])
-        opt.load_numpy(state)
-        start_it = int(state["iteration"])
-    model.load_params(opt.params)
+            warnings.warn(f"--resume: {out}/checkpoints has no checkpoint yet; starting the run from step 0 with "
+                          f"its config.json")
+            resume = False
+        t_init = time.perf_counter()
+        model = Model(without_sphere_prefit(cfg) if resume else cfg, vs.K[train], vs.c2w[train])
+        # the sphere pre-fit runs lazily: finish it here, so the first step's time is the step's
+        dr.eval(*model.params().values())
+        dr.sync_thread()
+        init_s = time.perf_counter() - t_init
+        opt = Adam(model.params(), lr=fc.lr, eps=1e-12)
+        for k in opt.params:
+            if k.startswith("cam/"):
+                opt.lr_scale[k] = fc.camera_lr / fc.lr
+        start_it = 0
+        if resume:
+            state = _with_new_cameras(dict(np.load(ckpts[-1])), opt.params, ckpts[-1])
+            opt.load_numpy(state)
+            start_it = int(state["iteration"])
+        model.load_params(opt.params)
+    except BaseException:
+        dr.set_thread_count(threads_before)
+        raise
 
     def save_checkpoint(it: int) -> Path:
         path = out / "checkpoints" / f"ckpt-{it:07d}.npz"

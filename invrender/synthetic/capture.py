@@ -38,7 +38,7 @@ from ..errors import InvRenderError
 from ..light.envmap import SGMixture, pixel_solid_angles, sg_mixture_map, sun_sky_map
 from .effects import (EFFECTS, apply_camera_effects, parse_effects, perturb_poses, sample_camera_effects)
 from .objects import ObjectMesh, build_object_mesh, material_at, spherical_uv_mesh
-from .spec import SceneSpec, load_scene_spec
+from .spec import MAX_SEED, SceneSpec, load_scene_spec
 
 from ..render.scene import (MI_TO_CV, attributed_mesh, perspective_sensor, principled_attribute_bsdf,
                             roughness_metallic_aov_bsdf)
@@ -320,8 +320,9 @@ def synth(
     res = int(spec.camera.resolution if res is None else res)
     spp = int(spec.render.spp if spp is None else spp)
     seed = int(spec.render.seed if seed is None else seed)
-    if n_views < 1 or res < 8 or spp < 1 or seed < 0:
-        raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1, seed >= 0 (got {n_views}, {res}, {spp}, {seed})")
+    if n_views < 1 or res < 8 or spp < 1 or not 0 <= seed <= MAX_SEED:
+        raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1, 0 <= seed <= {MAX_SEED} "
+                             f"(got {n_views}, {res}, {spp}, {seed})")
     given, out = out, Path(out).resolve()
     if out.exists() and not out.is_dir():
         raise InvRenderError(f"--out {given} is a file; give a directory")
@@ -470,6 +471,7 @@ def synth(
         meta = {
             "scene": spec.to_dict(),
             "views": n_views, "resolution": res, "spp": spp, "photo_spp": photo_spp, "seed": seed,
+            "sampler_seed": seed if sampler_seed is None else int(sampler_seed),
             "effects": {name: {"strength": s, "kind": EFFECTS[name].kind, "meaning": EFFECTS[name].meaning}
                         for name, s in effects.items()},
             "effect_params": {**camera_params,

@@ -34,15 +34,15 @@ class EffectInfo:
 
 
 EFFECTS: dict[str, EffectInfo] = {e.name: e for e in [
-    EffectInfo("interreflection", "scene", 3.0, "extra light bounces beyond direct lighting (path max_depth = 2 + strength)"),
+    EffectInfo("interreflection", "scene", 3.0, "extra light bounces beyond direct lighting (path max_depth = 2 + max(1, round(s)))"),
     EffectInfo("exposure", "camera", 0.5, "per-view gain 2^u, u ~ U(-s, s) in stops (geometric mean over views 1)"),
     EffectInfo("white_balance", "camera", 0.25, "per-view RGB gains exp(u), u ~ U(-s, s) per channel (geometric mean 1)"),
     EffectInfo("tone_curve", "camera", 1.5, "response f(x) = (1+s) x / (1 + s x) applied before sRGB encoding"),
     EffectInfo("vignetting", "camera", 0.6, "radial falloff (1 + s r^2)^-2, r = distance from centre / half-diagonal"),
     EffectInfo("defocus", "scene", 1.0, "thin lens, aperture radius = 0.05 s x camera distance, focused on the object centre"),
     EffectInfo("noise", "camera", 1.0, "Gaussian noise with variance 0.004 s x + 1e-5 s (shot + read), clipped at 0"),
-    EffectInfo("subsurface", "scene", 1.0, "dielectric boundary over a homogeneous medium, mean free path 0.1 s x object radius"),
-    EffectInfo("anisotropy", "scene", 1.0, "principled 'anisotropic' = s, tangent along the azimuth about +y"),
+    EffectInfo("subsurface", "scene", 1.0, "rough dielectric boundary over a homogeneous medium, mean free path 0.1 s x object.scale"),
+    EffectInfo("anisotropy", "scene", 1.0, "principled 'anisotropic' = min(1, s), tangent along the azimuth about +y"),
     EffectInfo("near_light", "scene", 1.0, "point light 1.6 radii from the centre, irradiance at the centre s x 0.5 pi x mean env radiance"),
     EffectInfo("pose_error", "scene", 1.0, "written cameras rotated by ~s degrees and moved by ~0.5 s % of the distance"),
 ]}
@@ -59,22 +59,26 @@ def parse_effects(items: list[str] | dict[str, float] | None) -> dict[str, float
     else:
         pairs = []
         for item in items:
-            name, _, value = item.partition("=")
+            name, eq, value = item.partition("=")
             name = name.strip()
             if name not in EFFECTS:
                 raise SceneSpecError(f"unknown effect {name!r}; choose from {', '.join(EFFECTS)}")
-            if value:
-                try:
-                    strength = float(value)
-                except ValueError:
-                    raise SceneSpecError(f"effect {item!r}: strength must be a number, e.g. {name}=0.5") from None
-            else:
-                strength = EFFECTS[name].default_strength
-            pairs.append((name, strength))
+            if eq and not value.strip():
+                raise SceneSpecError(f"effect {item!r}: give a strength after '=', e.g. {name}=0.5, or drop '=' "
+                                     f"for the default ({EFFECTS[name].default_strength:g})")
+            pairs.append((name, value if eq else EFFECTS[name].default_strength))
     out: dict[str, float] = {}
-    for name, strength in pairs:
+    for name, value in pairs:
         if name not in EFFECTS:
             raise SceneSpecError(f"unknown effect {name!r}; choose from {', '.join(EFFECTS)}")
+        if name in out:
+            raise SceneSpecError(f"effect {name} given twice; give each effect once")
+        try:
+            if isinstance(value, bool):
+                raise ValueError
+            strength = float(value)
+        except (TypeError, ValueError):
+            raise SceneSpecError(f"effect {name}={value!r}: strength must be a number, e.g. {name}=0.5") from None
         if not np.isfinite(strength) or strength <= 0:
             raise SceneSpecError(f"effect {name}: strength must be > 0, got {strength}")
         out[name] = float(strength)

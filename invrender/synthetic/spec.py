@@ -8,6 +8,7 @@ defaults shown). ``load_scene_spec`` reads and validates one.
 from __future__ import annotations
 
 import dataclasses
+import math
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -155,9 +156,54 @@ def scene_spec_from_dict(data: dict, name: str = "scene", where: str = "scene") 
     if data:
         raise SceneSpecError(f"{where}: unknown table(s) {sorted(data)}; valid: {sorted(tables)}")
     spec = SceneSpec(**kwargs)
-    if spec.camera.views < 1 or spec.camera.resolution < 8:
-        raise SceneSpecError(f"{where} [camera]: need views >= 1 and resolution >= 8")
+    _check_ranges(spec, where)
     return spec
+
+
+MAX_SEED = 40000
+"""The largest capture seed: view i renders with Mitsuba seed 100003 x seed + i, a 32-bit
+integer for up to 2**32 / 100003 - 1 = 42947 (views fewer than 3000)."""
+
+
+def _check_ranges(spec: SceneSpec, where: str) -> None:
+    """A :class:`SceneSpecError` naming the table and key of the first value outside the range
+    a capture can be rendered with (they were NaN cameras, cameras inside the object, mirrored
+    meshes with inward normals, or Mitsuba errors after the scene was built)."""
+    c, r, o, m, li = spec.camera, spec.render, spec.object, spec.material, spec.light
+    checks = [
+        ("camera", "views", c.views >= 1, ">= 1"),
+        ("camera", "resolution", c.resolution >= 8, ">= 8"),
+        ("camera", "fov_deg", 0 < c.fov_deg < 180, "in (0, 180)"),
+        ("camera", "distance_factor", not 0 < c.fov_deg < 180 or c.distance_factor > math.sin(math.radians(c.fov_deg / 2)),
+         f"> sin(fov_deg / 2) = {math.sin(math.radians(min(max(c.fov_deg, 0), 180) / 2)):.3f} (the cameras are "
+         f"distance_factor / sin(fov_deg / 2) bounding radii from its centre: below it they are inside the object's "
+         f"bounding sphere; 1 just fits the sphere in the view)"),
+        ("camera", "elevation_min_deg", -90 < c.elevation_min_deg <= c.elevation_max_deg < 90,
+         "<= elevation_max_deg, both strictly between -90 and 90"),
+        ("render", "spp", r.spp >= 1, ">= 1"),
+        ("render", "effect_spp", r.effect_spp >= 1, ">= 1"),
+        ("render", "aov_spp", r.aov_spp >= 1, ">= 1"),
+        ("render", "medium_spp_factor", r.medium_spp_factor >= 1, ">= 1"),
+        ("render", "seed", 0 <= r.seed <= MAX_SEED, f"in [0, {MAX_SEED}] (view i renders with seed 100003 x seed + i, "
+                                                    f"which Mitsuba takes as 32 bits)"),
+        ("object", "scale", o.scale > 0, "> 0"),
+        ("object", "mesh_resolution", o.mesh_resolution >= 16, ">= 16"),
+        ("material", "roughness_a", 0 <= m.roughness_a <= 1, "in [0, 1]"),
+        ("material", "roughness_b", 0 <= m.roughness_b <= 1, "in [0, 1]"),
+        ("material", "metallic", 0 <= m.metallic <= 1, "in [0, 1]"),
+        ("material", "specular", 0 <= m.specular <= 1, "in [0, 1]"),
+        ("light", "intensity", li.intensity >= 0, ">= 0"),
+        ("light", "room_radius", li.room_radius >= 0, ">= 0"),
+        ("light", "width", li.width >= 8, ">= 8"),
+    ]
+    for table, key, ok, want in checks:
+        if not ok:
+            raise SceneSpecError(f"{where} [{table}].{key} = {getattr(getattr(spec, table), key)!r}: use {want}")
+    for key in ("albedo_a", "albedo_b"):
+        value = getattr(m, key)
+        if (not isinstance(value, (list, tuple)) or len(value) != 3
+                or not all(isinstance(x, (int, float)) and 0 <= x <= 1 for x in value)):
+            raise SceneSpecError(f"{where} [material].{key} = {value!r}: use three linear RGB values in [0, 1]")
 
 
 def load_scene_spec(path: str | Path) -> SceneSpec:
