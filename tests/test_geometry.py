@@ -256,6 +256,15 @@ def test_adam_drops_non_finite_gradient_entries():
     np.testing.assert_allclose(np.array(opt.v["a"]), [0.0, 0.0, 0.00025], atol=1e-9)
     # the tensor: every entry moves against its gradient's sign by the first step's lr
     np.testing.assert_allclose(np.array(opt.params["t"]).ravel(), [0.9, -0.9, 0.4, 1.9], atol=1e-6)
+    # its state reloads; a state of other sizes (another model, another view count) is an error
+    from invrender.errors import InvRenderError
+
+    state = opt.state_numpy()
+    opt.load_numpy(state)
+    np.testing.assert_allclose(np.array(opt.params["a"]), [1.0, 2.0, 2.9], atol=1e-6)
+    bad = {**state, "param/a": np.zeros(4, np.float32)}
+    with pytest.raises(InvRenderError, match="'a' has 4 values, the model's 3"):
+        opt.load_numpy(bad)
 
 
 def test_udiv_is_exact():
