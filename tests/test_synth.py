@@ -118,8 +118,9 @@ def test_never_replaces_the_working_directory_or_a_folder_that_is_not_a_capture(
     with pytest.raises(InvRenderError, match="not a capture synth wrote"):
         synth(tiny_spec("knot"), work, quiet=True, overwrite=True, **TINY)
     assert (work / "notes.txt").read_text() == "keep me"
-    with pytest.raises(InvRenderError, match="seed >= 0"):
-        synth(tiny_spec("knot"), tmp_path / "new", quiet=True, seed=-1, **TINY)
+    for seeds in ({"seed": -1}, {"seed": 42950}, {"sampler_seed": 10**6}):  # Mitsuba's seeds are 32 bits
+        with pytest.raises(InvRenderError, match=r"0 <= seed \(and sampler_seed\) <= 40000"):
+            synth(tiny_spec("knot"), tmp_path / "new", quiet=True, **{**TINY, **seeds})
 
 
 @pytest.mark.parametrize("scene", ["bowl", "statue"])

@@ -737,7 +737,7 @@ def analyse(buf, out: str | Path, cfg: DiagnoseConfig | None = None, layers=None
         pose.params["cameras_file"] = REFINED_CAMERAS  # the row's params are this dict
 
     # ---- where map: the verdict's own map (Extension.where), else its predicted change of the
-    # image, else (none) the residual; for an effect the fit absorbed (in part), what it absorbed
+    # image, else (none) the residual's local mean; for an effect the fit absorbed (in part), what it absorbed
     ext = extensions.get(decision["effect"])
     if ext is not None and decision.get("absorbed") and ext.absorbed_where is not None:
         where = ext.absorbed_where

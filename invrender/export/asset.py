@@ -74,14 +74,13 @@ def load_fitted(run: str | Path, cameras=None, fitted_views: bool = False):
     """(run config, geometry model, physical renderer, views) of a run with a material stage;
     *cameras*: a dataset path or ViewSet for the cameras (default: the fitted dataset);
     *fitted_views*: also return the fitted dataset's views (a fifth item)."""
-    from ..data import load_dataset
     from ..optim.material import load_material, run_views_and_geometry
 
     cfg, vs_fit, _, _, model = run_views_and_geometry(Path(run))
     _, phys = load_material(run, model)
     vs = vs_fit
     if cameras is not None:
-        vs = load_dataset(cameras, images=cfg.data.images) if not hasattr(cameras, "images") else cameras
+        vs = cfg.data.load(cameras)  # with the run's images, NeRF split and LLFF factor
         if not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
             raise InvRenderError(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's "
                                  f"({vs_fit.root}); the cameras must share the fitted world frame")

@@ -300,8 +300,7 @@ def _material_loop(run: Path, mc: MaterialFitConfig, cfg, model, phys, light, sh
             old.unlink()
         (run / "material_metrics.json").unlink(missing_ok=True)  # written when the stage ends
         save(1)  # the run stays loadable whatever happens next
-        (run / "material_config.json").write_text(json.dumps({**asdict(mc), "git": git_hash()}, indent=1,
-                                                             default=list))
+        write_json(run / "material_config.json", {**asdict(mc), "git": git_hash()}, default=list)
         log_path.write_text("")
 
     def save(it):

@@ -410,6 +410,9 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     vs = cfg.data.load(dataset)
     if vs.factor is not None and cfg.data.factor != vs.factor:  # the LLFF folder picked: every reload reads it
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, factor=vs.factor))
+        if resume:  # a run made before [data] factor: record it now
+            saved["config"] = cfg.to_dict()
+            write_json(out / "config.json", saved)
     vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
     if resume:  # the views go on being split by position: another capture would mix them up
         from .evaluate import require_fitted_dataset

@@ -320,9 +320,10 @@ def synth(
     res = int(spec.camera.resolution if res is None else res)
     spp = int(spec.render.spp if spp is None else spp)
     seed = int(spec.render.seed if seed is None else seed)
-    if n_views < 1 or res < 8 or spp < 1 or not 0 <= seed <= MAX_SEED:
-        raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1, 0 <= seed <= {MAX_SEED} "
-                             f"(got {n_views}, {res}, {spp}, {seed})")
+    if n_views < 1 or res < 8 or spp < 1 or not 0 <= seed <= MAX_SEED or (
+            sampler_seed is not None and not 0 <= int(sampler_seed) <= MAX_SEED):
+        raise InvRenderError(f"need views >= 1, res >= 8, spp >= 1, 0 <= seed (and sampler_seed) <= {MAX_SEED} "
+                             f"(got {n_views}, {res}, {spp}, {seed}, {sampler_seed})")
     given, out = out, Path(out).resolve()
     if out.exists() and not out.is_dir():
         raise InvRenderError(f"--out {given} is a file; give a directory")

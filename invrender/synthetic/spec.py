@@ -161,8 +161,8 @@ def scene_spec_from_dict(data: dict, name: str = "scene", where: str = "scene") 
 
 
 MAX_SEED = 40000
-"""The largest capture seed: view i renders with Mitsuba seed 100003 x seed + i, a 32-bit
-integer for up to 2**32 / 100003 - 1 = 42947 (views fewer than 3000)."""
+"""The largest capture seed (and ``sampler_seed``): view i renders with Mitsuba seed
+100003 x seed + i, which must fit in 32 bits: at 40000, for up to 2.9 x 10^8 views."""
 
 
 def _check_ranges(spec: SceneSpec, where: str) -> None:
