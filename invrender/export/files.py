@@ -63,17 +63,17 @@ FORMAT_SUFFIX = {"ply": ".ply", "obj": ".obj", "glb": ".glb"}
 """The file name ending each single-file format is read by (``mitsuba`` writes a folder)."""
 
 
-def check_out_path(out: Path, directory: bool, suffix: str | None = None, option: str = "--out") -> None:
-    """An :class:`InvRenderError` naming *option* unless *out* can be written: a file (not an
+def check_out_path(out: Path, directory: bool, suffix: str | None = None) -> None:
+    """An :class:`InvRenderError` naming ``--out`` unless *out* can be written: a file (not an
     existing folder) ending in *suffix*, or with *directory* a folder (not an existing file).
     Checked before the bake, which takes minutes."""
     if directory and out.exists() and not out.is_dir():
-        raise InvRenderError(f"{option} {out}: is a file; give a folder (it is made if missing)")
+        raise InvRenderError(f"--out {out}: is a file; give a folder (it is made if missing)")
     if not directory and out.is_dir():
         name = f"{out.name or 'out'}{suffix or ''}"
-        raise InvRenderError(f"{option} {out}: is a folder; give a file name, e.g. {out / name}")
+        raise InvRenderError(f"--out {out}: is a folder; give a file name, e.g. {out / name}")
     if suffix and out.suffix.lower() != suffix:
-        raise InvRenderError(f"{option} {out}: this format's files end in {suffix}; name it {out.with_suffix(suffix)}")
+        raise InvRenderError(f"--out {out}: this format's files end in {suffix}; name it {out.with_suffix(suffix)}")
 
 
 def check_texture_size(size: int) -> None:
