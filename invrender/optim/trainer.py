@@ -396,11 +396,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         saved = read_json(out / "config.json")
         cfg = RunConfig.from_dict(saved["config"])
         # extend (or shorten) a resumed run, the schedule following; refine its poses from here on
-        resumed = apply_overrides(cfg, iters=iters_override, train_cameras=train_cameras, deterministic=deterministic)
-        if resumed != cfg:
-            cfg = resumed
-            saved["config"] = cfg.to_dict()
-            write_json(out / "config.json", saved)
+        cfg = apply_overrides(cfg, iters=iters_override, train_cameras=train_cameras, deterministic=deterministic)
         dataset = dataset if dataset is not None else saved["dataset"]
     cfg = cfg or RunConfig()
     if not resume:  # a new run: the overrides replace the config's values
@@ -410,14 +406,16 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     vs = cfg.data.load(dataset)
     if vs.factor is not None and cfg.data.factor != vs.factor:  # the LLFF folder picked: every reload reads it
         cfg = dataclasses.replace(cfg, data=dataclasses.replace(cfg.data, factor=vs.factor))
-        if resume:  # a run made before [data] factor: record it now
-            saved["config"] = cfg.to_dict()
-            write_json(out / "config.json", saved)
     vs = resample_viewset(vs, cfg.data.downscale if cfg.data.downscale > 1 else None, cfg.data.res or None)
     if resume:  # the views go on being split by position: another capture would mix them up
         from .evaluate import require_fitted_dataset
 
         require_fitted_dataset(out, vs)
+        # one write, once the capture is known to be the run's: the overrides, and the LLFF
+        # factor read by a run made before [data] factor
+        if cfg != RunConfig.from_dict(saved["config"]):
+            saved["config"] = cfg.to_dict()
+            write_json(out / "config.json", saved)
     train, held = holdout_split(vs.n_views, cfg.data.holdout_every)
     if not train:
         raise InvRenderError(f"{vs.root}: no training views left after holding out every {cfg.data.holdout_every}th")
