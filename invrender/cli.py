@@ -236,7 +236,7 @@ def eval_cmd(
 @app.command("relight")
 def relight_cmd(
     run: Path = typer.Argument(..., help="run directory with a material stage"),
-    envmap: Path = typer.Option(..., "--envmap", help="equirectangular HDR environment (EXR, Mitsuba's convention)"),
+    envmap: Path = typer.Option(..., "--envmap", help="equirectangular HDR environment (EXR or Radiance .hdr, Mitsuba's convention)"),
     out: Path = typer.Option(..., "--out", help="output directory: NNNN.exr (with AOVs) and NNNN.png per view"),
     rotate: float = typer.Option(0.0, "--rotate", help="turn the environment about the up axis (degrees)"),
     up: str = typer.Option("auto", "--up", help="the world direction the map's top points to: auto (the cameras' "

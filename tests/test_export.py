@@ -111,10 +111,10 @@ def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_th
     import trimesh
 
     from invrender.cli import main
-    from invrender.data.image_io import read_exr_channels, write_exr
+    from invrender.data.image_io import read_exr, read_exr_channels, write_exr
 
     run, _ = blob_material_run
-    sky = np.full((16, 32, 3), 0.02, np.float32)
+    sky = np.full((16, 32, 3), 2.0 ** -6, np.float32)
     sky[:8] = 2.0  # Mitsuba's envmap: the top rows are +y
     write_exr(tmp_path / "sky.exr", sky)
     top_minus_bottom = {}
@@ -129,6 +129,13 @@ def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_th
         top_minus_bottom[up] = float(lum[inside & (n_y > 0.5)].mean() - lum[inside & (n_y < -0.5)].mean())
         assert json.loads((out / "relight.json").read_text())["up"]["chosen"] == up
     assert top_minus_bottom["+y"] > 0.05 and top_minus_bottom["-y"] < -0.05, top_minus_bottom
+    # the same sky as a Radiance .hdr (written by Mitsuba; 2 and 2^-6 are exact in RGBE) lights it the same
+    from invrender.variant import set_variant
+
+    set_variant().Bitmap(sky).write(str(tmp_path / "sky.hdr"))
+    assert main(["relight", str(run), "--envmap", str(tmp_path / "sky.hdr"), "--out", str(tmp_path / "relit-hdr"),
+                 "--views", "0", "--spp", "16", "--mesh-resolution", "48", "--up", "+y", "--quiet"]) == 0
+    np.testing.assert_array_equal(read_exr(tmp_path / "relit-hdr" / "0000.exr"), read_exr(tmp_path / "relit+y" / "0000.exr"))
     # the OBJ for other tools is written with the world's up as +Y: a world that is -y up is
     # turned over (half a turn about +x), and export.json says how to go back
     verts = {}

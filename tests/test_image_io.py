@@ -1,12 +1,13 @@
-"""Colour transfer functions and EXR/PNG I/O."""
+"""Colour transfer functions and EXR/PNG/Radiance HDR I/O."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from invrender.data.image_io import (linear_to_srgb, read_exr, read_exr_channels, read_image_linear, read_ldr,
-                                     srgb_to_linear, srgb_u8_to_linear, write_exr, write_png)
+from invrender.data.image_io import (linear_to_srgb, read_envmap, read_exr, read_exr_channels, read_image_linear,
+                                     read_ldr, read_rgbe, srgb_to_linear, srgb_u8_to_linear, write_exr, write_png)
+from invrender.errors import DatasetError
 
 
 def test_srgb_reference_values():
@@ -132,3 +133,57 @@ def test_written_files_are_readable_as_plain_files_are_and_a_failed_write_keeps_
             raise RuntimeError
     assert read_exr(tmp_path / "a.exr", names=("Y",)).shape == (4, 4, 1)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.exr", "a.png", "plain.txt", "sub"]  # no leftovers
+
+
+def _rgbe_file(path, pixels, res="-Y {h} +X {w}", header=b"FORMAT=32-bit_rle_rgbe\n"):
+    """A flat (uncompressed) RGBE file of the uint8 quadruples *pixels* ``[H, W, 4]``."""
+    h, w = pixels.shape[:2]
+    path.write_bytes(b"#?RADIANCE\n" + header + b"\n" + res.format(h=h, w=w).encode() + b"\n"
+                     + np.asarray(pixels, np.uint8).tobytes())
+    return path
+
+
+def test_radiance_hdr_is_decoded_by_the_format_and_as_mitsuba_reads_it(tmp_path):
+    """Hand-made flat RGBE pixels decode to mantissa x 2^(e - 136), divided by the header's
+    EXPOSURE; a '+Y' file is bottom up; the run-length-encoded files Mitsuba writes read back
+    exactly as Mitsuba's own reader gives them, within RGBE's precision of what was written."""
+    pixels = np.array([[[128, 64, 32, 129], [0, 0, 0, 0], [255, 1, 0, 140]],
+                       [[128, 128, 128, 120], [10, 20, 30, 128], [200, 100, 0, 131]]], np.uint8)
+    want = np.ldexp(pixels[..., :3].astype(np.float64), pixels[..., 3:4].astype(np.int32) - 136)
+    want[pixels[..., 3] == 0] = 0.0
+    np.testing.assert_array_equal(read_rgbe(_rgbe_file(tmp_path / "a.hdr", pixels)), want.astype(np.float32))
+    assert read_rgbe(tmp_path / "a.hdr")[0, 0].tolist() == [1.0, 0.5, 0.25]
+    exposed = _rgbe_file(tmp_path / "b.hdr", pixels, header=b"FORMAT=32-bit_rle_rgbe\nEXPOSURE=2.0\nEXPOSURE=2\n")
+    np.testing.assert_allclose(read_envmap(exposed), want / 4.0, rtol=1e-6)
+    np.testing.assert_array_equal(read_rgbe(_rgbe_file(tmp_path / "c.hdr", pixels, res="+Y {h} +X {w}")),
+                                  want[::-1].astype(np.float32))
+
+    from invrender.variant import set_variant
+
+    mi = set_variant()
+    rng = np.random.default_rng(3)
+    for h, w in ((3, 5), (8, 32)):  # under 8 wide Mitsuba writes flat pixels, else run-length encoded
+        x = np.exp(rng.normal(0.0, 2.0, (h, w, 3))).astype(np.float32)
+        x[0, : w // 2] = 0.7  # runs
+        mi.Bitmap(x).write(str(tmp_path / f"m{w}.hdr"))
+        got = read_envmap(tmp_path / f"m{w}.hdr")
+        np.testing.assert_array_equal(got, np.array(mi.Bitmap(str(tmp_path / f"m{w}.hdr")), np.float32))
+        assert np.all(np.abs(got - x) <= x.max(-1, keepdims=True) / 128.0)
+    assert (tmp_path / "m32.hdr").read_bytes().split(b"\n", 4)[4][:2] == b"\x02\x02"  # it was RLE
+
+
+def test_unreadable_hdr_and_non_hdr_envmaps_name_the_file_and_the_fix(tmp_path):
+    """A truncated, XYZE or column-major Radiance file, and a PNG given as an environment,
+    are DatasetErrors naming the file and what is read."""
+    pixels = np.full((4, 10, 4), 128, np.uint8)
+    good = _rgbe_file(tmp_path / "t.hdr", pixels).read_bytes()
+    (tmp_path / "t.hdr").write_bytes(good[:-7])
+    cases = {"t.hdr": "truncated at scanline 3",
+             "x.hdr": _rgbe_file(tmp_path / "x.hdr", pixels, header=b"FORMAT=32-bit_rle_xyze\n") and "only 32-bit_rle_rgbe",
+             "r.hdr": _rgbe_file(tmp_path / "r.hdr", pixels, res="+X {w} -Y {h}") and "'-Y H +X W'"}
+    (tmp_path / "s.png").write_bytes(b"")
+    cases["s.png"] = "use an OpenEXR (.exr) or Radiance (.hdr)"
+    for name, why in cases.items():
+        with pytest.raises(DatasetError) as e:
+            read_envmap(tmp_path / name)
+        assert str(e.value).startswith(str(tmp_path / name)) and why in str(e.value), str(e.value)

@@ -1,4 +1,5 @@
-"""Image I/O and colour: 8-bit sRGB PNG/JPEG, linear float EXR (OpenEXR, named channels).
+"""Image I/O and colour: 8-bit sRGB PNG/JPEG, linear float EXR (OpenEXR, named channels),
+Radiance RGBE (``.hdr``) environment maps.
 
 Inside the package every image is linear radiance, float32, ``[H, W, C]``. sRGB exists only
 here, at the file boundary, and goes through colour-science's sRGB transfer functions.
@@ -20,6 +21,8 @@ from ..config import atomic_path
 from ..errors import DatasetError
 
 LDR_SUFFIXES = (".png", ".jpg", ".jpeg")
+ENVMAP_SUFFIXES = (".exr", ".hdr", ".pic")
+"""Linear HDR images :func:`read_envmap` reads: OpenEXR, and Radiance RGBE (``.hdr``, ``.pic``)."""
 
 
 def _colour():
@@ -224,3 +227,118 @@ def read_image_linear(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray |
     if np.array_equal(codes / 255.0, arr.astype(np.float64)):  # 8-bit data: exact table lookup
         return srgb_u8_to_linear(codes), alpha
     return srgb_to_linear(arr), alpha
+
+
+def read_envmap(path: str | os.PathLike) -> np.ndarray:
+    """A linear HDR image (an environment map) as RGB float32 ``[H, W, 3]``: OpenEXR through
+    :func:`read_exr`, Radiance RGBE (``.hdr``, ``.pic``) through :func:`read_rgbe`. Another
+    suffix is a :class:`DatasetError` that names the formats read."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".exr":
+        return read_exr(path)
+    if suffix in (".hdr", ".pic"):
+        return read_rgbe(path)
+    raise DatasetError(f"{path}: not an HDR image this reads ({suffix or 'no suffix'}); use an OpenEXR (.exr) "
+                       f"or Radiance (.hdr) file of linear radiance (8-bit PNG/JPEG hold no light above 1)")
+
+
+_RGBE_MAX_HEADER = 64 * 1024
+
+
+def read_rgbe(path: str | os.PathLike) -> np.ndarray:
+    """A Radiance RGBE picture (``.hdr``) as linear RGB float32 ``[H, W, 3]``.
+
+    Greg Ward's format: a text header (``#?RADIANCE``, ``FORMAT=32-bit_rle_rgbe``, optional
+    ``EXPOSURE=`` / ``COLORCORR=`` lines, which the stored values were multiplied by and are
+    divided out here), a blank line, the resolution (``-Y H +X W``: top row first; ``+Y``
+    is read bottom up and flipped), then per scanline either flat 4-byte pixels or the
+    adaptive run-length encoding (a ``2 2 hi lo`` marker, then each of the 4 byte planes
+    as runs). A channel is mantissa x 2^(exponent - 136), as Bruce Walter's ``rgbe.c``,
+    stb_image and Mitsuba decode it (Radiance's ``colr_color`` adds half a step, which lights
+    a black channel beside a bright one), and 0 where the exponent is 0. XYZE files and the old-style
+    run-length encoding, which no current writer produces, are refused with a message."""
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: file not found") from None
+    except OSError as e:
+        raise DatasetError(f"{path}: unreadable ({e})") from None
+
+    def bad(why: str) -> DatasetError:
+        return DatasetError(f"{path}: not a readable Radiance .hdr ({why}); re-save it as OpenEXR or RGBE")
+
+    if not data.startswith(b"#?"):
+        raise bad("no '#?RADIANCE' signature")
+    end = data.find(b"\n\n", 0, _RGBE_MAX_HEADER)
+    if end < 0:
+        raise bad("no blank line ends the header")
+    header = data[:end].decode("latin-1").split("\n")
+    line_end = data.find(b"\n", end + 2)
+    if line_end < 0:
+        raise bad("no resolution line")
+    scale = np.ones(3)
+    for line in header[1:]:
+        key, _, value = line.strip().partition("=")
+        try:
+            if key == "FORMAT" and value.strip() != "32-bit_rle_rgbe":
+                raise bad(f"FORMAT={value.strip()}; only 32-bit_rle_rgbe (RGB) is read")
+            if key == "EXPOSURE":
+                scale *= float(value)
+            elif key == "COLORCORR":
+                scale *= np.array([float(v) for v in value.split()[:3]])
+        except ValueError:
+            raise bad(f"header line {line.strip()!r}") from None
+    res = data[end + 2:line_end].decode("latin-1").split()
+    if len(res) != 4 or res[0] not in ("-Y", "+Y") or res[2] != "+X":
+        raise bad(f"resolution line {' '.join(res)!r}; '-Y H +X W' or '+Y H +X W' is read")
+    try:
+        height, width = int(res[1]), int(res[3])
+    except ValueError:
+        raise bad(f"resolution line {' '.join(res)!r}") from None
+    if height < 1 or width < 1 or height * width > (1 << 28):
+        raise bad(f"size {width} x {height}")
+    buf = np.frombuffer(data, np.uint8, offset=line_end + 1)
+    pix = np.empty((height, width, 4), np.uint8)
+    at = 0
+    for y in range(height):
+        head = buf[at:at + 4]
+        if len(head) < 4:
+            raise bad(f"truncated at scanline {y} of {height}")
+        if 8 <= width < 32768 and head[0] == 2 and head[1] == 2 and not head[2] & 0x80:
+            if (int(head[2]) << 8 | int(head[3])) != width:
+                raise bad(f"scanline {y} is {int(head[2]) << 8 | int(head[3])} wide, not {width}")
+            at += 4
+            for c in range(4):
+                x = 0
+                while x < width:
+                    if at >= len(buf):
+                        raise bad(f"truncated at scanline {y} of {height}")
+                    n = int(buf[at])
+                    if n > 128:  # a run of n - 128 copies of the next byte
+                        n -= 128
+                        if x + n > width or at + 1 >= len(buf):
+                            raise bad(f"a run overflows scanline {y}")
+                        pix[y, x:x + n, c] = buf[at + 1]
+                        at += 2
+                    else:  # n literal bytes
+                        if n == 0 or x + n > width or at + 1 + n > len(buf):
+                            raise bad(f"a literal run overflows scanline {y}")
+                        pix[y, x:x + n, c] = buf[at + 1:at + 1 + n]
+                        at += 1 + n
+                    x += n
+        else:  # flat pixels
+            row = buf[at:at + 4 * width]
+            if len(row) < 4 * width:
+                raise bad(f"truncated at scanline {y} of {height}")
+            row = row.reshape(width, 4)
+            if np.any((row[:, 0] == 1) & (row[:, 1] == 1) & (row[:, 2] == 1)):
+                raise bad("old-style run-length encoding")
+            pix[y] = row
+            at += 4 * width
+    e = pix[..., 3:4].astype(np.int32)
+    rgb = np.where(e > 0, np.ldexp(pix[..., :3].astype(np.float64), e - 136), 0.0) / scale
+    if res[0] == "+Y":
+        rgb = rgb[::-1]
+    return np.ascontiguousarray(rgb, np.float32)

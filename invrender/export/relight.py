@@ -60,10 +60,10 @@ def parse_views(text: str | None, n_views: int, view_ids) -> list[int]:
 
 def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightConfig | None = None,
             views: str | None = None, cameras=None, quiet: bool = False) -> dict:
-    """Render the fitted object of *run* under *envmap* (equirect EXR, Mitsuba convention)."""
+    """Render the fitted object of *run* under *envmap* (equirect EXR or Radiance .hdr, Mitsuba convention)."""
     from tqdm import tqdm
 
-    from ..data.image_io import read_exr, write_exr, write_png
+    from ..data.image_io import read_envmap, write_exr, write_png
     from ..render.scene import (attributed_mesh, envmap_to_world, mitsuba_intrinsics, perspective_sensor,
                                 principled_attribute_bsdf, roughness_metallic_aov_bsdf, world_c2w, world_up)
     from ..variant import set_variant
@@ -79,7 +79,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
     check_out_path(out, directory=True)
     if not envmap.exists():
         raise InvRenderError(f"--envmap {envmap}: no such file")
-    env = read_exr(envmap)[..., :3]
+    env = read_envmap(envmap)
     if env.ndim != 3 or env.shape[1] != 2 * env.shape[0]:
         raise InvRenderError(f"--envmap {envmap}: shape {env.shape}; expected an equirectangular map of aspect 2:1")
     mi = set_variant()

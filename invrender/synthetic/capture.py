@@ -118,14 +118,14 @@ def capture_sensor(mi, K: np.ndarray, res: int, spp: int, distance: float) -> di
 def _read_envmap(path: str, width: int, height: int) -> np.ndarray:
     from scipy import ndimage
 
-    from ..data.image_io import read_exr
+    from ..data.image_io import read_envmap
 
     if not path:
-        raise InvRenderError('[light] type = "envmap" needs path = "FILE.exr"')
+        raise InvRenderError('[light] type = "envmap" needs path = "FILE.exr" (or a Radiance FILE.hdr)')
     p = Path(path)
     if not p.exists():
         raise InvRenderError(f"[light] path {path}: no such file")
-    env = read_exr(p)[..., :3].astype(np.float64)
+    env = read_envmap(p).astype(np.float64)
     if env.shape[1] != 2 * env.shape[0]:
         raise InvRenderError(f"[light] path {path}: shape {env.shape}, expected an equirect map of aspect 2:1")
     if env.shape[:2] != (height, width):

@@ -66,7 +66,7 @@ class LightSpec:
     """``sg_mixture`` (a few spherical Gaussians + ambient), ``sun_sky``, or ``envmap`` (an
     equirect EXR, ``path``)."""
     path: str = ""
-    """The EXR of ``type = "envmap"`` (relative paths: from the scene file's directory, or
+    """The EXR (or Radiance ``.hdr``) of ``type = "envmap"`` (relative paths: from the scene file's directory, or
     the working directory); Mitsuba's envmap convention, resampled to ``width``."""
     width: int = 512
     """Equirect map width (height is width / 2)."""
