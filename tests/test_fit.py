@@ -60,14 +60,24 @@ def test_fit_reduces_chamfer_well_below_the_initial_sphere(blob_capture, blob_ru
 
 def test_resume_continues_bit_for_bit(blob_capture, tmp_path):
     """With --deterministic, an interrupted and resumed run ends exactly where the
-    uninterrupted one does (every parameter and Adam moment, bit for bit)."""
+    uninterrupted one does (every parameter and Adam moment, bit for bit). A run killed
+    after its last checkpoint had logged steps it redoes: its log.jsonl keeps each step once."""
     from invrender.optim.trainer import fit
 
     cfg = _tiny(30)
-    cfg.fit = dataclasses.replace(cfg.fit, checkpoint_every=10, deterministic=True)
+    cfg.fit = dataclasses.replace(cfg.fit, checkpoint_every=10, log_every=5, deterministic=True)
     fit(blob_capture, tmp_path / "straight", cfg, quiet=True)
     fit(blob_capture, tmp_path / "split", cfg, quiet=True, stop_at_iter=20)
+    # as if killed at step 20 before its checkpoint was written, in the middle of a log line
+    (tmp_path / "split" / "checkpoints" / "ckpt-0000020.npz").unlink()
+    with open(tmp_path / "split" / "log.jsonl", "a") as fh:
+        fh.write('{"iter": 2')
     fit(None, tmp_path / "split", resume=True, quiet=True)
+
+    def steps(run):
+        return [json.loads(line)["iter"] for line in (run / "log.jsonl").read_text().splitlines()]
+
+    assert steps(tmp_path / "split") == steps(tmp_path / "straight") == [5, 10, 15, 20, 25, 30]
     a = np.load(tmp_path / "straight" / "checkpoints" / "ckpt-0000030.npz")
     b = np.load(tmp_path / "split" / "checkpoints" / "ckpt-0000030.npz")
     assert sorted(a.files) == sorted(b.files)

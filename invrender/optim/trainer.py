@@ -31,7 +31,7 @@ import numpy as np
 
 from ..appearance.neural_renderer import NeuralRenderer, NeuralRendererConfig
 from ..camera.pinhole import CameraRig
-from ..config import dataclass_from_dict, git_hash, read_json, write_json
+from ..config import atomic_path, dataclass_from_dict, git_hash, read_json, write_json
 from ..data.image_io import linear_to_srgb
 from ..errors import InvRenderError, NoSurfaceHit
 from ..geometry.sdf import SDFConfig, SDFNetwork
@@ -369,6 +369,24 @@ def model_from_checkpoint(cfg: RunConfig, K: np.ndarray, c2w: np.ndarray, ckpt: 
     return model
 
 
+def _truncate_log(log_path: Path, last_iter: int) -> None:
+    """Keep the records of *log_path* up to step *last_iter*: a run stopped without a final
+    checkpoint (killed, or out of memory) had logged steps past its last one, which the resumed
+    run logs again. A line cut short by the stop is dropped too."""
+    if not log_path.exists():
+        return
+    kept = []
+    for line in log_path.read_text().splitlines():
+        try:
+            rec = json.loads(line)
+        except json.JSONDecodeError:
+            continue
+        if isinstance(rec, dict) and int(rec.get("iter", -1)) <= last_iter:
+            kept.append(line)
+    with atomic_path(log_path) as tmp:
+        Path(tmp).write_text("".join(k + "\n" for k in kept))
+
+
 def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = False,
         quiet: bool = False, stop_after_minutes: float | None = None, iters_override: int | None = None,
         stop_at_iter: int | None = None, train_cameras: bool = False, deterministic: bool = False) -> dict:
@@ -484,6 +502,8 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         return path
 
     log_path = out / "log.jsonl"
+    if resume:  # records logged after the checkpoint resumed from are done again: drop them
+        _truncate_log(log_path, start_it)
     history = []
     interrupted = StopOnSigint()
     limit_min = stop_after_minutes if stop_after_minutes is not None else fc.minutes
@@ -684,8 +704,6 @@ def _no_surface_error(e: Exception, it: int, opt, out: Path, stage: str = "geome
 
 def save_npz(path: Path, arrays: dict) -> None:
     """Write a checkpoint atomically (a crash never leaves a truncated newest file)."""
-    from ..config import atomic_path
-
     with atomic_path(path) as tmp:
         with open(tmp, "wb") as fh:
             np.savez(fh, **arrays)
@@ -809,8 +827,6 @@ def export_mesh(model: Model, vs, path: Path, resolution: int) -> Path:
         verts, faces = extract_mesh(network_numpy_sdf(model.sdf), resolution, bound=1.0, lipschitz=2.0)
     except ValueError as e:
         raise InvRenderError(f"cannot extract a mesh from the fitted SDF: {e}") from None
-    from ..config import atomic_path
-
     verts_world = vs.to_world(verts)
     with atomic_path(path) as tmp:
         trimesh.Trimesh(verts_world, faces, process=False).export(tmp, file_type="ply")
