@@ -5,6 +5,7 @@ import json
 from pathlib import Path
 
 import numpy as np
+import pytest
 
 import invrender  # noqa: F401
 
@@ -155,6 +156,7 @@ def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_th
              "--texture-size"),
             (["export", str(run), "--format", "ply", "--out", str(tmp_path / "x.ply"), "--mesh-resolution", "1"],
              "--mesh-resolution"),
+            (["export", str(run), "--format", "ply", "--out", str(tmp_path / "x.ply"), "--up", "z"], "--up"),
             (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--spp", "0"],
              "--spp"),
             (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--up", "up"],
@@ -170,3 +172,8 @@ def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_th
         assert main(argv) == 2
         err = capsys.readouterr().err
         assert err.startswith("invrender: error: ") and option in err, err
+    # ply keeps the dataset frame: an --up given for it is said to be ignored, not silently
+    from invrender.export.files import export
+
+    with pytest.warns(UserWarning, match=r"--up \+z is ignored for --format ply"):
+        export(run, "ply", tmp_path / "z.ply", mesh_resolution=16, up="+z")

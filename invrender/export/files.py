@@ -284,11 +284,16 @@ def export(run: str | Path, fmt: str, out: str | Path, texture_size: int = 1024,
     :func:`invrender.render.scene.world_up`; or an axis like ``+y``) is +Y."""
     import dataclasses
 
-    from ..render.scene import MI_TO_CV, mitsuba_intrinsics, world_c2w, world_up
+    from ..render.scene import MI_TO_CV, UP_AXES, mitsuba_intrinsics, world_c2w, world_up
     from .asset import bake_asset, load_fitted
 
     if fmt not in FORMATS:
         raise InvRenderError(f"--format {fmt}: choose one of {', '.join(FORMATS)}")
+    if up != "auto" and up not in UP_AXES:
+        raise InvRenderError(f"--up {up}: use auto or one of {', '.join(UP_AXES)}")
+    if up != "auto" and fmt not in UPRIGHT_FORMATS:
+        warnings.warn(f"--up {up} is ignored for --format {fmt}: it keeps the dataset frame (only "
+                      f"{' and '.join(UPRIGHT_FORMATS)} are turned upright)")
     if fmt != "ply":
         check_texture_size(texture_size)  # before the bake, not after it
     out = Path(out)
