@@ -244,6 +244,8 @@ def relight_cmd(
     spp: int = typer.Option(64, "--spp", help="path-tracing samples per pixel"),
     views: Optional[str] = typer.Option(None, "--views", help="comma-separated dataset view indices (default: all)"),
     cameras: Optional[Path] = typer.Option(None, "--cameras", help="dataset whose cameras to use (default: the fitted one)"),
+    split: Optional[str] = typer.Option(None, "--split", help="NeRF captures: the cameras of transforms_<split>.json "
+                                        "(train, val, test or all; default: the run's)"),
     max_depth: int = typer.Option(8, "--max-depth", help="path length (2: direct light only)"),
     mesh_resolution: int = typer.Option(256, "--mesh-resolution", help="marching-cubes grid of the baked mesh"),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
@@ -254,7 +256,7 @@ def relight_cmd(
     _use_variant()
     info = relight(run, envmap, out, RelightConfig(spp=spp, max_depth=max_depth, rotate_deg=rotate, up=up,
                                                    mesh_resolution=mesh_resolution),
-                   views=views, cameras=cameras, quiet=quiet)
+                   views=views, cameras=cameras, quiet=quiet, split=split)
     print(f"environment up: {info['up']['chosen']}")
     print(f"relit {len(info['views'])} views in {info['render_seconds']:.1f} s (+{info['bake_seconds']:.1f} s baking) -> {out}")
 

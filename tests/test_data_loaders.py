@@ -14,6 +14,7 @@ from data_fixtures import REPO, SHARED_DATA, make_scene, write_idr, write_llff, 
 from invrender.data import detect_format, format_summary, load_dataset, summarize
 from invrender.data.image_io import read_exr, write_png
 from invrender.data.normalize import compute_scale_mat, estimate_bounding_sphere
+from invrender.data.viewset import project_points
 
 REAL_HEAD = SHARED_DATA / "real" / "ethiopian_head"
 
@@ -128,6 +129,20 @@ def test_nerf_splits(tmp_path, scene):
     vs = load_dataset(tmp_path, split="all")
     assert vs.n_views == 6 and vs.view_ids == list(range(6))
     np.testing.assert_allclose(world_centres(vs), scene.c2w[:, :3, 3], atol=1e-9)
+    # each split is normalised by its own masks; in the train split's frame the test cameras
+    # stay where they are in the world (relight --split test renders the fit from them)
+    train, test = load_dataset(tmp_path), load_dataset(tmp_path, split="test")
+    assert not np.allclose(train.scale_mat, test.scale_mat)
+    moved = test.in_frame(train.scale_mat)
+    np.testing.assert_array_equal(moved.scale_mat, train.scale_mat)
+    np.testing.assert_allclose(world_centres(moved), scene.c2w[4:, :3, 3], atol=1e-9)
+    np.testing.assert_allclose(moved.c2w[:, :3, :3], test.c2w[:, :3, :3], atol=1e-12)  # scale and shift only
+    p_world = scene.centre + np.array([[0.4, -0.3, 0.2]])
+    for pos in range(2):
+        w2c_a, w2c_b = np.linalg.inv(moved.c2w[pos]), np.linalg.inv(test.c2w[pos])
+        a = project_points(moved.to_normalized(p_world), moved.K[pos], w2c_a)[0]
+        b = project_points(test.to_normalized(p_world), test.K[pos], w2c_b)[0]
+        np.testing.assert_allclose(a, b, atol=1e-9)
 
 
 def test_llff_round_trip(tmp_path, scene):

@@ -14,6 +14,7 @@ Conventions (the only ones used inside invrender; loaders convert to them):
 
 from __future__ import annotations
 
+import dataclasses
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -89,6 +90,20 @@ class ViewSet:
     def to_normalized(self, p_world: np.ndarray) -> np.ndarray:
         """Dataset world points ``[N, 3]`` -> normalised coordinates."""
         return transform_points(np.linalg.inv(self.scale_mat), p_world)
+
+    def in_frame(self, scale_mat: np.ndarray) -> "ViewSet":
+        """The same cameras normalised by another ``scale_mat`` (``[4, 4]``, a similarity): the
+        world is unchanged, only its normalised frame. A NeRF capture's splits, each normalised
+        by its own masks, share one world this way."""
+        from .normalize import normalize_c2w
+
+        S = self.scale_mat
+        s = np.cbrt(np.linalg.det(S[:3, :3]))
+        c2w_world = self.c2w.copy()
+        c2w_world[:, :3, :3] = (S[:3, :3] / s) @ self.c2w[:, :3, :3]
+        c2w_world[:, :3, 3] = self.to_world(self.c2w[:, :3, 3])
+        scale_mat = np.asarray(scale_mat, np.float64)
+        return dataclasses.replace(self, c2w=normalize_c2w(c2w_world, scale_mat), scale_mat=scale_mat)
 
     def subset(self, indices) -> "ViewSet":
         """A ViewSet with only the views at *indices* (positions, not view ids)."""

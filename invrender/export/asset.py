@@ -3,6 +3,8 @@ world coordinates: the input of relighting (Mitsuba) and of the file exports."""
 
 from __future__ import annotations
 
+import dataclasses
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -70,18 +72,27 @@ def bake_asset(model, phys, vs, resolution: int = 256, chunk: int = 1 << 16) -> 
                       float(phys.svbrdf.cfg.specular))
 
 
-def load_fitted(run: str | Path, cameras=None, fitted_views: bool = False):
+def load_fitted(run: str | Path, cameras=None, fitted_views: bool = False, split: str | None = None):
     """(run config, geometry model, physical renderer, views) of a run with a material stage;
     *cameras*: a dataset path or ViewSet for the cameras (default: the fitted dataset);
-    *fitted_views*: also return the fitted dataset's views (a fifth item)."""
+    *split*: a NeRF capture's split for them (default: the run's; with no *cameras*, of the
+    fitted dataset); *fitted_views*: also return the fitted dataset's views (a fifth item).
+
+    Cameras normalised by another ``scale_mat`` (another NeRF split is normalised by its own
+    masks) are taken into the fit's normalised frame (:meth:`ViewSet.in_frame`): their world
+    must be the fitted one's. Where they come from another dataset, that is warned about."""
     from ..optim.material import load_material, run_views_and_geometry
 
     cfg, vs_fit, _, _, model = run_views_and_geometry(Path(run))
     _, phys = load_material(run, model)
     vs = vs_fit
-    if cameras is not None:
-        vs = cfg.data.load(cameras)  # with the run's images, NeRF split and LLFF factor
+    if cameras is not None or split is not None:
+        data = cfg.data if split is None else dataclasses.replace(cfg.data, split=split)
+        # with the run's images and LLFF factor, and its NeRF split unless another is asked for
+        vs = data.load(cameras if cameras is not None else vs_fit.root)
         if not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
-            raise InvRenderError(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's "
-                                 f"({vs_fit.root}); the cameras must share the fitted world frame")
+            if Path(vs.root).resolve() != Path(vs_fit.root).resolve():
+                warnings.warn(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's ({vs_fit.root}); "
+                              f"its cameras are taken to be in the same world and normalised as the fit's")
+            vs = vs.in_frame(vs_fit.scale_mat)
     return (cfg, model, phys, vs, vs_fit) if fitted_views else (cfg, model, phys, vs)

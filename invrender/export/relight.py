@@ -59,7 +59,7 @@ def parse_views(text: str | None, n_views: int, view_ids) -> list[int]:
 
 
 def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightConfig | None = None,
-            views: str | None = None, cameras=None, quiet: bool = False) -> dict:
+            views: str | None = None, cameras=None, quiet: bool = False, split: str | None = None) -> dict:
     """Render the fitted object of *run* under *envmap* (equirect EXR or Radiance .hdr, Mitsuba convention)."""
     from tqdm import tqdm
 
@@ -84,7 +84,13 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
         raise InvRenderError(f"--envmap {envmap}: shape {env.shape}; expected an equirectangular map of aspect 2:1")
     mi = set_variant()
     t0 = time.perf_counter()
-    run_cfg, model, phys, vs, vs_fit = load_fitted(run, cameras, fitted_views=True)
+    if split is not None:
+        from ..data.nerf import SPLITS
+
+        if split not in (*SPLITS, "all"):
+            raise InvRenderError(f"--split {split}: use one of {', '.join(SPLITS)} or all (a NeRF capture's "
+                                 f"transforms_<split>.json)")
+    run_cfg, model, phys, vs, vs_fit = load_fitted(run, cameras, fitted_views=True, split=split)
     positions = parse_views(views, vs.n_views, vs.view_ids)
     h, w = vs.resolution
     for pos in positions:  # cameras Mitsuba cannot render fail before the bake, not after it
@@ -137,6 +143,7 @@ def relight(run: str | Path, envmap: str | Path, out: str | Path, cfg: RelightCo
         write_png(out / f"{name}.png", rgb[..., :3])
         written.append(name)
     info = {"run": str(run), "envmap": str(envmap), "views": written, "config": asdict(cfg),
+            "cameras": {"dataset": str(vs.root), "split": (split or run_cfg.data.split) if vs.format == "nerf" else None},
             "up": {"world": [round(float(x), 6) for x in up], "chosen": up_how},
             "vertices": int(len(asset.vertices)), "bake_seconds": t_bake,
             "render_seconds": time.perf_counter() - t_render}
