@@ -163,6 +163,8 @@ def test_relight_and_export_turn_to_the_worlds_up_and_bad_options_fail_before_th
              "--up"),
             (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--split",
               "tset"], "--split"),
+            (["relight", str(run), "--envmap", str(tmp_path / "sky.exr"), "--out", str(tmp_path / "r"), "--split",
+              "test"], "is an idr capture"),
             (["export", str(run), "--format", "obj", "--out", str(tmp_path / "x.obj"), "--texture-size", "16384"],
              "--texture-size"),
             # an --out the writer cannot take fails before the bake (it was a traceback after it)

@@ -144,9 +144,10 @@ def _rgbe_file(path, pixels, res="-Y {h} +X {w}", header=b"FORMAT=32-bit_rle_rgb
 
 
 def test_radiance_hdr_is_decoded_by_the_format_and_as_mitsuba_reads_it(tmp_path):
-    """Hand-made flat RGBE pixels decode to mantissa x 2^(e - 136), divided by the header's
-    EXPOSURE; a '+Y' file is bottom up; the run-length-encoded files Mitsuba writes read back
-    exactly as Mitsuba's own reader gives them, within RGBE's precision of what was written."""
+    """Hand-made RGBE pixels (flat, and run-length encoded) decode to mantissa x 2^(e - 136),
+    divided by the header's EXPOSURE (the format's rule; Mitsuba ignores it); a '+Y' file is
+    bottom up; the files Mitsuba writes read back exactly as Mitsuba's own reader gives them,
+    within RGBE's precision of what was written."""
     pixels = np.array([[[128, 64, 32, 129], [0, 0, 0, 0], [255, 1, 0, 140]],
                        [[128, 128, 128, 120], [10, 20, 30, 128], [200, 100, 0, 131]]], np.uint8)
     want = np.ldexp(pixels[..., :3].astype(np.float64), pixels[..., 3:4].astype(np.int32) - 136)
@@ -157,6 +158,21 @@ def test_radiance_hdr_is_decoded_by_the_format_and_as_mitsuba_reads_it(tmp_path)
     np.testing.assert_allclose(read_envmap(exposed), want / 4.0, rtol=1e-6)
     np.testing.assert_array_equal(read_rgbe(_rgbe_file(tmp_path / "c.hdr", pixels, res="+Y {h} +X {w}")),
                                   want[::-1].astype(np.float32))
+    crlf = tmp_path / "d.hdr"  # CR LF line ends, a comment line
+    crlf.write_bytes(b"#?RADIANCE\r\n# made by hand\r\nFORMAT=32-bit_rle_rgbe\r\n\r\n-Y 2 +X 3\r\n" + pixels.tobytes())
+    np.testing.assert_array_equal(read_rgbe(crlf), want.astype(np.float32))
+    # run-length encoded by hand, 8 wide: per byte plane a run (n > 128) and literals
+    planes = [bytes([128 + 5, 128, 3, 1, 2, 3]), bytes([8, *range(10, 18)]), bytes([128 + 8, 0]),
+              bytes([128 + 4, 129, 128 + 4, 130])]
+    (tmp_path / "e.hdr").write_bytes(b"#?RADIANCE\nFORMAT=32-bit_rle_rgbe\n\n-Y 1 +X 8\n\x02\x02\x00\x08"
+                                     + b"".join(planes))
+    rle = np.stack([[128] * 5 + [1, 2, 3], list(range(10, 18)), [0] * 8, [129] * 4 + [130] * 4], -1)
+    np.testing.assert_array_equal(read_rgbe(tmp_path / "e.hdr")[0],
+                                  np.ldexp(rle[:, :3].astype(np.float64), rle[:, 3:] - 136).astype(np.float32))
+    # an EXR is known by its first bytes, whatever its name
+    write_exr(tmp_path / "f.exr", want.astype(np.float32))
+    (tmp_path / "f.exr").rename(tmp_path / "f.map")
+    np.testing.assert_array_equal(read_envmap(tmp_path / "f.map"), want.astype(np.float32))
 
     from invrender.variant import set_variant
 
@@ -173,14 +189,17 @@ def test_radiance_hdr_is_decoded_by_the_format_and_as_mitsuba_reads_it(tmp_path)
 
 
 def test_unreadable_hdr_and_non_hdr_envmaps_name_the_file_and_the_fix(tmp_path):
-    """A truncated, XYZE or column-major Radiance file, and a PNG given as an environment,
-    are DatasetErrors naming the file and what is read."""
+    """A truncated, XYZE, column-major, zero-exposure or old-RLE Radiance file, and a PNG
+    given as an environment, are DatasetErrors naming the file and what is read."""
     pixels = np.full((4, 10, 4), 128, np.uint8)
     good = _rgbe_file(tmp_path / "t.hdr", pixels).read_bytes()
     (tmp_path / "t.hdr").write_bytes(good[:-7])
     cases = {"t.hdr": "truncated at scanline 3",
              "x.hdr": _rgbe_file(tmp_path / "x.hdr", pixels, header=b"FORMAT=32-bit_rle_xyze\n") and "only 32-bit_rle_rgbe",
-             "r.hdr": _rgbe_file(tmp_path / "r.hdr", pixels, res="+X {w} -Y {h}") and "'-Y H +X W'"}
+             "r.hdr": _rgbe_file(tmp_path / "r.hdr", pixels, res="+X {w} -Y {h}") and "'-Y H +X W'",
+             "e.hdr": _rgbe_file(tmp_path / "e.hdr", pixels, header=b"EXPOSURE=0\n") and "must be positive",
+             "o.hdr": _rgbe_file(tmp_path / "o.hdr", np.array([[[9, 9, 9, 130], [1, 1, 1, 3]]], np.uint8))
+             and "old-style run-length"}
     (tmp_path / "s.png").write_bytes(b"")
     cases["s.png"] = "use an OpenEXR (.exr) or Radiance (.hdr)"
     for name, why in cases.items():

@@ -10,6 +10,7 @@ never leaves a half-written image behind.
 from __future__ import annotations
 
 import os
+import re
 import warnings
 from functools import lru_cache
 from pathlib import Path
@@ -21,8 +22,8 @@ from ..config import atomic_path
 from ..errors import DatasetError
 
 LDR_SUFFIXES = (".png", ".jpg", ".jpeg")
-ENVMAP_SUFFIXES = (".exr", ".hdr", ".pic")
-"""Linear HDR images :func:`read_envmap` reads: OpenEXR, and Radiance RGBE (``.hdr``, ``.pic``)."""
+EXR_MAGIC = b"\x76\x2f\x31\x01"
+RGBE_MAGIC = b"#?"
 
 
 def _colour():
@@ -231,13 +232,21 @@ def read_image_linear(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray |
 
 def read_envmap(path: str | os.PathLike) -> np.ndarray:
     """A linear HDR image (an environment map) as RGB float32 ``[H, W, 3]``: OpenEXR through
-    :func:`read_exr`, Radiance RGBE (``.hdr``, ``.pic``) through :func:`read_rgbe`. Another
-    suffix is a :class:`DatasetError` that names the formats read."""
+    :func:`read_exr`, Radiance RGBE (``.hdr``, ``.pic``) through :func:`read_rgbe`, told apart
+    by their first bytes (else by the suffix). Anything else is a :class:`DatasetError` that
+    names the formats read."""
     path = Path(path)
+    try:
+        with open(path, "rb") as f:
+            head = f.read(4)
+    except FileNotFoundError:
+        raise DatasetError(f"{path}: file not found") from None
+    except OSError as e:
+        raise DatasetError(f"{path}: unreadable ({e})") from None
     suffix = path.suffix.lower()
-    if suffix == ".exr":
+    if head == EXR_MAGIC or (suffix == ".exr" and not head.startswith(RGBE_MAGIC)):
         return read_exr(path)
-    if suffix in (".hdr", ".pic"):
+    if head.startswith(RGBE_MAGIC) or suffix in (".hdr", ".pic"):
         return read_rgbe(path)
     raise DatasetError(f"{path}: not an HDR image this reads ({suffix or 'no suffix'}); use an OpenEXR (.exr) "
                        f"or Radiance (.hdr) file of linear radiance (8-bit PNG/JPEG hold no light above 1)")
@@ -251,7 +260,8 @@ def read_rgbe(path: str | os.PathLike) -> np.ndarray:
 
     Greg Ward's format: a text header (``#?RADIANCE``, ``FORMAT=32-bit_rle_rgbe``, optional
     ``EXPOSURE=`` / ``COLORCORR=`` lines, which the stored values were multiplied by and are
-    divided out here), a blank line, the resolution (``-Y H +X W``: top row first; ``+Y``
+    divided out here, as the format's specification says; Mitsuba and stb_image ignore them,
+    and most maps have none or 1), a blank line, the resolution (``-Y H +X W``: top row first; ``+Y``
     is read bottom up and flipped), then per scanline either flat 4-byte pixels or the
     adaptive run-length encoding (a ``2 2 hi lo`` marker, then each of the 4 byte planes
     as runs). A channel is mantissa x 2^(exponent - 136), as Bruce Walter's ``rgbe.c``,
@@ -269,13 +279,13 @@ def read_rgbe(path: str | os.PathLike) -> np.ndarray:
     def bad(why: str) -> DatasetError:
         return DatasetError(f"{path}: not a readable Radiance .hdr ({why}); re-save it as OpenEXR or RGBE")
 
-    if not data.startswith(b"#?"):
+    if not data.startswith(RGBE_MAGIC):
         raise bad("no '#?RADIANCE' signature")
-    end = data.find(b"\n\n", 0, _RGBE_MAX_HEADER)
-    if end < 0:
+    blank = re.search(rb"\r?\n\r?\n", data[:_RGBE_MAX_HEADER])  # some writers end lines with CR LF
+    if blank is None:
         raise bad("no blank line ends the header")
-    header = data[:end].decode("latin-1").split("\n")
-    line_end = data.find(b"\n", end + 2)
+    header = data[:blank.start()].decode("latin-1").splitlines()
+    line_end = data.find(b"\n", blank.end())
     if line_end < 0:
         raise bad("no resolution line")
     scale = np.ones(3)
@@ -290,7 +300,9 @@ def read_rgbe(path: str | os.PathLike) -> np.ndarray:
                 scale *= np.array([float(v) for v in value.split()[:3]])
         except ValueError:
             raise bad(f"header line {line.strip()!r}") from None
-    res = data[end + 2:line_end].decode("latin-1").split()
+    if not np.all(np.isfinite(scale) & (scale > 0)):
+        raise bad(f"its EXPOSURE / COLORCORR multiply the pixels by {scale.tolist()}; they must be positive")
+    res = data[blank.end():line_end].decode("latin-1").split()
     if len(res) != 4 or res[0] not in ("-Y", "+Y") or res[2] != "+X":
         raise bad(f"resolution line {' '.join(res)!r}; '-Y H +X W' or '+Y H +X W' is read")
     try:

@@ -81,15 +81,26 @@ def load_fitted(run: str | Path, cameras=None, fitted_views: bool = False, split
     Cameras normalised by another ``scale_mat`` (another NeRF split is normalised by its own
     masks) are taken into the fit's normalised frame (:meth:`ViewSet.in_frame`): their world
     must be the fitted one's. Where they come from another dataset, that is warned about."""
-    from ..optim.material import load_material, run_views_and_geometry
+    from ..optim.material import load_material, run_views_and_geometry, run_viewset
 
     cfg, vs_fit, _, _, model = run_views_and_geometry(Path(run))
     _, phys = load_material(run, model)
     vs = vs_fit
-    if cameras is not None or split is not None:
-        data = cfg.data if split is None else dataclasses.replace(cfg.data, split=split)
+    not_nerf = f"--split {split}: it picks a NeRF capture's transforms_<split>.json, and"
+    if split is not None and cameras is None and vs_fit.format != "nerf":
+        raise InvRenderError(f"{not_nerf} the fitted dataset {vs_fit.root} is an {vs_fit.format} capture")
+    if split is not None and cameras is not None and not isinstance(cameras, (str, Path)):
+        raise InvRenderError(f"{not_nerf} the cameras given are a loaded ViewSet: load it with that split")
+    data = cfg.data if split is None else dataclasses.replace(cfg.data, split=split)
+    if cameras is None and split is not None and split != cfg.data.split:
+        # the fitted dataset's other split, resampled as the run was fitted
+        vs = run_viewset(dataclasses.replace(cfg, data=data), vs_fit.root)
+    elif cameras is not None:
         # with the run's images and LLFF factor, and its NeRF split unless another is asked for
-        vs = data.load(cameras if cameras is not None else vs_fit.root)
+        vs = data.load(cameras)
+        if split is not None and vs.format != "nerf":
+            raise InvRenderError(f"{not_nerf} --cameras {vs.root} is an {vs.format} capture")
+    if vs is not vs_fit:
         if not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
             if Path(vs.root).resolve() != Path(vs_fit.root).resolve():
                 warnings.warn(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's ({vs_fit.root}); "

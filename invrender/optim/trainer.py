@@ -378,10 +378,10 @@ def _truncate_log(log_path: Path, last_iter: int) -> None:
     kept = []
     for line in log_path.read_text().splitlines():
         try:
-            rec = json.loads(line)
-        except json.JSONDecodeError:
+            step = json.loads(line).get("iter")
+        except (json.JSONDecodeError, AttributeError):
             continue
-        if isinstance(rec, dict) and int(rec.get("iter", -1)) <= last_iter:
+        if not isinstance(step, (int, float)) or step <= last_iter:  # a record of no step is kept
             kept.append(line)
     with atomic_path(log_path) as tmp:
         Path(tmp).write_text("".join(k + "\n" for k in kept))
@@ -469,6 +469,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
     if fc.deterministic:  # before the model: its sphere pre-fit accumulates gradients too
         dr.set_thread_count(1)
     try:  # a failure before the loop (a bad checkpoint) must not leave Dr.Jit on one thread
+        resumed = resume
         ckpts = sorted((out / "checkpoints").glob("ckpt-*.npz")) if resume else []
         if resume and not ckpts:  # stopped before its first checkpoint (Ctrl-C in the sphere pre-fit)
             import warnings
@@ -502,7 +503,7 @@ def fit(dataset, out: str | Path, cfg: RunConfig | None = None, resume: bool = F
         return path
 
     log_path = out / "log.jsonl"
-    if resume:  # records logged after the checkpoint resumed from are done again: drop them
+    if resumed:  # records logged after the checkpoint resumed from (or step 0) are done again: drop them
         _truncate_log(log_path, start_it)
     history = []
     interrupted = StopOnSigint()
