@@ -4,7 +4,6 @@ world coordinates: the input of relighting (Mitsuba) and of the file exports."""
 from __future__ import annotations
 
 import dataclasses
-import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -78,9 +77,9 @@ def load_fitted(run: str | Path, cameras=None, fitted_views: bool = False, split
     *split*: a NeRF capture's split for them (default: the run's; with no *cameras*, of the
     fitted dataset); *fitted_views*: also return the fitted dataset's views (a fifth item).
 
-    Cameras normalised by another ``scale_mat`` (another NeRF split is normalised by its own
-    masks) are taken into the fit's normalised frame (:meth:`ViewSet.in_frame`): their world
-    must be the fitted one's. Where they come from another dataset, that is warned about."""
+    Another split of the fitted capture, normalised by its own masks, is taken into the fit's
+    normalised frame (:meth:`ViewSet.in_frame`: the splits share one world). Cameras of another
+    dataset must have the fit's ``scale_mat``: nothing else says that their world is the fit's."""
     from ..optim.material import load_material, run_views_and_geometry, run_viewset
 
     cfg, vs_fit, _, _, model = run_views_and_geometry(Path(run))
@@ -100,10 +99,9 @@ def load_fitted(run: str | Path, cameras=None, fitted_views: bool = False, split
         vs = data.load(cameras)
         if split is not None and vs.format != "nerf":
             raise InvRenderError(f"{not_nerf} --cameras {vs.root} is an {vs.format} capture")
-    if vs is not vs_fit:
-        if not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
-            if Path(vs.root).resolve() != Path(vs_fit.root).resolve():
-                warnings.warn(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's ({vs_fit.root}); "
-                              f"its cameras are taken to be in the same world and normalised as the fit's")
-            vs = vs.in_frame(vs_fit.scale_mat)
+    if vs is not vs_fit and not np.allclose(vs.scale_mat, vs_fit.scale_mat, rtol=1e-4, atol=1e-5):
+        if Path(vs.root).resolve() != Path(vs_fit.root).resolve():
+            raise InvRenderError(f"--cameras {vs.root}: its scale_mat differs from the fitted dataset's "
+                                 f"({vs_fit.root}); the cameras must share the fitted world frame")
+        vs = vs.in_frame(vs_fit.scale_mat)  # another split of the fitted capture: one world
     return (cfg, model, phys, vs, vs_fit) if fitted_views else (cfg, model, phys, vs)
